@@ -1,0 +1,244 @@
+"""Configuration at the boundary: robot models and cell configs, validated by pydantic.
+
+Files are TOML (robot models, cells) or the paper's D-H CSV (`--robot FILE.csv`). Every
+error names the file, the field and the value. Degrees here; radians from `to_model()` on.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from uscald.geometry import CalibrationBlock, TransducerMount, axis_vector
+from uscald.kinematics import DHLink, RobotModel
+
+DEFAULT_ROBOT = "staubli_tx90l"
+DEFAULT_CELL = "demo_cell"
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is unusable; the message says which and why."""
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Vec6 = Annotated[list[Finite], Field(min_length=6, max_length=6)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DHRow(_Strict):
+    theta_offset_deg: Finite
+    d_mm: Finite
+    a_mm: Finite
+    alpha_deg: Finite
+
+
+class JointLimits(_Strict):
+    min_deg: Vec6
+    max_deg: Vec6
+    speed_max_deg_s: Vec6
+
+    @model_validator(mode="after")
+    def _ordered(self) -> JointLimits:
+        for j, (lo, hi) in enumerate(zip(self.min_deg, self.max_deg, strict=True)):
+            if not lo < hi:
+                raise ValueError(f"J{j + 1}: min_deg {lo} is not below max_deg {hi}")
+        for j, v in enumerate(self.speed_max_deg_s):
+            if v <= 0:
+                raise ValueError(f"speed_max_deg_s J{j + 1}: {v} must be positive")
+        return self
+
+
+# Ranges used when a bare D-H table (CSV) gives none: the TX90 family's.
+_DEFAULT_LIMITS = JointLimits(
+    min_deg=[-180.0, -147.5, -145.0, -270.0, -115.0, -270.0],
+    max_deg=[180.0, 147.5, 145.0, 270.0, 140.0, 270.0],
+    speed_max_deg_s=[400.0, 400.0, 430.0, 540.0, 475.0, 760.0],
+)
+
+
+class RobotConfig(_Strict):
+    name: str
+    links: Annotated[list[DHRow], Field(min_length=6, max_length=6)]
+    limits: JointLimits = _DEFAULT_LIMITS
+
+    def to_model(self) -> RobotModel:
+        return RobotModel(
+            name=self.name,
+            links=tuple(
+                DHLink(math.radians(r.theta_offset_deg), r.d_mm, r.a_mm, math.radians(r.alpha_deg))
+                for r in self.links
+            ),
+            joint_min_deg=tuple(self.limits.min_deg),
+            joint_max_deg=tuple(self.limits.max_deg),
+            speed_max_deg_s=tuple(self.limits.speed_max_deg_s),
+        )
+
+
+class TransducerConfig(_Strict):
+    """The transducer in its holder: face centre and beam axis in the flange frame."""
+
+    face_mm: Vec3
+    beam: Vec3
+    water_path_min_mm: Finite = 20.0
+    water_path_max_mm: Finite = 150.0
+
+    @field_validator("beam")
+    @classmethod
+    def _nonzero(cls, v: list[float]) -> list[float]:
+        if math.hypot(*v) < 1e-9:
+            raise ValueError(f"beam {v}: must be a non-zero direction")
+        return v
+
+    @model_validator(mode="after")
+    def _range(self) -> TransducerConfig:
+        if not 0 < self.water_path_min_mm < self.water_path_max_mm:
+            raise ValueError(
+                f"water path range [{self.water_path_min_mm}, {self.water_path_max_mm}] mm "
+                "is not an increasing positive range"
+            )
+        return self
+
+    def to_mount(self) -> TransducerMount:
+        return TransducerMount(
+            np.array(self.face_mm), np.array(self.beam),
+            self.water_path_min_mm, self.water_path_max_mm,
+        )
+
+
+class BlockConfig(_Strict):
+    """The calibration block: three faces at right angles meeting at `corner_mm`."""
+
+    corner_mm: Vec3
+    normals: Annotated[list[str], Field(min_length=3, max_length=3)] = ["-x", "+y", "+z"]
+    size_mm: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 250.0
+
+    @field_validator("normals")
+    @classmethod
+    def _axes(cls, v: list[str]) -> list[str]:
+        for name in v:
+            axis_vector(name)
+        if len({n.strip("+-") for n in v}) != 3:
+            raise ValueError(f"normals {v}: need one face normal along each of x, y and z")
+        return v
+
+    def to_block(self) -> CalibrationBlock:
+        return CalibrationBlock(
+            np.array(self.corner_mm), np.array([axis_vector(n) for n in self.normals]),
+            self.size_mm,
+        )
+
+
+class TeachPose(_Strict):
+    """A pose, roughly taught by jogging, at which the echo of a face is found."""
+
+    face: Annotated[int, Field(ge=0, le=2)]
+    joints_deg: Vec6
+
+
+class CellConfig(_Strict):
+    name: str
+    robot: str = DEFAULT_ROBOT
+    transducer: TransducerConfig
+    block: BlockConfig
+    water_temperature_c: Annotated[float, Field(ge=0, le=60)] = 20.0
+    teach: Annotated[list[TeachPose], Field(min_length=3)]
+    verification_reference_deg: Vec6
+
+
+# ---------------------------------------------------------------- loading
+def _search_dirs(kind: str) -> list[Path]:
+    here = Path(__file__).resolve().parent.parent / "config" / kind
+    return [here, Path(sys.prefix) / "share" / "uscald" / kind]
+
+
+def _find(kind: str, name: str) -> Path:
+    p = Path(name)
+    if p.suffix and p.exists():
+        return p
+    for d in _search_dirs(kind):
+        cand = d / f"{name}.toml"
+        if cand.exists():
+            return cand
+    if p.suffix:
+        raise ConfigError(f"{name}: no such file")
+    looked = ", ".join(str(d) for d in _search_dirs(kind))
+    raise ConfigError(f"{kind[:-1]} {name!r}: not found in {looked}")
+
+
+def _validation_message(path: Path, err: ValidationError) -> str:
+    e = err.errors()[0]
+    loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+    value = e.get("input")
+    shown = "" if isinstance(value, dict) else f" (value: {value!r})"
+    return f"{path}: {loc}: {e['msg']}{shown}"
+
+
+def _load_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+_CSV_COLUMNS = ("joint", "theta_offset_deg", "d_mm", "a_mm", "alpha_deg")
+
+
+def load_dh_csv(path: Path) -> RobotConfig:
+    """A D-H table in the paper's CSV format (paper_table1_dh.csv); TX90 ranges apply."""
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+            fields = rows[0].keys() if rows else []
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    missing = [c for c in _CSV_COLUMNS if c not in fields]
+    if missing:
+        raise ConfigError(f"{path}: missing column {', '.join(missing)}")
+    if len(rows) != 6:
+        raise ConfigError(f"{path}: needs 6 joint rows, has {len(rows)}")
+    links = []
+    for i, row in enumerate(rows, start=2):
+        vals: dict[str, float] = {}
+        for c in _CSV_COLUMNS[1:]:
+            raw = (row.get(c) or "").strip()
+            try:
+                v = float(raw)
+            except ValueError:
+                raise ConfigError(f"{path}: line {i}, column {c}: {raw!r} is not a number") from None
+            if not math.isfinite(v):
+                raise ConfigError(f"{path}: line {i}, column {c}: {raw!r} is not a finite number")
+            vals[c] = v
+        links.append(DHRow(**vals))
+    return RobotConfig(name=path.stem, links=links)
+
+
+def load_robot(name_or_path: str = DEFAULT_ROBOT) -> RobotModel:
+    path = _find("robots", name_or_path)
+    if path.suffix.lower() == ".csv":
+        return load_dh_csv(path).to_model()
+    try:
+        return RobotConfig.model_validate(_load_toml(path)).to_model()
+    except ValidationError as exc:
+        raise ConfigError(_validation_message(path, exc)) from None
+
+
+def load_cell(name_or_path: str = DEFAULT_CELL) -> CellConfig:
+    path = _find("cells", name_or_path)
+    try:
+        return CellConfig.model_validate(_load_toml(path))
+    except ValidationError as exc:
+        raise ConfigError(_validation_message(path, exc)) from None

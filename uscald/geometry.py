@@ -1,0 +1,155 @@
+"""The cell's geometry: the transducer on the flange and the calibration block.
+
+Pure math, no I/O. Lengths in mm, angles in radians (the config layer converts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uscald.kinematics import Array, rotvec_to_matrix, unit
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+COAXIAL_TOLERANCE = 1e-6
+
+
+def axis_vector(name: str) -> Array:
+    """'+x', '-y', 'z' ... as a unit vector of the base frame."""
+    s = name.strip().lower()
+    sign = -1.0 if s.startswith("-") else 1.0
+    s = s.lstrip("+-")
+    if s not in _AXES:
+        raise ValueError(f"face normal {name!r}: expected one of +x, -x, +y, -y, +z, -z")
+    v = np.zeros(3)
+    v[_AXES[s]] = sign
+    return v
+
+
+@dataclass(frozen=True)
+class TransducerMount:
+    """Where the transducer sits on the flange: its face centre and its beam axis.
+
+    The beam is described in the flange frame (z along joint 6's axis). The squint
+    axes split a small tilt of the beam in two: *in plane* tilts the beam within the
+    plane of joint 6's axis and the beam (it changes the holder angle), *out of plane*
+    tilts it across that plane (it looks like a rotation about joint 6's axis, which is
+    why it cannot be told apart from joint 6's offset: docs/method.md, section 6).
+    """
+
+    face_mm: Array
+    beam: Array
+    water_path_min_mm: float = 20.0
+    water_path_max_mm: float = 150.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "face_mm", np.asarray(self.face_mm, dtype=float))
+        b = np.asarray(self.beam, dtype=float)
+        if b.shape != (3,) or not np.all(np.isfinite(b)) or np.linalg.norm(b) < 1e-9:
+            raise ValueError(f"beam direction {self.beam!r}: needs a non-zero 3-vector")
+        object.__setattr__(self, "beam", unit(b))
+
+    @property
+    def coaxial(self) -> bool:
+        """True when the beam lies along joint 6's axis (a straight holder)."""
+        return bool(np.linalg.norm(np.cross([0.0, 0.0, 1.0], self.beam)) < COAXIAL_TOLERANCE)
+
+    @property
+    def squint_axes(self) -> tuple[Array, Array]:
+        """Rotation axes (flange frame) of the in-plane and the out-of-plane squint."""
+        z = np.array([0.0, 0.0, 1.0])
+        a = np.cross(z, self.beam)
+        if np.linalg.norm(a) < COAXIAL_TOLERANCE:
+            a = np.cross(self.beam, [1.0, 0.0, 0.0])
+        a = unit(a)
+        b = unit(np.cross(self.beam, a))
+        return a, b
+
+    def squinted_beam(self, in_plane_rad: float, out_of_plane_rad: float) -> Array:
+        """The beam axis after a squint of the given angles (flange frame)."""
+        a, b = self.squint_axes
+        R = rotvec_to_matrix(in_plane_rad * a + out_of_plane_rad * b)
+        out: Array = R @ self.beam
+        return out
+
+    def with_errors(
+        self, in_plane_rad: float, out_of_plane_rad: float, face_error_mm: Array
+    ) -> TransducerMount:
+        """The same holder with a squinted beam and a displaced face (the twin's truth)."""
+        return TransducerMount(
+            face_mm=self.face_mm + np.asarray(face_error_mm, dtype=float),
+            beam=self.squinted_beam(in_plane_rad, out_of_plane_rad),
+            water_path_min_mm=self.water_path_min_mm,
+            water_path_max_mm=self.water_path_max_mm,
+        )
+
+
+@dataclass(frozen=True)
+class CalibrationBlock:
+    """A block with three mutually perpendicular flat faces meeting at one corner.
+
+    `normals` are the outward normals of the three faces (rows, base frame), nominally
+    along base axes as the paper requires. Face k is the plane n_k . x = n_k . corner;
+    the block lies behind each face, so face k spans `size_mm` from the corner along
+    -n_j for the two other faces j. `tilt_rad` is a small rotation (rotation vector,
+    about the corner) of the real block away from its nominal orientation.
+    """
+
+    corner_mm: Array
+    normals: Array
+    size_mm: float = 150.0
+    tilt_rad: Array = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "corner_mm", np.asarray(self.corner_mm, dtype=float))
+        N = np.asarray(self.normals, dtype=float)
+        if N.shape != (3, 3) or not np.allclose(N @ N.T, np.eye(3), atol=1e-9):
+            raise ValueError("block normals: need three mutually perpendicular unit vectors")
+        object.__setattr__(self, "normals", N)
+        object.__setattr__(self, "tilt_rad", np.asarray(self.tilt_rad, dtype=float))
+
+    @property
+    def rotation(self) -> Array:
+        return rotvec_to_matrix(self.tilt_rad)
+
+    @property
+    def face_normals(self) -> Array:
+        """Actual outward normals (rows), tilt included."""
+        out: Array = self.normals @ self.rotation.T
+        return out
+
+    @property
+    def face_offsets_mm(self) -> Array:
+        """c_k of the planes n_k . x = c_k."""
+        out: Array = self.face_normals @ self.corner_mm
+        return out
+
+    def tangents(self, face: int) -> tuple[Array, Array]:
+        """Two unit vectors spanning face `face` (the other two normals)."""
+        N = self.face_normals
+        others = [j for j in range(3) if j != face]
+        return N[others[0]], N[others[1]]
+
+    def on_face(self, face: int, point_mm: Array, margin_mm: float = 0.0) -> bool:
+        """Whether a point of face k's plane lies on the face (with a margin inside)."""
+        N = self.face_normals
+        rel = np.asarray(point_mm, dtype=float) - self.corner_mm
+        for j in range(3):
+            if j == face:
+                continue
+            depth = -float(N[j] @ rel)
+            if depth < margin_mm or depth > self.size_mm - margin_mm:
+                return False
+        return True
+
+    def face_point(self, face: int, u_mm: float, v_mm: float) -> Array:
+        """The point of face k at depths (u, v) from the corner along its two spans."""
+        t1, t2 = self.tangents(face)
+        out: Array = self.corner_mm - u_mm * t1 - v_mm * t2
+        return out
+
+    def face_name(self, face: int) -> str:
+        n = self.normals[face]
+        j = int(np.argmax(np.abs(n)))
+        return ("+" if n[j] > 0 else "-") + "xyz"[j]

@@ -1,0 +1,195 @@
+"""The measurement model of normal-incidence observations, with its exact Jacobian.
+
+Pure math. One observation (q, k, L) says three things (docs/method.md, section 5):
+
+    r_1 = t1_k . u(q + dq)          beam component along face k's first tangent   = 0
+    r_2 = t2_k . u(q + dq)          ... along its second tangent                   = 0
+    r_3 = n_k . p(q + dq) - c_k - s L   signed distance of the transducer face to the
+                                        plane, less the water path                  = 0
+
+with u the beam axis and p the transducer face centre in the base frame, dq the joint
+offsets, c_k the plane offset of face k and s the sound-speed scale (true / assumed).
+Residuals are whitened by the measurement sigmas so that angles and lengths weigh by
+their noise. This replaces the paper's first-order Taylor step (eqs. 8-11) by the exact
+kinematics: nothing is linearised except inside each Gauss-Newton step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.observations import ObservationSet
+from uscald.kinematics import Array, RobotModel, rotvec_to_matrix
+
+BLOCK_TILT_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class IdentificationOptions:
+    """Which unknowns the exact method estimates, and the noise it weighs residuals by.
+
+    The six joint offsets and the offsets of the observed faces are always estimated.
+    `estimate_squint_out_of_plane` and a block tilt about base z are offered so that
+    the solver can show why they cannot be estimated with the offsets (docs/method.md).
+    """
+
+    estimate_squint_in_plane: bool = True
+    estimate_squint_out_of_plane: bool = False
+    estimate_sound_speed: bool = True
+    estimate_block_tilt: tuple[str, ...] = ()
+    angle_sigma_deg: float = 0.01
+    distance_sigma_mm: float = 0.015
+
+
+class ParameterLayout:
+    """Names, units and positions of the unknowns in the parameter vector."""
+
+    def __init__(self, faces: list[int], options: IdentificationOptions) -> None:
+        for axis in options.estimate_block_tilt:
+            if axis not in BLOCK_TILT_AXES:
+                raise ValueError(f"estimate_block_tilt: {axis!r} is not one of x, y, z")
+        self.faces = faces
+        self.options = options
+        names = [f"offset_j{j + 1}" for j in range(6)]
+        names += [f"face_{k}_offset" for k in faces]
+        if options.estimate_squint_in_plane:
+            names.append("squint_in_plane")
+        if options.estimate_squint_out_of_plane:
+            names.append("squint_out_of_plane")
+        if options.estimate_sound_speed:
+            names.append("sound_speed_scale")
+        names += [f"block_tilt_{a}" for a in options.estimate_block_tilt]
+        self.names = names
+        self.index = {n: i for i, n in enumerate(names)}
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def unit(self, name: str) -> str:
+        if name.startswith("face_"):
+            return "mm"
+        if name == "sound_speed_scale":
+            return "1"
+        return "deg"
+
+    def report_scale(self, name: str) -> float:
+        """Factor from the internal unit (rad, mm, 1) to the reported one."""
+        return float(np.degrees(1.0)) if self.unit(name) == "deg" else 1.0
+
+
+class MeasurementModel:
+    """Residuals and Jacobian of an observation set for a parameter vector."""
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        mount: TransducerMount,
+        block: CalibrationBlock,
+        obs: ObservationSet,
+        layout: ParameterLayout,
+    ) -> None:
+        self.robot = robot
+        self.mount = mount
+        self.block = block
+        self.obs = obs
+        self.layout = layout
+        self.q_rad = np.radians(obs.joints_deg)
+        self.face_col = np.array([layout.index[f"face_{k}_offset"] for k in obs.face])
+        o = layout.options
+        self.w = np.array(
+            [1.0 / np.radians(o.angle_sigma_deg), 1.0 / np.radians(o.angle_sigma_deg),
+             1.0 / o.distance_sigma_mm]
+        )
+
+    # --------------------------------------------------------------- helpers
+    def _get(self, x: Array, name: str, default: float) -> float:
+        i = self.layout.index.get(name)
+        return default if i is None else float(x[i])
+
+    def unpack(self, x: Array) -> tuple[Array, float, float, float, Array]:
+        dq = x[:6]
+        psi = self._get(x, "squint_in_plane", 0.0)
+        chi = self._get(x, "squint_out_of_plane", 0.0)
+        s = self._get(x, "sound_speed_scale", 1.0)
+        tilt = np.array([self._get(x, f"block_tilt_{a}", 0.0) for a in BLOCK_TILT_AXES])
+        return dq, psi, chi, s, tilt
+
+    def initial_guess(self) -> Array:
+        """Zero offsets, unit sound speed, no squint or tilt, faces fitted to the data."""
+        x = np.zeros(len(self.layout))
+        if "sound_speed_scale" in self.layout.index:
+            x[self.layout.index["sound_speed_scale"]] = 1.0
+        F = self.robot.flange(self.q_rad)
+        p = F[:, :3, 3] + F[:, :3, :3] @ self.mount.face_mm
+        n = self.block.face_normals[self.obs.face]
+        d = np.einsum("ij,ij->i", n, p) - self.obs.water_path_mm
+        for k in self.layout.faces:
+            x[self.layout.index[f"face_{k}_offset"]] = float(np.median(d[self.obs.face == k]))
+        return x
+
+    # ------------------------------------------------------------ evaluation
+    def evaluate(self, x: Array, want_jac: bool = True) -> tuple[Array, Array | None]:
+        """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n)."""
+        dq, psi, chi, s, tilt = self.unpack(x)
+        F = self.robot.frames(self.q_rad + dq)
+        R6 = F[:, 6, :3, :3]
+        beam_f = self.mount.squinted_beam(psi, chi)
+        u = R6 @ beam_f
+        p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
+        Rb = rotvec_to_matrix(tilt)
+        N = self.block.normals @ Rb.T  # nominal normals, tilted by the estimate
+        k = self.obs.face
+        n = N[k]
+        others = np.array([[j for j in range(3) if j != f] for f in range(3)])
+        t1 = N[others[k, 0]]
+        t2 = N[others[k, 1]]
+        c = x[self.face_col]
+        L = self.obs.water_path_mm
+        m = len(self.obs)
+        r = np.empty((m, 3))
+        r[:, 0] = np.einsum("ij,ij->i", t1, u)
+        r[:, 1] = np.einsum("ij,ij->i", t2, u)
+        r[:, 2] = np.einsum("ij,ij->i", n, p) - c - s * L
+        r *= self.w
+        if not want_jac:
+            return r.reshape(-1), None
+
+        nparam = len(self.layout)
+        J = np.zeros((m, 3, nparam))
+        z = F[:, :6, :3, 2]  # joint axes
+        o = F[:, :6, :3, 3]
+        du = np.cross(z, u[:, None, :])  # (m, 6, 3)
+        dp = np.cross(z, p[:, None, :] - o)
+        J[:, 0, :6] = np.einsum("ij,ikj->ik", t1, du)
+        J[:, 1, :6] = np.einsum("ij,ikj->ik", t2, du)
+        J[:, 2, :6] = np.einsum("ij,ikj->ik", n, dp)
+        J[np.arange(m), 2, self.face_col] = -1.0
+        a, b = self.mount.squint_axes
+        idx = self.layout.index
+        for name, axis in (("squint_in_plane", a), ("squint_out_of_plane", b)):
+            if name in idx:
+                dv = R6 @ np.cross(axis, beam_f)
+                J[:, 0, idx[name]] = np.einsum("ij,ij->i", t1, dv)
+                J[:, 1, idx[name]] = np.einsum("ij,ij->i", t2, dv)
+        if "sound_speed_scale" in idx:
+            J[:, 2, idx["sound_speed_scale"]] = -L
+        for ax_i, ax in enumerate(BLOCK_TILT_AXES):
+            name = f"block_tilt_{ax}"
+            if name in idx:
+                e = np.zeros(3)
+                e[ax_i] = 1.0
+                J[:, 0, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t1), u)
+                J[:, 1, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t2), u)
+                J[:, 2, idx[name]] = np.einsum("ij,ij->i", np.cross(e, n), p)
+        J *= self.w[None, :, None]
+        return r.reshape(-1), J.reshape(3 * m, nparam)
+
+    def physical_residuals(self, x: Array) -> Array:
+        """Residuals (m, 3) in deg, deg, mm."""
+        r, _ = self.evaluate(x, want_jac=False)
+        r = r.reshape(-1, 3) / self.w
+        r[:, :2] = np.degrees(r[:, :2])
+        return r

@@ -1,0 +1,116 @@
+"""What a pose set can and cannot tell apart.
+
+The identification Jacobian J (whitened residuals by parameters) is scaled column by
+column to unit norm, so that the singular values compare parameters of different units
+on the information they get, not on their units. A singular value that vanishes
+(relative to the largest) is a direction of the parameters that no observation sees;
+its right singular vector names the parameters involved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uscald.kinematics import Array
+
+# Below this ratio to the largest singular value a direction is not observable (the
+# exact degeneracies of this problem sit at 1e-13 and below in double precision).
+UNOBSERVABLE_RATIO = 1e-8
+# Below this ratio the direction is observed, but poorly: worth a warning.
+WEAK_RATIO = 1e-4
+PARTICIPATION = 0.15
+
+
+@dataclass
+class ObservabilityReport:
+    singular_values: Array
+    condition_number: float
+    unobservable: list[list[str]] = field(default_factory=list)
+    weak: list[list[str]] = field(default_factory=list)
+
+    @property
+    def observable(self) -> bool:
+        return not self.unobservable
+
+
+def scaled_jacobian(J: Array) -> tuple[Array, Array]:
+    """J with unit-norm columns, and the column norms (0 for a parameter nothing sees)."""
+    norms = np.linalg.norm(J, axis=0)
+    safe = np.where(norms > 0, norms, 1.0)
+    return J / safe, norms
+
+
+def analyse(J: Array, names: list[str]) -> ObservabilityReport:
+    Js, norms = scaled_jacobian(J)
+    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    smax = float(sv[0]) if sv.size else 0.0
+    smin = float(sv[-1]) if sv.size else 0.0
+    cond = smax / smin if smin > 0 else float("inf")
+    report = ObservabilityReport(singular_values=sv, condition_number=cond)
+    blind = [names[i] for i in np.flatnonzero(norms == 0)]
+    if blind:
+        report.unobservable.extend([[b] for b in blind])
+    for i, s in enumerate(sv):
+        ratio = s / smax if smax > 0 else 0.0
+        if ratio >= WEAK_RATIO:
+            continue
+        v = np.abs(Vt[i])
+        group = [names[j] for j in np.flatnonzero(v > PARTICIPATION * v.max()) if norms[j] > 0]
+        if not group:
+            continue
+        (report.unobservable if ratio < UNOBSERVABLE_RATIO else report.weak).append(group)
+    return report
+
+
+_NICE = {
+    "sound_speed_scale": "the sound-speed scale",
+    "squint_in_plane": "the beam's in-plane squint",
+    "squint_out_of_plane": "the beam's out-of-plane squint",
+}
+
+
+def nice(name: str) -> str:
+    if name.startswith("offset_j"):
+        return f"joint {name[-1]}'s offset"
+    if name.startswith("face_"):
+        return f"face {name.split('_')[1]}'s position"
+    if name.startswith("block_tilt_"):
+        return f"the block's rotation about base {name[-1]}"
+    return _NICE.get(name, name)
+
+
+def explain(group: list[str], *, coaxial_tool: bool) -> str:
+    """One sentence, in the field's words, on why these parameters go together."""
+    g = set(group)
+    if "offset_j6" in g and coaxial_tool:
+        return (
+            "joint 6's offset is not observable: the beam lies along joint 6's axis, so "
+            "turning joint 6 changes no measurement; mount the transducer in an angled holder"
+        )
+    if {"offset_j1", "block_tilt_z"} <= g:
+        return (
+            "the block's rotation about base z cannot be told apart from joint 1's offset "
+            "(both turn the arm against the block about the same axis); give the block's "
+            "yaw as known and leave block_tilt_z out"
+        )
+    if {"offset_j6", "squint_out_of_plane"} <= g:
+        return (
+            "joint 6's offset and the beam's out-of-plane squint are one and the same "
+            "rotation about joint 6's axis; give the squint as known (transducer "
+            "certificate) and leave squint_out_of_plane out"
+        )
+    if "sound_speed_scale" in g and all(
+        n == "sound_speed_scale" or n.startswith("face_") for n in g
+    ):
+        return (
+            "the sound-speed scale cannot be told from the faces' positions: the water "
+            "path hardly varies on each face; vary it, or leave sound_speed_scale out"
+        )
+    if len(g) == 1:
+        return f"{nice(group[0])} is not seen by any of these observations"
+    return (
+        "these observations cannot tell apart " + ", ".join(nice(n) for n in group)
+        + "; add poses that move the joints involved and use all three faces"
+    )

@@ -1,0 +1,115 @@
+"""What one measurement is, and the result every identification method returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uscald.kinematics import Array
+
+JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5", "J6")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """The arm at encoder reading `joints_deg`, the beam at normal incidence on block face
+    `face` (index into the block's faces), `water_path_mm` along the beam (from the time of
+    flight at the sound speed the daemon assumes)."""
+
+    joints_deg: Array
+    face: int
+    water_path_mm: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "joints_deg", np.asarray(self.joints_deg, dtype=float))
+
+
+@dataclass(frozen=True)
+class ObservationSet:
+    """Observations stacked for vectorised evaluation."""
+
+    joints_deg: Array  # (m, 6)
+    face: np.ndarray  # (m,) int
+    water_path_mm: Array  # (m,)
+
+    @classmethod
+    def of(cls, observations: list[Observation]) -> ObservationSet:
+        if not observations:
+            return cls(np.zeros((0, 6)), np.zeros(0, dtype=int), np.zeros(0))
+        return cls(
+            np.array([o.joints_deg for o in observations], dtype=float),
+            np.array([o.face for o in observations], dtype=int),
+            np.array([o.water_path_mm for o in observations], dtype=float),
+        )
+
+    def __len__(self) -> int:
+        return int(self.joints_deg.shape[0])
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One identified quantity, in the unit it is reported in."""
+
+    name: str
+    value: float
+    sigma: float
+    unit: str
+
+
+@dataclass
+class CalibrationResult:
+    """Joint offsets with their uncertainty and the evidence behind them.
+
+    offsets: true joint angle = encoder reading + offset (the paper's theta_A = theta_N +
+    delta_theta). `offset_sigma_deg` is NaN where a method gives no uncertainty (the
+    paper's first-order method).
+    """
+
+    method: str
+    offsets_deg: Array
+    offset_sigma_deg: Array
+    parameters: list[Parameter] = field(default_factory=list)
+    singular_values: Array = field(default_factory=lambda: np.zeros(0))
+    condition_number: float = float("nan")
+    correlations: list[tuple[str, str, float]] = field(default_factory=list)
+    residuals: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    residual_units: tuple[str, str, str] = ("deg", "deg", "mm")
+    variance_factor: float = float("nan")
+    warnings: list[str] = field(default_factory=list)
+    n_observations: int = 0
+    iterations: int = 0
+
+    def parameter(self, name: str) -> Parameter:
+        for p in self.parameters:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    def summary_dict(self) -> dict[str, object]:
+        return {
+            "method": self.method,
+            "offsets_deg": [float(v) for v in self.offsets_deg],
+            "offset_sigma_deg": [float(v) for v in self.offset_sigma_deg],
+            "parameters": [
+                {"name": p.name, "value": p.value, "sigma": p.sigma, "unit": p.unit}
+                for p in self.parameters
+            ],
+            "condition_number": float(self.condition_number),
+            "correlations": [[a, b, float(r)] for a, b, r in self.correlations],
+            "variance_factor": float(self.variance_factor),
+            "warnings": list(self.warnings),
+            "n_observations": self.n_observations,
+        }
+
+
+class IdentificationError(ValueError):
+    """The observations cannot give the offsets asked for; the message says why."""
+
+
+class UnobservableError(IdentificationError):
+    """Some parameters cannot be told apart by these observations."""
+
+    def __init__(self, message: str, parameters: list[str]) -> None:
+        super().__init__(message)
+        self.parameters = parameters

@@ -1,0 +1,245 @@
+"""Serial-arm kinematics in standard Denavit-Hartenberg form (paper eqs. 4-7).
+
+Pure math: numpy only, no I/O, no asyncio. Angles are radians in this module; the
+boundaries (config, CLI, wire) speak degrees and convert once.
+
+Each link transform is (eq. 4)
+
+    T(i-1 -> i) = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i),   theta_i = q_i + offset_i
+
+where q_i is the joint reading and offset_i the constant of Table 1 (theta2 - 90,
+theta5 - 90). The flange pose is the product of the six (eqs. 6-7). Every function
+takes a leading batch dimension so that a whole pose set is one numpy call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DHLink:
+    """One standard D-H row: Rz(theta) Tz(d) Tx(a) Rx(alpha)."""
+
+    theta_offset_rad: float
+    d_mm: float
+    a_mm: float
+    alpha_rad: float
+
+
+class JointLimitError(ValueError):
+    """A joint reading lies outside the configured travel range."""
+
+
+class InverseKinematicsError(ValueError):
+    """No joint solution reaches the requested pose within the limits."""
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """A 6-axis arm: D-H links, travel ranges and nominal joint speeds."""
+
+    name: str
+    links: tuple[DHLink, ...]
+    joint_min_deg: tuple[float, ...]
+    joint_max_deg: tuple[float, ...]
+    speed_max_deg_s: tuple[float, ...]
+    _d: Array = field(init=False, repr=False, compare=False)
+    _a: Array = field(init=False, repr=False, compare=False)
+    _ca: Array = field(init=False, repr=False, compare=False)
+    _sa: Array = field(init=False, repr=False, compare=False)
+    _off: Array = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        n = len(self.links)
+        if n != 6:
+            raise ValueError(f"links: a 6-axis arm needs 6 D-H rows, got {n}")
+        for name in ("joint_min_deg", "joint_max_deg", "speed_max_deg_s"):
+            if len(getattr(self, name)) != 6:
+                raise ValueError(f"{name}: needs 6 values, got {len(getattr(self, name))}")
+        object.__setattr__(self, "_d", np.array([lk.d_mm for lk in self.links]))
+        object.__setattr__(self, "_a", np.array([lk.a_mm for lk in self.links]))
+        object.__setattr__(self, "_ca", np.cos([lk.alpha_rad for lk in self.links]))
+        object.__setattr__(self, "_sa", np.sin([lk.alpha_rad for lk in self.links]))
+        object.__setattr__(self, "_off", np.array([lk.theta_offset_rad for lk in self.links]))
+
+    # ------------------------------------------------------------------ forward
+    def frames(self, q_rad: Array) -> Array:
+        """All frames T0_i, i = 0..6, for joint readings q (..., 6): shape (..., 7, 4, 4)."""
+        q = np.asarray(q_rad, dtype=float)
+        th = q + self._off
+        ct, st = np.cos(th), np.sin(th)
+        batch = q.shape[:-1]
+        A = np.zeros((*batch, 6, 4, 4))
+        A[..., 0, 0] = ct
+        A[..., 0, 1] = -st * self._ca
+        A[..., 0, 2] = st * self._sa
+        A[..., 0, 3] = self._a * ct
+        A[..., 1, 0] = st
+        A[..., 1, 1] = ct * self._ca
+        A[..., 1, 2] = -ct * self._sa
+        A[..., 1, 3] = self._a * st
+        A[..., 2, 1] = self._sa
+        A[..., 2, 2] = self._ca
+        A[..., 2, 3] = self._d
+        A[..., 3, 3] = 1.0
+        out = np.empty((*batch, 7, 4, 4))
+        out[..., 0, :, :] = np.eye(4)
+        for i in range(6):
+            out[..., i + 1, :, :] = out[..., i, :, :] @ A[..., i, :, :]
+        return out
+
+    def flange(self, q_rad: Array) -> Array:
+        """Flange pose T0_6 (..., 4, 4)."""
+        return self.frames(q_rad)[..., 6, :, :]
+
+    def jacobian(self, q_rad: Array, point_flange_mm: Array | None = None) -> Array:
+        """Geometric Jacobian (..., 6, 6) of a point fixed in the flange frame.
+
+        Rows 0-2: d(position)/dq in mm/rad, rows 3-5: angular velocity per joint rate.
+        Column j is (z_j x (p - o_j), z_j) with z_j, o_j of frame j (revolute joints).
+        """
+        F = self.frames(q_rad)
+        p = F[..., 6, :3, 3]
+        if point_flange_mm is not None:
+            p = p + np.einsum("...ij,j->...i", F[..., 6, :3, :3], np.asarray(point_flange_mm))
+        z = F[..., :6, :3, 2]
+        o = F[..., :6, :3, 3]
+        J = np.empty((*F.shape[:-3], 6, 6))
+        J[..., :3, :] = np.swapaxes(np.cross(z, p[..., None, :] - o), -1, -2)
+        J[..., 3:, :] = np.swapaxes(z, -1, -2)
+        return J
+
+    # ------------------------------------------------------------------ limits
+    def limit_violations(self, q_deg: Array) -> list[str]:
+        """Human-readable violations of the travel ranges, empty when q is inside."""
+        q = np.asarray(q_deg, dtype=float).reshape(-1, 6)
+        msgs: list[str] = []
+        for row in q:
+            for j in range(6):
+                v = row[j]
+                if not np.isfinite(v):
+                    msgs.append(f"J{j + 1} = {v}: not a number")
+                elif v < self.joint_min_deg[j] or v > self.joint_max_deg[j]:
+                    msgs.append(
+                        f"J{j + 1} = {v:.4f} deg is outside its range "
+                        f"[{self.joint_min_deg[j]}, {self.joint_max_deg[j]}] deg"
+                    )
+        return msgs
+
+    def check_limits(self, q_deg: Array) -> None:
+        msgs = self.limit_violations(q_deg)
+        if msgs:
+            raise JointLimitError("; ".join(msgs))
+
+    def within_limits(self, q_deg: Array) -> NDArray[np.bool_]:
+        q = np.asarray(q_deg, dtype=float)
+        lo = np.asarray(self.joint_min_deg)
+        hi = np.asarray(self.joint_max_deg)
+        ok: NDArray[np.bool_] = np.all((q >= lo) & (q <= hi), axis=-1)
+        return ok
+
+    # ----------------------------------------------------------------- inverse
+    def inverse(
+        self,
+        target: Array,
+        q_seed_rad: Array,
+        *,
+        tol_mm: float = 1e-9,
+        tol_rad: float = 1e-11,
+        max_iter: int = 50,
+    ) -> tuple[Array, NDArray[np.bool_]]:
+        """Numerical inverse kinematics, batched: flange poses (..., 4, 4) from seeds (..., 6).
+
+        Damped Newton on the 6-d pose error (position in mm, orientation as a rotation
+        vector), started from the seed, so the solution is the branch next to the seed:
+        the way to command "the same configuration, slightly moved". Works for any D-H
+        table; it is tested for convergence on the TX90L over its workspace. Returns the
+        solutions and a mask of the ones that converged.
+        """
+        T = np.asarray(target, dtype=float)
+        q = np.array(q_seed_rad, dtype=float, copy=True)
+        batch = q.shape[:-1]
+        Tf = T.reshape(-1, 4, 4)
+        qf = q.reshape(-1, 6)
+        done = np.zeros(qf.shape[0], dtype=bool)
+        lam = 1e-6
+        for _ in range(max_iter):
+            F = self.flange(qf)
+            e = np.empty((qf.shape[0], 6))
+            e[:, :3] = Tf[:, :3, 3] - F[:, :3, 3]
+            Rerr = Tf[:, :3, :3] @ np.swapaxes(F[:, :3, :3], -1, -2)
+            e[:, 3:] = Rotation.from_matrix(Rerr).as_rotvec()
+            pos_ok = np.linalg.norm(e[:, :3], axis=1) < tol_mm
+            rot_ok = np.linalg.norm(e[:, 3:], axis=1) < tol_rad
+            done = pos_ok & rot_ok
+            if np.all(done):
+                break
+            J = self.jacobian(qf)
+            JT = np.swapaxes(J, -1, -2)
+            H = JT @ J + lam * np.eye(6)
+            dq = np.linalg.solve(H, np.einsum("nij,nj->ni", JT, e)[..., None])[..., 0]
+            # Cap the step so that a far seed walks instead of jumping branches.
+            step = np.max(np.abs(dq), axis=1, keepdims=True)
+            dq = np.where(step > 0.3, dq * (0.3 / np.maximum(step, 1e-300)), dq)
+            qf = np.where(done[:, None], qf, qf + dq)
+        return qf.reshape(*batch, 6), done.reshape(batch)
+
+
+def rotvec_to_matrix(rotvec: Array) -> Array:
+    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians."""
+    rv = np.asarray(rotvec, dtype=float)
+    m: Array = Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(*rv.shape[:-1], 3, 3)
+    return m
+
+
+def unit(v: Array) -> Array:
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    out: Array = v / n
+    return out
+
+
+WRIST_JOINTS = (3, 4, 5)
+
+
+def aim_wrist(
+    robot: RobotModel,
+    q_rad: Array,
+    beam_flange: Array,
+    direction: Array,
+    t1: Array,
+    t2: Array,
+    *,
+    max_iter: int = 60,
+) -> Array | None:
+    """Joint angles after turning the wrist (joints 4-6, minimum-norm motion) until a beam
+    fixed in the flange points along `direction`; t1, t2 span the plane normal to it.
+
+    The arm joints 1-3 stay put, so the wrist centre does not move: the motion the
+    paper's arm step relies on (section 4.3). Returns None if it does not converge.
+    """
+    q = np.array(q_rad, dtype=float, copy=True)
+    idx = list(WRIST_JOINTS)
+    for _ in range(max_iter):
+        F = robot.frames(q)
+        u = F[6, :3, :3] @ beam_flange
+        f = np.array([t1 @ u, t2 @ u])
+        if np.max(np.abs(f)) < 1e-14 and u @ direction > 0:
+            return q
+        du = np.cross(F[idx, :3, 2], u)  # d u / d q_j for the wrist joints
+        A = np.stack([du @ t1, du @ t2])
+        if u @ direction < 0:  # facing away: aim through the opposite half first
+            f = f + np.array([t1 @ direction, t2 @ direction])
+        step = -np.linalg.pinv(A) @ f
+        s = float(np.max(np.abs(step)))
+        if s > 0.2:
+            step *= 0.2 / s
+        q[idx] += step
+    return None

@@ -1,0 +1,249 @@
+"""The geometric twin: the cell's hidden truth and what an ideal measurement reads.
+
+The twin knows what the daemon does not: the arm's real joint offsets, where the block
+really is (and how it is tilted), how the transducer really sits on the flange (beam
+squint, face position) and the real water temperature. Asked for an observation at a
+commanded pose, it does what an ideal echo search does (it turns the wrist until the
+real beam is at normal incidence on the face) and returns what the encoders and the time
+of flight would read, spoilt by a named noise profile. Every draw comes from one
+numpy Generator seeded at construction: the same seed and the same calls give the same
+readings.
+
+The emulated devices (issue 3) put acoustics and wire protocols around this world; the
+twin itself stays the shortcut for the math's tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uscald.acoustics import sound_speed_water_m_s
+from uscald.errors import NoEchoError
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.observations import Observation
+from uscald.kinematics import Array, RobotModel, aim_wrist, rotvec_to_matrix
+
+
+@dataclass(frozen=True)
+class NoiseProfile:
+    """Measurement noise of the cell, each a standard deviation (or a step)."""
+
+    name: str
+    incidence_angle_sigma_deg: float = 0.0  # where the echo search stops, per tangent
+    distance_sigma_mm: float = 0.0  # time-of-flight reading, as a length
+    repeatability_sigma_mm: float = 0.0  # the arm's position at a reading, per axis
+    encoder_quantum_deg: float = 0.0  # reading resolution (0: exact)
+    water_temperature_sigma_k: float = 0.0  # thermometer error, one draw per run
+
+
+NOISE_PROFILES: dict[str, NoiseProfile] = {
+    "none": NoiseProfile("none"),
+    "realistic": NoiseProfile(
+        "realistic",
+        incidence_angle_sigma_deg=0.01,
+        distance_sigma_mm=0.01,
+        repeatability_sigma_mm=0.01,
+        encoder_quantum_deg=0.0005,
+        water_temperature_sigma_k=0.1,
+    ),
+}
+
+
+def noise_profile(name: str) -> NoiseProfile:
+    try:
+        return NOISE_PROFILES[name]
+    except KeyError:
+        raise ValueError(
+            f"noise profile {name!r}: expected one of {', '.join(NOISE_PROFILES)}"
+        ) from None
+
+
+@dataclass(frozen=True)
+class MountErrors:
+    """How far the real transducer mounting may be from the holder drawing."""
+
+    squint_in_plane_max_deg: float = 0.3
+    squint_out_of_plane_max_deg: float = 0.0
+    face_error_max_mm: float = 1.0
+    block_position_error_max_mm: float = 5.0
+    block_tilt_max_deg: float = 0.0
+
+
+MOUNT_ERRORS: dict[str, MountErrors] = {
+    "none": MountErrors(0.0, 0.0, 0.0, 0.0, 0.0),
+    # The out-of-plane squint is left at zero: it is indistinguishable from joint 6's
+    # offset (docs/method.md, section 6) and benchmarks/mount_errors.py shows its effect.
+    "realistic": MountErrors(),
+}
+
+
+@dataclass(frozen=True)
+class HiddenTruth:
+    """What the cell really is; the daemon never sees it."""
+
+    offsets_deg: Array
+    block: CalibrationBlock
+    mount: TransducerMount
+    squint_deg: tuple[float, float] = (0.0, 0.0)
+    face_error_mm: Array = field(default_factory=lambda: np.zeros(3))
+    water_temperature_c: float = 20.0
+    thermometer_error_k: float = 0.0
+
+    @classmethod
+    def draw(
+        cls,
+        rng: np.random.Generator,
+        block: CalibrationBlock,
+        mount: TransducerMount,
+        *,
+        offsets_deg: Array | None = None,
+        offset_range_deg: float = 5.0,
+        errors: MountErrors = MOUNT_ERRORS["realistic"],
+        noise: NoiseProfile = NOISE_PROFILES["none"],
+        water_temperature_c: float = 20.0,
+    ) -> HiddenTruth:
+        """A random cell around the nominal block and holder, reproducible from `rng`."""
+        if offsets_deg is None:
+            offsets = rng.uniform(-offset_range_deg, offset_range_deg, 6)
+        else:
+            offsets = np.asarray(offsets_deg, dtype=float)
+        sq = (
+            float(rng.uniform(-1, 1) * errors.squint_in_plane_max_deg),
+            float(rng.uniform(-1, 1) * errors.squint_out_of_plane_max_deg),
+        )
+        face_err = _in_ball(rng, errors.face_error_max_mm)
+        corner = block.corner_mm + rng.uniform(-1, 1, 3) * errors.block_position_error_max_mm
+        tilt = _in_ball(rng, np.radians(errors.block_tilt_max_deg))
+        true_block = CalibrationBlock(corner, block.normals, block.size_mm, tilt)
+        true_mount = mount.with_errors(np.radians(sq[0]), np.radians(sq[1]), face_err)
+        therm = float(rng.normal(0.0, noise.water_temperature_sigma_k))
+        return cls(offsets, true_block, true_mount, sq, face_err, water_temperature_c, therm)
+
+
+def _in_ball(rng: np.random.Generator, radius: float) -> Array:
+    if radius == 0:
+        return np.zeros(3)
+    v = rng.normal(size=3)
+    out: Array = v / np.linalg.norm(v) * radius * rng.uniform() ** (1 / 3)
+    return out
+
+
+class GeometricTwin:
+    """The hidden truth behind an ideal echo search and time-of-flight reading."""
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        truth: HiddenTruth,
+        noise: NoiseProfile,
+        seed: int,
+    ) -> None:
+        self.robot = robot
+        self.truth = truth
+        self.noise = noise
+        self.rng = np.random.default_rng(seed)
+        self._dq = np.radians(truth.offsets_deg)
+        self.sound_speed_ratio = sound_speed_water_m_s(
+            truth.water_temperature_c + truth.thermometer_error_k
+        ) / sound_speed_water_m_s(truth.water_temperature_c)
+        self.searches = 0
+
+    # ----------------------------------------------------------- echo search
+    def _noisy_direction(self, face: int) -> tuple[Array, Array, Array]:
+        n = self.truth.block.face_normals[face]
+        t1, t2 = self.truth.block.tangents(face)
+        sig = np.radians(self.noise.incidence_angle_sigma_deg)
+        if sig > 0:
+            e = self.rng.normal(0.0, sig, 2)
+            R = rotvec_to_matrix(e[0] * t1 + e[1] * t2)
+            return R @ (-n), R @ t1, R @ t2
+        return -n, t1, t2
+
+    def observe(self, q_cmd_deg: Array, face: int) -> Observation:
+        """Command the pose, search the echo of face `face`, read encoders and water path."""
+        q_cmd = np.asarray(q_cmd_deg, dtype=float)
+        self.robot.check_limits(q_cmd)
+        d, t1, t2 = self._noisy_direction(face)
+        q = aim_wrist(self.robot, np.radians(q_cmd) + self._dq, self.truth.mount.beam, d, t1, t2)
+        if q is None:
+            raise NoEchoError("echo search did not converge: the beam cannot reach normal")
+        q_enc = np.degrees(q - self._dq)
+        self.robot.check_limits(q_enc)
+        self.searches += 1
+        L = self.water_path_true(q_enc, face)
+        L_meas = L * self.sound_speed_ratio
+        if self.noise.distance_sigma_mm > 0:
+            L_meas += self.rng.normal(0.0, self.noise.distance_sigma_mm)
+        reading = q_enc
+        qz = self.noise.encoder_quantum_deg
+        if qz > 0:
+            reading = np.round(q_enc / qz) * qz
+        return Observation(reading, face, float(L_meas))
+
+    def water_path_true(self, q_enc_deg: Array, face: int) -> float:
+        """Distance along the real beam from the real transducer face to face `face`."""
+        F = self.robot.flange(np.radians(q_enc_deg) + self._dq)
+        u = F[:3, :3] @ self.truth.mount.beam
+        p = F[:3, 3] + F[:3, :3] @ self.truth.mount.face_mm
+        if self.noise.repeatability_sigma_mm > 0:
+            p = p + self.rng.normal(0.0, self.noise.repeatability_sigma_mm, 3)
+        block = self.truth.block
+        n = block.face_normals[face]
+        c = block.face_offsets_mm[face]
+        cos_inc = -float(n @ u)
+        if cos_inc < 0.5:
+            raise NoEchoError(f"face {block.face_name(face)}: the beam does not face it")
+        L = (float(n @ p) - c) / cos_inc
+        hit = p + L * u
+        lo, hi = self.truth.mount.water_path_min_mm, self.truth.mount.water_path_max_mm
+        if not lo <= L <= hi:
+            raise NoEchoError(
+                f"face {block.face_name(face)}: water path {L:.1f} mm outside the "
+                f"transducer's range [{lo}, {hi}] mm"
+            )
+        if not block.on_face(face, hit):
+            raise NoEchoError(f"face {block.face_name(face)}: the beam misses the face")
+        return L
+
+    def teach(self, q_guess_deg: Array, face: int, water_path_mm: float = 60.0) -> Array:
+        """The operator's jog: from a rough pose, find the echo of `face` and bring the
+        beam to the face's centre at `water_path_mm`. Returns the encoder reading."""
+        block, mount = self.truth.block, self.truth.mount
+        n = block.face_normals[face]
+        t1, t2 = block.tangents(face)
+        q = aim_wrist(self.robot, np.radians(q_guess_deg) + self._dq, mount.beam, -n, t1, t2)
+        if q is None:
+            raise NoEchoError(f"teach face {block.face_name(face)}: cannot aim the beam")
+        F = self.robot.flange(q)
+        p = F[:3, 3] + F[:3, :3] @ mount.face_mm
+        goal = block.face_point(face, block.size_mm / 2, block.size_mm / 2) + water_path_mm * n
+        F[:3, 3] += goal - p
+        q_new, ok = self.robot.inverse(F, q)
+        q_enc = np.degrees(q_new - self._dq)
+        if not ok or not self.robot.within_limits(q_enc):
+            raise NoEchoError(f"teach face {block.face_name(face)}: the face is out of reach")
+        return q_enc
+
+    # -------------------------------------------------- paper's simulation
+    def read_posture(self, q_deg: Array) -> Array:
+        """The flange's real orientation R60 at an encoder reading.
+
+        This is the paper's simulation (section 5.1), which read the posture from the
+        vendor's software; a real cell has no such reading, which is why only the
+        first-order method uses it. Spoilt by the incidence-angle noise on each axis.
+        """
+        R = self.robot.flange(np.radians(np.asarray(q_deg, dtype=float)) + self._dq)[:3, :3]
+        sig = np.radians(self.noise.incidence_angle_sigma_deg)
+        if sig > 0:
+            R = rotvec_to_matrix(self.rng.normal(0.0, sig, 3)) @ R
+        out: Array = R
+        return out
+
+    # ---------------------------------------------------------- verification
+    def true_point(self, q_deg: Array, point_flange_mm: Array) -> Array:
+        """Where a point fixed in the flange really is at encoder readings q (..., 6)."""
+        F = self.robot.flange(np.radians(np.asarray(q_deg, dtype=float)) + self._dq)
+        out: Array = F[..., :3, 3] + F[..., :3, :3] @ np.asarray(point_flange_mm)
+        return out
