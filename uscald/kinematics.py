@@ -153,7 +153,7 @@ class RobotModel:
         *,
         tol_mm: float = 1e-9,
         tol_rad: float = 1e-11,
-        max_iter: int = 50,
+        max_iter: int = 100,
     ) -> tuple[Array, NDArray[np.bool_]]:
         """Numerical inverse kinematics, batched: flange poses (..., 4, 4) from seeds (..., 6).
 
@@ -168,27 +168,47 @@ class RobotModel:
         batch = q.shape[:-1]
         Tf = T.reshape(-1, 4, 4)
         qf = q.reshape(-1, 6)
-        done = np.zeros(qf.shape[0], dtype=bool)
-        lam = 1e-6
-        for _ in range(max_iter):
-            F = self.flange(qf)
-            e = np.empty((qf.shape[0], 6))
+        n = qf.shape[0]
+
+        def pose_error(qq: Array) -> Array:
+            F = self.flange(qq)
+            e = np.empty((qq.shape[0], 6))
             e[:, :3] = Tf[:, :3, 3] - F[:, :3, 3]
             Rerr = Tf[:, :3, :3] @ np.swapaxes(F[:, :3, :3], -1, -2)
             e[:, 3:] = Rotation.from_matrix(Rerr).as_rotvec()
-            pos_ok = np.linalg.norm(e[:, :3], axis=1) < tol_mm
-            rot_ok = np.linalg.norm(e[:, 3:], axis=1) < tol_rad
-            done = pos_ok & rot_ok
+            return e
+
+        # Levenberg-Marquardt per sample: the damping grows where a step fails (near a
+        # singularity) and shrinks where it succeeds. Orientation is weighted as mm at
+        # 500 mm so that both parts of the error count alike.
+        wrot = 500.0
+        lam = np.full(n, 1e-3)
+        e = pose_error(qf)
+        done = np.zeros(n, dtype=bool)
+        for _ in range(max_iter):
+            done = (np.linalg.norm(e[:, :3], axis=1) < tol_mm) & (
+                np.linalg.norm(e[:, 3:], axis=1) < tol_rad
+            )
             if np.all(done):
                 break
             J = self.jacobian(qf)
+            J[:, 3:, :] *= wrot
+            ew = e.copy()
+            ew[:, 3:] *= wrot
             JT = np.swapaxes(J, -1, -2)
-            H = JT @ J + lam * np.eye(6)
-            dq = np.linalg.solve(H, np.einsum("nij,nj->ni", JT, e)[..., None])[..., 0]
-            # Cap the step so that a far seed walks instead of jumping branches.
+            H = JT @ J
+            H = H + lam[:, None, None] * (np.eye(6) * np.maximum(np.diagonal(H, 0, 1, 2), 1e-9)[:, None, :])
+            dq = np.linalg.solve(H, np.einsum("nij,nj->ni", JT, ew)[..., None])[..., 0]
             step = np.max(np.abs(dq), axis=1, keepdims=True)
             dq = np.where(step > 0.3, dq * (0.3 / np.maximum(step, 1e-300)), dq)
-            qf = np.where(done[:, None], qf, qf + dq)
+            q_try = np.where(done[:, None], qf, qf + dq)
+            e_try = pose_error(q_try)
+            cost = np.sum(e[:, :3] ** 2, 1) + wrot**2 * np.sum(e[:, 3:] ** 2, 1)
+            cost_try = np.sum(e_try[:, :3] ** 2, 1) + wrot**2 * np.sum(e_try[:, 3:] ** 2, 1)
+            better = cost_try < cost
+            qf = np.where(better[:, None], q_try, qf)
+            e = np.where(better[:, None], e_try, e)
+            lam = np.where(better, np.maximum(lam / 3.0, 1e-9), np.minimum(lam * 10.0, 1e9))
         return qf.reshape(*batch, 6), done.reshape(batch)
 
 

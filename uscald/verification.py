@@ -59,8 +59,10 @@ def verification_plan(
     return VerificationPlan(targets, q_deg)
 
 
-def commanded(plan: VerificationPlan, offsets_deg: Array) -> Array:
+def commanded(robot: RobotModel, plan: VerificationPlan, offsets_deg: Array) -> Array:
     """Encoder commands that reach the targets if the offsets are right:
-    true = reading + offset, so reading = nominal solution - offset."""
+    true = reading + offset, so reading = nominal solution - offset. Refuses (raises
+    JointLimitError) any command outside the travel ranges."""
     out: Array = plan.joints_deg - np.asarray(offsets_deg)
+    robot.check_limits(out)
     return out

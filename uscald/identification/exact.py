@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import IdentificationOptions, MeasurementModel, ParameterLayout
-from uscald.identification.observability import analyse, explain
+from uscald.identification.observability import analyse, explain, explain_all
 from uscald.identification.observations import (
     CalibrationResult,
     IdentificationError,
@@ -78,13 +78,18 @@ def check_observability(model: MeasurementModel, x: Array) -> list[str]:
     _, J = model.evaluate(x)
     assert J is not None
     report = analyse(J, layout.names)
-    if report.unobservable:
-        reasons = "; ".join(explain(g, coaxial_tool=False) for g in report.unobservable)
-        involved = sorted({p for g in report.unobservable for p in g})
-        raise UnobservableError(f"degenerate pose set: {reasons}", involved)
+    _raise_unobservable(report.unobservable, n)
     return [
         "weakly observed: " + explain(g, coaxial_tool=False) for g in report.weak
     ]
+
+
+def _raise_unobservable(groups: list[list[str]], n: int) -> None:
+    if groups:
+        raise UnobservableError(
+            "degenerate pose set: " + explain_all(groups, n, coaxial_tool=False),
+            sorted({p for g in groups for p in g}),
+        )
 
 
 def identify(
@@ -122,11 +127,7 @@ def identify(
     r, J = model.evaluate(x)
     assert J is not None
     report = analyse(J, layout.names)
-    if report.unobservable:
-        reasons = "; ".join(explain(g, coaxial_tool=False) for g in report.unobservable)
-        raise UnobservableError(
-            f"degenerate pose set: {reasons}", sorted({p for g in report.unobservable for p in g})
-        )
+    _raise_unobservable(report.unobservable, n)
     dof = m3 - n
     cost = 0.5 * float(r @ r)
     s2 = 2.0 * cost / dof if dof > 0 else float("nan")

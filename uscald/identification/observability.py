@@ -114,3 +114,15 @@ def explain(group: list[str], *, coaxial_tool: bool) -> str:
         "these observations cannot tell apart " + ", ".join(nice(n) for n in group)
         + "; add poses that move the joints involved and use all three faces"
     )
+
+
+def explain_all(groups: list[list[str]], n_unknowns: int, *, coaxial_tool: bool) -> str:
+    """One line for every unobserved direction at once."""
+    if len(groups) == 1:
+        return explain(groups[0], coaxial_tool=coaxial_tool)
+    involved = sorted({p for g in groups for p in g}, key=lambda n: (not n.startswith("o"), n))
+    return (
+        f"only {n_unknowns - len(groups)} of {n_unknowns} unknowns can be told apart; "
+        f"not observed: {', '.join(nice(p) for p in involved)}; add poses that move the "
+        "joints involved and use all three faces"
+    )

@@ -1,0 +1,50 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uscald.config import CellConfig, load_cell, load_robot
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.kinematics import RobotModel
+from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
+
+
+@pytest.fixture(scope="session")
+def robot() -> RobotModel:
+    return load_robot()
+
+
+@pytest.fixture(scope="session")
+def cell() -> CellConfig:
+    return load_cell()
+
+
+@pytest.fixture(scope="session")
+def mount(cell: CellConfig) -> TransducerMount:
+    return cell.transducer.to_mount()
+
+
+@pytest.fixture(scope="session")
+def block(cell: CellConfig) -> CalibrationBlock:
+    return cell.block.to_block()
+
+
+def make_twin(
+    robot: RobotModel,
+    block: CalibrationBlock,
+    mount: TransducerMount,
+    seed: int,
+    noise: str = "none",
+    errors: str = "realistic",
+    offsets_deg: np.ndarray | None = None,
+) -> GeometricTwin:
+    prof = noise_profile(noise)
+    truth = HiddenTruth.draw(
+        np.random.default_rng(seed), block, mount, offsets_deg=offsets_deg,
+        errors=MOUNT_ERRORS[errors], noise=prof,
+    )
+    return GeometricTwin(robot, truth, prof, seed)
+
+
+def teach_poses(cell: CellConfig) -> list[tuple[np.ndarray, int]]:
+    return [(np.array(t.joints_deg), t.face) for t in cell.teach]

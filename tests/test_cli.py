@@ -1,0 +1,114 @@
+"""The command line as a user meets it: outputs, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uscald.cli import main
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "uscald", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def assert_clean_error(p: subprocess.CompletedProcess[str], pattern: str) -> None:
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert "Traceback" not in p.stderr
+    assert pattern in lines[0], lines[0]
+
+
+def test_console_script_is_declared() -> None:
+    eps = entry_points(group="console_scripts")
+    assert any(ep.name == "uscald" and ep.value == "uscald.cli:main" for ep in eps)
+
+
+def test_fk_json(robot) -> None:  # type: ignore[no-untyped-def]
+    p = run("fk", "30.53", "31.15", "109.49", "0", "39.36", "30.54", "--json")
+    assert p.returncode == 0
+    out = json.loads(p.stdout)
+    T = robot.flange(np.radians([30.53, 31.15, 109.49, 0, 39.36, 30.54]))
+    assert np.allclose(out["position_mm"], T[:3, 3], atol=1e-9)
+    assert np.allclose(out["rotation"], T[:3, :3], atol=1e-12)
+
+
+def test_fk_with_csv_robot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "arm.csv"
+    f.write_text("joint,theta_offset_deg,d_mm,a_mm,alpha_deg\n1,0,0,50,-90\n2,-90,50,500,0\n"
+                 "3,0,0,0,90\n4,0,-550,0,90\n5,-90,0,0,90\n6,0,215,0,0\n")
+    assert main(["fk", "0", "0", "0", "0", "0", "0", "--robot", str(f), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["position_mm"] == pytest.approx([600, 50, 285])
+
+
+def test_bad_inputs_are_one_line(tmp_path: Path) -> None:
+    f = tmp_path / "bad.csv"
+    f.write_text("joint,theta_offset_deg,d_mm,alpha_deg\n1,0,0,-90\n")
+    assert_clean_error(run("fk", "0", "0", "0", "0", "0", "0", "--robot", str(f)),
+                       "missing column a_mm")
+    f.write_text("joint,theta_offset_deg,d_mm,a_mm,alpha_deg\n1,0,0,50,-90\n2,-90,NaN,500,0\n"
+                 "3,0,0,0,90\n4,0,-550,0,90\n5,-90,0,0,90\n6,0,215,0,0\n")
+    assert_clean_error(run("fk", "0", "0", "0", "0", "0", "0", "--robot", str(f)),
+                       "column d_mm: 'NaN' is not a finite number")
+    assert_clean_error(run("fk", "0", "0", "150", "0", "0", "0"),
+                       "J3 = 150.0000 deg is outside its range [-145.0, 145.0] deg")
+    assert_clean_error(run("fk", "0", "0", "x", "0", "0", "0"), "'x' is not a number")
+    assert_clean_error(run("demo", "--offsets", "1,2,3,4,5"),
+                       "needs 6 comma-separated values (J1..J6, deg), got 5")
+
+
+def test_demo_json_noise_free() -> None:
+    p = run("demo", "--json", "--noise", "none", "--offsets", "1,-2,3,-4,5,-1", "--seed", "3")
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 1
+    out = json.loads(lines[0])
+    assert out["true_offsets_deg"] == [1, -2, 3, -4, 5, -1]
+    assert np.max(np.abs(np.subtract(out["estimated_offsets_deg"], out["true_offsets_deg"]))) < 1e-6
+    assert len(out["offset_sigma_deg"]) == 6
+    assert out["verification"]["before_max_mm"] > 10.0
+    assert out["verification"]["after_max_mm"] < 1e-3
+
+
+def test_demo_is_reproducible_from_seed() -> None:
+    a = json.loads(run("demo", "--json", "--seed", "5").stdout)
+    b = json.loads(run("demo", "--json", "--seed", "5").stdout)
+    c = json.loads(run("demo", "--json", "--seed", "6").stdout)
+    assert a == b
+    assert a["true_offsets_deg"] != c["true_offsets_deg"]
+    assert all(abs(v) <= 5 for v in a["true_offsets_deg"])
+
+
+def test_solve_round_trip_and_refusals(tmp_path: Path) -> None:
+    f = tmp_path / "obs.json"
+    p = run("demo", "--json", "--seed", "2", "--save-observations", str(f))
+    demo = json.loads(p.stdout)
+    s = run("solve", str(f), "--json")
+    assert s.returncode == 0, s.stderr
+    assert json.loads(s.stdout)["offsets_deg"] == pytest.approx(demo["estimated_offsets_deg"],
+                                                                abs=1e-9)
+    doc = json.loads(f.read_text())
+    few = dict(doc, observations=doc["observations"][:3])
+    (tmp_path / "few.json").write_text(json.dumps(few))
+    assert_clean_error(run("solve", str(tmp_path / "few.json")),
+                       "3 observations give 9 equations for 11 unknowns")
+    same = dict(doc, observations=[doc["observations"][0]] * 20)
+    (tmp_path / "same.json").write_text(json.dumps(same))
+    assert_clean_error(run("solve", str(tmp_path / "same.json")), "degenerate pose set")
+
+
+def test_first_order_demo_runs_the_paper_method() -> None:
+    p = run("demo", "--json", "--method", "first-order", "--noise", "none", "--seed", "1")
+    out = json.loads(p.stdout)
+    err = np.subtract(out["estimated_offsets_deg"], out["true_offsets_deg"])
+    assert out["method"] == "first-order" and out["n_observations"] == 9
+    assert 0.2 < err[1] < 0.3  # the paper's chord bias on joint 2 (step/2)
+    assert out["verification"]["after_max_mm"] < out["verification"]["before_max_mm"]

@@ -1,0 +1,5 @@
+import sys
+
+from uscald.cli import main
+
+sys.exit(main())

@@ -1,0 +1,196 @@
+"""The `uscald` command line.
+
+Every error a user can cause ends as one line on standard error and exit code 2; no
+traceback is shown unless USCALD_DEBUG=1 is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+import numpy as np
+
+from uscald import __version__
+from uscald.config import ConfigError, load_robot
+from uscald.errors import UscaldError
+from uscald.identification.observations import JOINT_NAMES
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _joint_value(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+def _offsets(text: str) -> tuple[float, ...]:
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 6:
+        raise argparse.ArgumentTypeError(
+            f"needs 6 comma-separated values (J1..J6, deg), got {len(parts)}: {text!r}"
+        )
+    return tuple(_joint_value(p) for p in parts)
+
+
+def _build_parser() -> _Parser:
+    p = _Parser(prog="uscald", description="Ultrasonic joint-offset calibration of robot cells.")
+    p.add_argument("--version", action="version", version=f"uscald {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    fk = sub.add_parser("fk", help="flange pose at joint readings (deg)",
+                        description="Print the flange pose of the robot model at J1..J6 (deg).")
+    for j in JOINT_NAMES:
+        fk.add_argument(j, type=_joint_value, help=f"{j} reading, deg")
+    fk.add_argument("--robot", default="staubli_tx90l",
+                    help="robot model: a name in config/robots, a .toml or a D-H .csv file")
+    fk.add_argument("--json", action="store_true", help="one JSON line on standard output")
+
+    demo = sub.add_parser(
+        "demo", help="calibrate the emulated cell and verify",
+        description="Run a calibration on the emulated cell (hidden joint offsets), then "
+        "measure the positioning error at 20 verification poses before and after.",
+    )
+    demo.add_argument("--offsets", type=_offsets, default=None, metavar="A,B,C,D,E,F",
+                      help="the cell's true joint offsets, deg (default: drawn from the seed "
+                      "in +-5 deg)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    demo.add_argument("--noise", choices=("none", "realistic"), default="realistic")
+    demo.add_argument("--method", choices=("exact", "first-order"), default="exact")
+    demo.add_argument("--cell", default="demo_cell", help="cell config name or file")
+    demo.add_argument("--json", action="store_true", help="one JSON line on standard output")
+    demo.add_argument("--save-observations", metavar="FILE", default=None,
+                      help="write the measured observations to FILE (JSON) for `uscald solve`")
+
+    solve = sub.add_parser(
+        "solve", help="identify the joint offsets from an observation file",
+        description="Exact identification from recorded observations (JSON, as written by "
+        "`uscald demo --save-observations`), with uncertainty and observability.",
+    )
+    solve.add_argument("observations", help="observation file (JSON)")
+    solve.add_argument("--cell", default=None,
+                       help="cell config name or file (default: the one the file names)")
+    solve.add_argument("--json", action="store_true", help="one JSON line on standard output")
+    return p
+
+
+def _cmd_fk(args: argparse.Namespace) -> int:
+    robot = load_robot(args.robot)
+    q = np.array([getattr(args, j) for j in JOINT_NAMES])
+    robot.check_limits(q)
+    T = robot.flange(np.radians(q))
+    if args.json:
+        print(json.dumps({
+            "position_mm": [float(v) for v in T[:3, 3]],
+            "rotation": [[float(v) for v in row] for row in T[:3, :3]],
+        }))
+    else:
+        x, y, z = T[:3, 3]
+        print(f"robot: {robot.name}")
+        print(f"position_mm: {x:.6f} {y:.6f} {z:.6f}")
+        print("rotation (base frame, rows):")
+        for row in T[:3, :3]:
+            print("  " + " ".join(f"{v: .9f}" for v in row))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from uscald.demo import DemoRequest, run_demo
+
+    req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell)
+    out = run_demo(req, progress=lambda m: print(f"uscald: {m}", file=sys.stderr))
+    observations = out.pop("_observations")
+    if args.save_observations:
+        from uscald.records import save_observations
+
+        save_observations(Path(args.save_observations), args.cell, observations)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"method: {out['method']}   noise: {out['noise']}   seed: {out['seed']}   "
+          f"observations: {out['n_observations']}")
+    print(f"{'joint':>5} {'true deg':>11} {'estimated':>11} {'error':>10} {'sigma':>9}")
+    for j, name in enumerate(JOINT_NAMES):
+        t, e = out["true_offsets_deg"][j], out["estimated_offsets_deg"][j]
+        s = out["offset_sigma_deg"][j]
+        s_txt = "   n/a" if math.isnan(s) else f"{s:9.5f}"
+        print(f"{name:>5} {t:11.5f} {e:11.5f} {e - t:10.5f} {s_txt}")
+    v = out["verification"]
+    print(f"verification, {v['points']} poses 30 mm above the block: max deviation "
+          f"{v['before_max_mm']:.3f} mm before, {v['after_max_mm']:.4f} mm after")
+    for w in out["warnings"]:
+        print(f"warning: {w}")
+    for n in out.get("notes", []):
+        print(f"note: {n}")
+    return 0
+
+
+def _cmd_solve(args: argparse.Namespace) -> int:
+    from uscald.config import load_cell
+    from uscald.identification.exact import identify
+    from uscald.records import load_observations
+
+    cell_name, observations = load_observations(Path(args.observations))
+    cell = load_cell(args.cell or cell_name)
+    robot = load_robot(cell.robot)
+    result = identify(robot, cell.transducer.to_mount(), cell.block.to_block(), observations)
+    out = result.summary_dict()
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"exact identification from {result.n_observations} observations, condition "
+          f"number {result.condition_number:.1f}, variance factor {result.variance_factor:.3g}")
+    print(f"{'parameter':>20} {'value':>12} {'sigma':>10}  unit")
+    for p in result.parameters:
+        print(f"{p.name:>20} {p.value:12.5f} {p.sigma:10.5f}  {p.unit}")
+    for a, b, r in result.correlations:
+        print(f"correlated: {a} ~ {b}: {r:+.3f}")
+    for w in result.warnings:
+        print(f"warning: {w}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command == "fk":
+            return _cmd_fk(args)
+        if args.command == "solve":
+            return _cmd_solve(args)
+        return _cmd_demo(args)
+    except SystemExit as exc:  # --help, --version
+        return int(exc.code or 0)
+    except (UsageError, ConfigError, UscaldError, ValueError) as exc:
+        if os.environ.get("USCALD_DEBUG"):
+            raise
+        msg = str(exc) if isinstance(exc, UsageError) else f"uscald: error: {exc}"
+        print(msg.replace("\n", " "), file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("uscald: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
