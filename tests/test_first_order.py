@@ -8,8 +8,8 @@ import pytest
 from uscald.identification.first_order import first_order_offsets
 from uscald.identification.observations import IdentificationError
 from uscald.kinematics import DHLink, RobotModel
-from uscald.sim.paper import PAPER_POSE_DEG, paper_measurements
 from uscald.sim.layout import place_block
+from uscald.sim.paper import PAPER_POSE_DEG, paper_measurements
 from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
 
 

@@ -15,7 +15,8 @@ from uscald.procedure import calibrate
 
 @pytest.fixture(scope="module")
 def clean_run(robot, block, mount, cell):  # type: ignore[no-untyped-def]
-    twin = make_twin(robot, block, mount, 11, "none", offsets_deg=np.array([4.5, -3, 2, -5, 1, 3.5]))
+    offsets = np.array([4.5, -3, 2, -5, 1, 3.5])
+    twin = make_twin(robot, block, mount, 11, "none", offsets_deg=offsets)
     report = calibrate(robot, mount, block, teach_poses(cell), twin)
     return twin, report
 
@@ -88,8 +89,8 @@ def test_block_tilt_about_x_and_y_is_observable(robot, block, mount, clean_run) 
 
 def test_too_few_observations(robot, block, mount, clean_run) -> None:  # type: ignore[no-untyped-def]
     _, report = clean_run
-    with pytest.raises(IdentificationError, match="3 observations give 9 equations for 11 "
-                       "unknowns.*at least 4 observations are needed"):
+    with pytest.raises(IdentificationError, match=r"3 observations give 9 equations for 11 "
+                       r"unknowns.*at least 4 observations are needed"):
         identify(robot, mount, block, report.observations[:3])
 
 
@@ -103,7 +104,7 @@ def test_degenerate_pose_set(robot, block, mount, clean_run) -> None:  # type: i
 
 def test_residuals_are_signed(robot, block, mount, clean_run) -> None:  # type: ignore[no-untyped-def]
     """A water path read 0.1 mm long on one observation shows as -0.1 mm on it."""
-    twin, report = clean_run
+    _, report = clean_run
     obs = list(report.observations)
     model = build_model(robot, mount, block, obs, IdentificationOptions())
     res = identify(robot, mount, block, obs)

@@ -72,5 +72,5 @@ def test_no_echo_off_range(robot, block, mount, cell) -> None:  # type: ignore[n
     q, f = teach_poses(cell)[0]
     q_far = np.array(q, dtype=float)
     q_far[1] -= 15.0  # pulls the arm back: water path far beyond 150 mm
-    with pytest.raises(NoEchoError, match="outside the transducer's range|misses the face"):
+    with pytest.raises(NoEchoError, match=r"outside the transducer's range|misses the face"):
         twin.observe(q_far, f)

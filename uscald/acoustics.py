@@ -24,4 +24,5 @@ def sound_speed_water_m_s(temperature_c: float | Array) -> float | Array:
 def water_path_mm(time_of_flight_s: float | Array, temperature_c: float) -> float | Array:
     """One-way water path (mm) of a pulse-echo time of flight (s) at a water temperature."""
     c_mm_s = sound_speed_water_m_s(temperature_c) * 1e3
-    return 0.5 * np.asarray(time_of_flight_s) * c_mm_s  # type: ignore[no-any-return]
+    out: float | Array = 0.5 * np.asarray(time_of_flight_s) * c_mm_s
+    return out

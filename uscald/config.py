@@ -218,7 +218,9 @@ def load_dh_csv(path: Path) -> RobotConfig:
             try:
                 v = float(raw)
             except ValueError:
-                raise ConfigError(f"{path}: line {i}, column {c}: {raw!r} is not a number") from None
+                raise ConfigError(
+                    f"{path}: line {i}, column {c}: {raw!r} is not a number"
+                ) from None
             if not math.isfinite(v):
                 raise ConfigError(f"{path}: line {i}, column {c}: {raw!r} is not a finite number")
             vals[c] = v

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from uscald.config import load_cell, load_robot
+from uscald.geometry import TransducerMount
 from uscald.identification.observations import CalibrationResult
 from uscald.kinematics import Array
 from uscald.procedure import calibrate
@@ -77,8 +78,8 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None) ->
 
     say("verifying at 20 poses on a plane 30 mm above the top face")
     plan = verification_plan(robot, mount, block, np.array(cell.verification_reference_deg))
-    before = _deviation(twin, plan.targets_mm, commanded(robot, plan, np.zeros(6)), mount.face_mm)
-    after = _deviation(twin, plan.targets_mm, commanded(robot, plan, result.offsets_deg), mount.face_mm)
+    before = _deviation(twin, plan.targets_mm, commanded(robot, plan, np.zeros(6)), mount)
+    after = _deviation(twin, plan.targets_mm, commanded(robot, plan, result.offsets_deg), mount)
     err = result.offsets_deg - truth.offsets_deg
     out: dict[str, Any] = {
         "true_offsets_deg": _floats(truth.offsets_deg),
@@ -110,8 +111,9 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None) ->
     return out
 
 
-def _deviation(twin: GeometricTwin, targets: Array, q_cmd: Array, tool: Array) -> Array:
-    out: Array = twin.true_point(q_cmd, tool) - targets
+def _deviation(twin: GeometricTwin, targets: Array, q_cmd: Array, mount: TransducerMount) -> Array:
+    """Where the configured tool point really goes, less where it was sent."""
+    out: Array = twin.true_point(q_cmd, mount.face_mm) - targets
     return out
 
 

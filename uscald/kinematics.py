@@ -197,7 +197,8 @@ class RobotModel:
             ew[:, 3:] *= wrot
             JT = np.swapaxes(J, -1, -2)
             H = JT @ J
-            H = H + lam[:, None, None] * (np.eye(6) * np.maximum(np.diagonal(H, 0, 1, 2), 1e-9)[:, None, :])
+            diag = np.maximum(np.diagonal(H, 0, 1, 2), 1e-9)
+            H = H + lam[:, None, None] * (np.eye(6) * diag[:, None, :])
             dq = np.linalg.solve(H, np.einsum("nij,nj->ni", JT, ew)[..., None])[..., 0]
             step = np.max(np.abs(dq), axis=1, keepdims=True)
             dq = np.where(step > 0.3, dq * (0.3 / np.maximum(step, 1e-300)), dq)

@@ -32,13 +32,18 @@ class MeasurementSource(Protocol):
     def observe(self, q_cmd_deg: Array, face: int) -> Observation: ...
 
 
+# Coarse: small moves around the taught poses, predictable before calibration.
+COARSE = PlanSettings(
+    n_poses=9, hit_shift_mm=25.0, water_path_change_mm=15.0, roll_deg=15.0, min_per_face=3
+)
+# Fine: the whole face, water-path range and a quarter turn about the beam.
+FINE = PlanSettings(n_poses=30, candidates_per_face=200, min_per_face=8)
+
+
 @dataclass(frozen=True)
 class ProcedureSettings:
-    coarse: PlanSettings = PlanSettings(
-        n_poses=9, hit_shift_mm=25.0, water_path_change_mm=15.0, roll_deg=15.0,
-        min_per_face=3,
-    )
-    fine: PlanSettings = PlanSettings(n_poses=30, candidates_per_face=200, min_per_face=8)
+    coarse: PlanSettings = COARSE
+    fine: PlanSettings = FINE
     seed: int = 0
 
 

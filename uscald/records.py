@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from uscald.config import ConfigError
@@ -65,4 +66,6 @@ def load_observations(path: Path) -> tuple[str, list[Observation]]:
         raise ConfigError(f"{path}: {loc}: {e['msg']} (value: {e.get('input')!r})") from None
     if doc.format != FORMAT:
         raise ConfigError(f"{path}: format {doc.format!r}: expected {FORMAT!r}")
-    return doc.cell, [Observation(r.joints_deg, r.face, r.water_path_mm) for r in doc.observations]
+    return doc.cell, [
+        Observation(np.array(r.joints_deg), r.face, r.water_path_mm) for r in doc.observations
+    ]

@@ -190,6 +190,6 @@ class MeasurementModel:
     def physical_residuals(self, x: Array) -> Array:
         """Residuals (m, 3) in deg, deg, mm."""
         r, _ = self.evaluate(x, want_jac=False)
-        r = r.reshape(-1, 3) / self.w
-        r[:, :2] = np.degrees(r[:, :2])
-        return r
+        out: Array = r.reshape(-1, 3) / self.w
+        out[:, :2] = np.degrees(out[:, :2])
+        return out

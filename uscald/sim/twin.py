@@ -195,7 +195,7 @@ class GeometricTwin:
         cos_inc = -float(n @ u)
         if cos_inc < 0.5:
             raise NoEchoError(f"face {block.face_name(face)}: the beam does not face it")
-        L = (float(n @ p) - c) / cos_inc
+        L = (float(n @ p) - float(c)) / cos_inc
         hit = p + L * u
         lo, hi = self.truth.mount.water_path_min_mm, self.truth.mount.water_path_max_mm
         if not lo <= L <= hi:
