@@ -73,7 +73,6 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None) ->
         )
         truth, twin, result = run.truth, run.twin, run.first_order
         observations = []
-        block = truth.block
         extra.update(calibration_pose_deg=calib.tolist())
 
     say("verifying at 20 poses on a plane 30 mm above the top face")

@@ -67,11 +67,18 @@ class TransducerMount:
         return a, b
 
     def squinted_beam(self, in_plane_rad: float, out_of_plane_rad: float) -> Array:
-        """The beam axis after a squint of the given angles (flange frame)."""
+        """The beam axis after a squint (flange frame): the in-plane tilt first, then the
+        out-of-plane one, u = R_b(out) R_a(in) u0."""
         a, b = self.squint_axes
-        R = rotvec_to_matrix(in_plane_rad * a + out_of_plane_rad * b)
-        out: Array = R @ self.beam
+        out: Array = rotvec_to_matrix(out_of_plane_rad * b) @ (
+            rotvec_to_matrix(in_plane_rad * a) @ self.beam
+        )
         return out
+
+    def squint_rates(self, out_of_plane_rad: float) -> tuple[Array, Array]:
+        """Axes w with du/d(in) = w_in x u and du/d(out) = w_out x u, exactly."""
+        a, b = self.squint_axes
+        return rotvec_to_matrix(out_of_plane_rad * b) @ a, b
 
     def with_errors(
         self, in_plane_rad: float, out_of_plane_rad: float, face_error_mm: Array
@@ -83,6 +90,26 @@ class TransducerMount:
             water_path_min_mm=self.water_path_min_mm,
             water_path_max_mm=self.water_path_max_mm,
         )
+
+
+def tilt_matrix(tilt_rad: Array) -> Array:
+    """The block's small rotation from its nominal orientation: Rx(tx) Ry(ty) Rz(tz)
+    about base axes (so that each angle has an exact, simple derivative)."""
+    tx, ty, tz = (float(v) for v in tilt_rad)
+    out: Array = (
+        rotvec_to_matrix(np.array([tx, 0.0, 0.0]))
+        @ rotvec_to_matrix(np.array([0.0, ty, 0.0]))
+        @ rotvec_to_matrix(np.array([0.0, 0.0, tz]))
+    )
+    return out
+
+
+def tilt_rates(tilt_rad: Array) -> Array:
+    """Rows w_i with dR/dt_i = [w_i]x R for R = tilt_matrix(t): x, Rx y, Rx Ry z."""
+    tx, ty, _ = (float(v) for v in tilt_rad)
+    Rx = rotvec_to_matrix(np.array([tx, 0.0, 0.0]))
+    Ry = rotvec_to_matrix(np.array([0.0, ty, 0.0]))
+    return np.array([[1.0, 0.0, 0.0], Rx @ [0.0, 1.0, 0.0], Rx @ Ry @ [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -111,7 +138,7 @@ class CalibrationBlock:
 
     @property
     def rotation(self) -> Array:
-        return rotvec_to_matrix(self.tilt_rad)
+        return tilt_matrix(self.tilt_rad)
 
     @property
     def face_normals(self) -> Array:

@@ -6,13 +6,16 @@ same face around it: the hit point moved across the face, the water path changed
 tool turned about the beam, each within bounds that leave margins for the model's error
 before calibration; their joints are a perturbation of the taught pose's, found by
 inverse kinematics seeded there. From them a
-greedy exchange picks the set that maximises the D-optimality criterion
+greedy selection picks, one pose at a time, the candidate that most increases the
+Ds-optimality criterion
 
-    log det(J^T J)
+    log det(M_oo - M_on M_nn^-1 M_no) = log det M - log det M_nn,   M = J^T J
 
-of the whitened identification Jacobian at the nominal parameters (the volume of the
-confidence ellipsoid of all unknowns shrinks as this grows). The criterion does not
-depend on the parameters' units. The O1 index of Borm and Menq, (prod s_i)^(1/n)/sqrt(m)
+of the whitened identification Jacobian J at the current parameters, where o are the
+six joint offsets and n the nuisance unknowns (faces, squint, sound speed, block tilt):
+the volume of the offsets' confidence ellipsoid, with the nuisance parameters estimated
+alongside, shrinks as it grows (criterion "D" takes every unknown alike). Neither
+depends on the parameters' units. The O1 index of Borm and Menq, (prod s_i)^(1/n)/sqrt(m)
 of the column-scaled Jacobian, is reported beside it.
 """
 
@@ -45,6 +48,9 @@ class PlanSettings:
     water_path_margin_mm: float = 10.0  # kept inside the transducer's range
     min_per_face: int = 4
     seed: int = 0
+    # "Ds": information on the six offsets only, the block and tool being nuisance
+    # parameters; "D": on every unknown.
+    criterion: str = "Ds"
 
 
 @dataclass(frozen=True)
@@ -62,7 +68,7 @@ class PosePlan:
     o1_index: float
     condition_number: float
     candidates: int
-    criterion: str = "D-optimal: max log det(J^T J) of the whitened identification Jacobian"
+    criterion: str = "Ds-optimal: max log det of the offsets' information (nuisance estimated)"
 
 
 def _candidates_around(
@@ -169,11 +175,15 @@ def plan_poses(
     free[chosen] = False
     counts = {f: sum(1 for i in chosen if allp[i].face == f) for f in range(3)}
     target = min(len(fixed) + settings.n_poses, len(allp))
+    if settings.criterion not in ("D", "Ds"):
+        raise ValueError(f"criterion {settings.criterion!r}: expected 'D' or 'Ds'")
+    nuis = rows[:, :, 6:]  # everything but the six offsets
     while len(chosen) < target and free.any():
-        Minv = np.linalg.inv(M + ridge * np.eye(nparam))
-        # log det(M + Jc^T Jc) - log det M = log det(I3 + Jc M^-1 Jc^T)
-        S = np.einsum("kai,ij,kbj->kab", rows, Minv, rows) + np.eye(3)
-        gain = np.linalg.slogdet(S)[1]
+        gain = _gain(rows, M, ridge)
+        if settings.criterion == "Ds":
+            # Ds: log det of the offsets' information, M_oo - M_on M_nn^-1 M_no, which is
+            # log det M - log det M_nn.
+            gain = gain - _gain(nuis, M[6:, 6:], ridge)
         short = [f for f in range(3) if counts[f] < settings.min_per_face]
         allowed = free.copy()
         if short:
@@ -193,6 +203,14 @@ def plan_poses(
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     order = _motion_order([allp[i] for i in chosen[len(fixed):]], start=taught[0].joints_deg)
     return PosePlan(order, float(np.linalg.slogdet(M)[1]), o1, cond, len(cands))
+
+
+def _gain(rows: Array, M: Array, ridge: float) -> Array:
+    """log det(M + Jc^T Jc) - log det M = log det(I3 + Jc M^-1 Jc^T), for every candidate."""
+    Minv = np.linalg.inv(M + ridge * np.eye(M.shape[0]))
+    S = np.einsum("kai,ij,kbj->kab", rows, Minv, rows) + np.eye(rows.shape[1])
+    out: Array = np.linalg.slogdet(S)[1]
+    return out
 
 
 def _motion_order(poses: list[PlannedPose], start: Array) -> list[PlannedPose]:

@@ -36,8 +36,8 @@ class MeasurementSource(Protocol):
 COARSE = PlanSettings(
     n_poses=9, hit_shift_mm=25.0, water_path_change_mm=15.0, roll_deg=15.0, min_per_face=3
 )
-# Fine: the whole face, water-path range and a quarter turn about the beam.
-FINE = PlanSettings(n_poses=30, candidates_per_face=200, min_per_face=8)
+# Fine: most of the face and of the water-path range, up to 150 deg about the beam.
+FINE = PlanSettings(n_poses=45, candidates_per_face=200, roll_deg=150.0, min_per_face=8)
 
 
 @dataclass(frozen=True)

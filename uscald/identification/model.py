@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
 from uscald.identification.observations import ObservationSet
-from uscald.kinematics import Array, RobotModel, rotvec_to_matrix
+from uscald.kinematics import Array, RobotModel
 
 BLOCK_TILT_AXES = ("x", "y", "z")
 
@@ -139,8 +139,7 @@ class MeasurementModel:
         beam_f = self.mount.squinted_beam(psi, chi)
         u = R6 @ beam_f
         p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
-        Rb = rotvec_to_matrix(tilt)
-        N = self.block.normals @ Rb.T  # nominal normals, tilted by the estimate
+        N = self.block.normals @ tilt_matrix(tilt).T  # nominal normals, tilted by the estimate
         k = self.obs.face
         n = N[k]
         others = np.array([[j for j in range(3) if j != f] for f in range(3)])
@@ -167,20 +166,20 @@ class MeasurementModel:
         J[:, 1, :6] = np.einsum("ij,ikj->ik", t2, du)
         J[:, 2, :6] = np.einsum("ij,ikj->ik", n, dp)
         J[np.arange(m), 2, self.face_col] = -1.0
-        a, b = self.mount.squint_axes
+        a, b = self.mount.squint_rates(chi)
         idx = self.layout.index
         for name, axis in (("squint_in_plane", a), ("squint_out_of_plane", b)):
             if name in idx:
-                dv = R6 @ np.cross(axis, beam_f)
+                dv = R6 @ np.cross(axis, beam_f)  # exact: axis from squint_rates
                 J[:, 0, idx[name]] = np.einsum("ij,ij->i", t1, dv)
                 J[:, 1, idx[name]] = np.einsum("ij,ij->i", t2, dv)
         if "sound_speed_scale" in idx:
             J[:, 2, idx["sound_speed_scale"]] = -L
+        rates = tilt_rates(tilt)
         for ax_i, ax in enumerate(BLOCK_TILT_AXES):
             name = f"block_tilt_{ax}"
             if name in idx:
-                e = np.zeros(3)
-                e[ax_i] = 1.0
+                e = rates[ax_i]
                 J[:, 0, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t1), u)
                 J[:, 1, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t2), u)
                 J[:, 2, idx[name]] = np.einsum("ij,ij->i", np.cross(e, n), p)

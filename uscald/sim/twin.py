@@ -68,13 +68,16 @@ class MountErrors:
     squint_out_of_plane_max_deg: float = 0.0
     face_error_max_mm: float = 1.0
     block_position_error_max_mm: float = 5.0
-    block_tilt_max_deg: float = 0.0
+    block_tilt_max_deg: float = 0.0  # about base x and y: how level the block sits
+    block_yaw_max_deg: float = 0.0  # about base z
 
 
 MOUNT_ERRORS: dict[str, MountErrors] = {
-    "none": MountErrors(0.0, 0.0, 0.0, 0.0, 0.0),
-    # The out-of-plane squint is left at zero: it is indistinguishable from joint 6's
-    # offset (docs/method.md, section 6) and benchmarks/mount_errors.py shows its effect.
+    "none": MountErrors(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    # The out-of-plane squint and the block's yaw are left at zero: the first cannot be
+    # told from joint 6's offset, the second from joint 1's (docs/method.md, section 6),
+    # so they must be known from the transducer's certificate and the block's fixture.
+    # benchmarks/mount_errors.py shows what they do when they are not.
     "realistic": MountErrors(),
 }
 
@@ -115,7 +118,11 @@ class HiddenTruth:
         )
         face_err = _in_ball(rng, errors.face_error_max_mm)
         corner = block.corner_mm + rng.uniform(-1, 1, 3) * errors.block_position_error_max_mm
-        tilt = _in_ball(rng, np.radians(errors.block_tilt_max_deg))
+        tilt = np.radians(np.array([
+            rng.uniform(-1, 1) * errors.block_tilt_max_deg,
+            rng.uniform(-1, 1) * errors.block_tilt_max_deg,
+            rng.uniform(-1, 1) * errors.block_yaw_max_deg,
+        ]))
         true_block = CalibrationBlock(corner, block.normals, block.size_mm, tilt)
         true_mount = mount.with_errors(np.radians(sq[0]), np.radians(sq[1]), face_err)
         therm = float(rng.normal(0.0, noise.water_temperature_sigma_k))
