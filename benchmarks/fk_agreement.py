@@ -37,7 +37,10 @@ def matmul(A: list[list[float]], B: list[list[float]]) -> list[list[float]]:
     return [[sum(A[i][k] * B[k][j] for k in range(4)) for j in range(4)] for i in range(4)]
 
 
-def independent(q_deg: list[float], rows: list[tuple[float, float, float, float]]) -> list[list[float]]:
+Rows = list[tuple[float, float, float, float]]
+
+
+def independent(q_deg: list[float], rows: Rows) -> list[list[float]]:
     T = [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)]
     for q, (off, d, a, alpha) in zip(q_deg, rows, strict=True):
         t, al = math.radians(q + off), math.radians(alpha)

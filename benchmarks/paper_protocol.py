@@ -50,7 +50,8 @@ def main() -> None:
           f"{'exact max|err|':>14} {'sigma max':>9}")
     runs = []
     for a in PAPER_OFFSETS_DEG:
-        r = run_paper_case(robot, mount, float(a), noise_profile(args.noise), args.seed * 100 + int(a) + 5,
+        seed = args.seed * 100 + int(a) + 5
+        r = run_paper_case(robot, mount, float(a), noise_profile(args.noise), seed,
                            step_deg=args.step)
         runs.append(r)
         assert r.exact is not None
@@ -60,12 +61,14 @@ def main() -> None:
         print(f"{a:6.0f} | " + " ".join(f"{v:6.2f}" for v in pe) + " | "
               + " ".join(f"{v:6.3f}" for v in fo) + f" | {np.max(np.abs(ex)):14.2e} "
               f"{np.max(r.exact.result.offset_sigma_deg):9.1e}")
-    fo_err = np.array([r.first_order.offsets_deg - a for r, a in zip(runs, PAPER_OFFSETS_DEG)])
+    cases = list(zip(runs, PAPER_OFFSETS_DEG, strict=True))
+    fo_err = np.array([r.first_order.offsets_deg - a for r, a in cases])
     pa_err = np.array([np.array(t2[float(a)]) - a for a in PAPER_OFFSETS_DEG]) if t2 else None
-    ex_err = np.array([r.exact.result.offsets_deg - a for r, a in zip(runs, PAPER_OFFSETS_DEG)])  # type: ignore[union-attr]
+    ex_err = np.array([r.exact.result.offsets_deg - a for r, a in cases if r.exact])
     print("\nmax |error| per joint, deg:       J1      J2      J3      J4      J5      J6")
     if pa_err is not None:
-        print("  paper (Table 2)             " + " ".join(f"{v:7.3f}" for v in np.abs(pa_err).max(0)))
+        print("  paper (Table 2)             "
+              + " ".join(f"{v:7.3f}" for v in np.abs(pa_err).max(0)))
     print("  ours, first-order           " + " ".join(f"{v:7.3f}" for v in np.abs(fo_err).max(0)))
     print("  ours, exact                 " + " ".join(f"{v:7.0e}" for v in np.abs(ex_err).max(0)))
     if pa_err is not None:
@@ -75,7 +78,7 @@ def main() -> None:
     print("\nTable 3, tool point at the calibration pose, mm (dX dY dZ)")
     print(f"{'offset':>6} | {'paper before':^23} | {'ours before':^23} | {'paper after':^20} | "
           f"{'ours first-order after':^23} | {'ours exact after':^16}")
-    for r, a in zip(runs, PAPER_OFFSETS_DEG):
+    for r, a in cases:
         pb = t3.get(float(a), [np.nan] * 6)
         print(f"{a:6.0f} | " + " ".join(f"{v:7.2f}" for v in pb[:3]) + " | "
               + " ".join(f"{v:7.2f}" for v in r.tcp_deviation_before_mm) + " | "

@@ -46,8 +46,10 @@ def main() -> None:
     print("exact: max joint error per joint, deg: "
           + " ".join(f"J{j + 1} {v:.5f}" for j, v in enumerate(np.abs(E).max(0))))
     print(f"exact: max deviation at the verification poses: {max(after):.4f} mm "
-          f"(requirement <= 0.1; paper's experiment: about 3 mm); before: up to {max(before):.1f} mm")
-    print(f"exact: errors within 2 sigma: {100 * within:.1f} % of {E.size} (requirement >= 90 %)")
+          f"(requirement <= 0.1; paper's experiment: about 3 mm); "
+          f"before: up to {max(before):.1f} mm")
+    print(f"exact: errors within 2 sigma: {100 * within:.1f} % of {E.size} "
+          "(requirement >= 90 %)")
     print(f"exact: RMS of error / sigma: {np.sqrt(np.mean((E / S) ** 2)):.2f} (1 if sigma is right)")
     print(f"exact: observations per calibration: {min(nobs)}..{max(nobs)}")
     print(f"first-order (paper), same seeds: max joint error {np.abs(np.array(fo_err)).max():.3f}"

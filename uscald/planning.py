@@ -47,6 +47,7 @@ class PlanSettings:
     hit_margin_mm: float = 25.0  # kept from the face's edges
     water_path_margin_mm: float = 10.0  # kept inside the transducer's range
     min_per_face: int = 4
+    limit_margin_deg: float = 5.0  # kept from the travel ranges, room for the echo search
     seed: int = 0
     # "Ds": information on the six offsets only, the block and tool being nuisance
     # parameters; "D": on every unknown.
@@ -111,10 +112,13 @@ def _candidates_around(
     T[:, :3, :3] = R
     T[:, :3, 3] = p - R @ mount.face_mm
     q, ok = robot.inverse(T, np.repeat(q_t[None], m, axis=0))
+    lo_q = np.asarray(robot.joint_min_deg) + settings.limit_margin_deg
+    hi_q = np.asarray(robot.joint_max_deg) - settings.limit_margin_deg
     out: list[PlannedPose] = []
     for i in np.flatnonzero(ok):
         q_deg = np.degrees(q[i] - prior_rad)  # back to encoder readings
-        if not robot.within_limits(q_deg) or abs(np.cos(q[i, 4])) < SINGULAR_COS_J5:
+        inside = bool(np.all((q_deg >= lo_q) & (q_deg <= hi_q)))
+        if not inside or abs(np.cos(q[i, 4])) < SINGULAR_COS_J5:
             continue
         if np.max(np.abs(q[i] - q_t)) > np.radians(150.0):  # another branch: not a neighbour
             continue

@@ -177,7 +177,9 @@ class GeometricTwin:
         if q is None:
             raise NoEchoError("echo search did not converge: the beam cannot reach normal")
         q_enc = np.degrees(q - self._dq)
-        self.robot.check_limits(q_enc)
+        outside = self.robot.limit_violations(q_enc)
+        if outside:  # the search stops at the range: no normal incidence within it
+            raise NoEchoError(f"echo search stopped at the joint range: {outside[0]}")
         self.searches += 1
         L = self.water_path_true(q_enc, face)
         L_meas = L * self.sound_speed_ratio
