@@ -50,7 +50,8 @@ def main() -> None:
           f"before: up to {max(before):.1f} mm")
     print(f"exact: errors within 2 sigma: {100 * within:.1f} % of {E.size} "
           "(requirement >= 90 %)")
-    print(f"exact: RMS of error / sigma: {np.sqrt(np.mean((E / S) ** 2)):.2f} (1 if sigma is right)")
+    rms_z = np.sqrt(np.mean((E / S) ** 2))
+    print(f"exact: RMS of error / sigma: {rms_z:.2f} (1 if sigma is right)")
     print(f"exact: observations per calibration: {min(nobs)}..{max(nobs)}")
     print(f"first-order (paper), same seeds: max joint error {np.abs(np.array(fo_err)).max():.3f}"
           f" deg, max deviation after {max(fo_after):.3f} mm")
