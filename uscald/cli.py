@@ -44,6 +44,16 @@ def _joint_value(text: str) -> float:
     return v
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{v} must be 0 or more")
+    return v
+
+
 def _offsets(text: str) -> tuple[float, ...]:
     parts = [p.strip() for p in text.split(",")]
     if len(parts) != 6:
@@ -74,7 +84,7 @@ def _build_parser() -> _Parser:
     demo.add_argument("--offsets", type=_offsets, default=None, metavar="A,B,C,D,E,F",
                       help="the cell's true joint offsets, deg (default: drawn from the seed "
                       "in +-5 deg)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    demo.add_argument("--seed", type=_seed, default=0, help="seed of every random draw (>= 0)")
     demo.add_argument("--noise", choices=("none", "realistic"), default="realistic")
     demo.add_argument("--method", choices=("exact", "first-order"), default="exact")
     demo.add_argument("--cell", default="demo_cell", help="cell config name or file")
@@ -109,7 +119,7 @@ def _cmd_fk(args: argparse.Namespace) -> int:
         print(f"robot: {robot.name}")
         print(f"position_mm: {x:.6f} {y:.6f} {z:.6f}")
         print("rotation (base frame, rows):")
-        for row in T[:3, :3]:
+        for row in np.round(T[:3, :3], 9) + 0.0:  # + 0.0: no "-0.000000000"
             print("  " + " ".join(f"{v: .9f}" for v in row))
     return 0
 
@@ -190,6 +200,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("uscald: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug of ours: say so in one line, keep the trace for -debug
+        if os.environ.get("USCALD_DEBUG"):
+            raise
+        print(f"uscald: internal error: {type(exc).__name__}: {exc} "
+              "(run again with USCALD_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
