@@ -10,3 +10,39 @@ class UscaldError(Exception):
 
 class NoEchoError(UscaldError, RuntimeError):
     """No echo at that pose: the beam misses the face, or the water path is out of range."""
+
+
+class DeviceError(UscaldError):
+    """A device failed; the message names the device, the endpoint and what happened."""
+
+
+class RobotError(DeviceError):
+    """The robot controller failed or refused."""
+
+
+class RobotTimeoutError(RobotError, TimeoutError):
+    """The controller did not answer in time."""
+
+
+class RobotConnectionError(RobotError, ConnectionError):
+    """The link to the controller is down or was lost."""
+
+
+class RobotRejectedError(RobotError):
+    """The controller understood the request and refused it (result code in .result)."""
+
+    def __init__(self, message: str, result: int) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+class RobotStateStaleError(RobotError):
+    """The controller's state stream went quiet: motion is stopped."""
+
+
+class MotionLimitError(RobotError, ValueError):
+    """A motion command would leave the joint ranges, the workspace or the speed cap."""
+
+
+class CorrectionVerifyError(RobotError):
+    """The read-back of a joint-correction write does not match what was written."""

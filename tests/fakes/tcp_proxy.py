@@ -1,0 +1,90 @@
+"""A TCP proxy that spoils the link: delays, drops, splits and corrupts bytes, and cuts
+the connection on demand (mid-move, say). Seeded: the same seed spoils the same bytes."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import random
+from dataclasses import dataclass
+
+
+@dataclass
+class Faults:
+    delay_s: float = 0.0  # added to every chunk, both ways
+    split: bool = False  # forward byte by byte
+    drop_probability: float = 0.0  # per chunk, controller -> client
+    corrupt_probability: float = 0.0  # per byte, controller -> client
+    blackhole: bool = False  # swallow everything from the controller (a silent link)
+
+
+class FaultyTcpProxy:
+    def __init__(self, target_host: str, target_port: int, seed: int = 0) -> None:
+        self.target = (target_host, target_port)
+        self.faults = Faults()
+        self.rng = random.Random(seed)
+        self.port = 0
+        self._server: asyncio.Server | None = None
+        self._pairs: list[tuple[asyncio.StreamWriter, asyncio.StreamWriter]] = []
+        self.refuse = False  # the link is "down": new connections are closed at once
+
+    async def start(self) -> int:
+        self._server = await asyncio.start_server(self._accept, "127.0.0.1", 0)
+        self.port = self._server.sockets[0].getsockname()[1]
+        return self.port
+
+    async def close(self) -> None:
+        self.cut()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+
+    def cut(self) -> None:
+        """Cut every connection now, both sides."""
+        for a, b in self._pairs:
+            a.close()
+            b.close()
+        self._pairs.clear()
+
+    async def _accept(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        if self.refuse:
+            w.close()
+            return
+        try:
+            tr, tw = await asyncio.open_connection(*self.target)
+        except OSError:
+            w.close()
+            return
+        self._pairs.append((w, tw))
+        await asyncio.gather(self._pipe(r, tw, upstream=True), self._pipe(tr, w, upstream=False),
+                             return_exceptions=True)
+
+    async def _pipe(self, r: asyncio.StreamReader, w: asyncio.StreamWriter, upstream: bool) -> None:
+        try:
+            while True:
+                data = await r.read(4096)
+                if not data:
+                    break
+                f = self.faults
+                if f.delay_s:
+                    await asyncio.sleep(f.delay_s)
+                if not upstream:
+                    if f.blackhole:
+                        continue
+                    if f.drop_probability and self.rng.random() < f.drop_probability:
+                        continue
+                    if f.corrupt_probability:
+                        data = bytes(b ^ 0xFF if self.rng.random() < f.corrupt_probability else b
+                                     for b in data)
+                if f.split:
+                    for i in range(len(data)):
+                        w.write(data[i : i + 1])
+                        await w.drain()
+                else:
+                    w.write(data)
+                    await w.drain()
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            with contextlib.suppress(Exception):
+                w.close()

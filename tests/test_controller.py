@@ -1,0 +1,268 @@
+"""The controller link: the real client against the emulated CS8, directly and through
+the fault-injecting proxy."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import struct
+from collections.abc import AsyncIterator
+
+import numpy as np
+import pytest
+from fakes.tcp_proxy import FaultyTcpProxy
+
+from uscald.devices.controller import ControllerSettings, StaubliController
+from uscald.errors import (
+    MotionLimitError,
+    RobotConnectionError,
+    RobotRejectedError,
+    RobotStateStaleError,
+    RobotTimeoutError,
+)
+from uscald.protocols.simple_message import Frame, MsgType, Result
+from uscald.sim.controller import ControllerEmulator
+from uscald.sim.world import CellWorld
+
+
+async def make(robot, cell, time_scale=0.0, proxy=False, **settings):  # type: ignore[no-untyped-def]
+    world = CellWorld.build(robot, cell, seed=1, time_scale=time_scale)
+    emu = ControllerEmulator(world)
+    mport, sport = await emu.start()
+    px = None
+    if proxy:
+        px = FaultyTcpProxy("127.0.0.1", mport, seed=3)
+        mport = await px.start()
+    s = ControllerSettings(motion_port=mport, state_port=sport, speed_cap_pct=100.0,
+                           reconnect_window_s=1.0, **settings)
+    client = StaubliController(robot, s)
+    await client.connect()
+    await asyncio.sleep(0.05)  # first state messages
+    return world, emu, client, px
+
+
+@pytest.fixture
+async def link(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-def,type-arg]
+    world, emu, client, _ = await make(robot, cell)
+    yield world, emu, client
+    await client.close()
+    await emu.close()
+
+
+async def test_version_and_state_stream(link) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    assert await client.version() == (1, 0, 1, 6)
+    assert client.state_age_s < 0.1
+    assert np.allclose(client.joints_deg, world.arm.encoders_deg, atol=1e-4)  # float32 radians
+    assert np.allclose(await client.read_joints(), world.arm.encoders_deg, atol=1e-12)
+
+
+async def test_move_reaches_and_times(link, robot) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    start = world.arm.encoders_deg.copy()
+    target = start + np.array([10.0, -5.0, 3.0, 20.0, -10.0, 30.0])
+    reached = await client.move_joints(target, 50.0)
+    assert np.allclose(reached, target, atol=1e-12)
+    # J6 is the slowest: 30 deg at 50 % of 760 deg/s never reaches full speed (a
+    # triangle, 2 sqrt(d / a) with a = v / 0.25 s), then 0.08 s of settling.
+    a6 = 0.5 * 760 / 0.25
+    assert emu.modelled_motion_s == pytest.approx(2 * np.sqrt(30 / a6) + 0.08, rel=1e-9)
+
+
+async def test_limits_refused_before_sending(link) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    target = world.arm.encoders_deg.copy()
+    target[2] = 146.0
+    with pytest.raises(MotionLimitError, match=r"J3 = 146.0000 deg is outside its range"):
+        await client.move_joints(target, 10.0)
+    assert emu.moves == 0
+    with pytest.raises(MotionLimitError, match="speed 0 %"):
+        await client.move_joints(world.arm.encoders_deg, 0)
+
+
+async def test_emulator_enforces_limits_itself(link) -> None:  # type: ignore[no-untyped-def]
+    """Even a client that skips its own checks cannot drive the arm out of range."""
+    world, emu, client = link
+    target = world.arm.encoders_deg.copy()
+    target[4] = 141.0
+    reply = await client._request(MsgType.MOVE_JOINTS, (10.0, *target), 2.0)
+    assert reply.result == Result.OUT_OF_LIMITS
+    assert emu.moves == 0
+
+
+async def test_correction_write_readback_rollback(link) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    c0 = await client.read_correction()
+    assert c0.version == 0 and c0.values_deg == (0.0,) * 6
+    new = np.array([0.5, -0.25, 1.0, -2.0, 0.125, 3.0])
+    w = await client.write_correction(new)
+    assert w.previous == c0 and w.written.version == 1 and w.written.values_deg == tuple(new)
+    # applied to readings and to moves
+    assert np.allclose(await client.read_joints(), world.arm.encoders_deg + new, atol=1e-12)
+    target = world.arm.encoders_deg + new + 1.0
+    await client.move_joints(target, 20.0)
+    assert np.allclose(world.arm.encoders_deg, target - new, atol=1e-12)
+    # persisted, then rolled back to version 0's values as version 2
+    assert (await client.persist_correction()).persisted_version == 1
+    back = await client.rollback_correction()
+    assert back.version == 2 and back.values_deg == (0.0,) * 6
+    with pytest.raises(RobotRejectedError, match="NOTHING_TO_ROLL_BACK"):
+        await client.rollback_correction()
+
+
+async def test_correction_guards(link) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    with pytest.raises(RobotRejectedError, match="OUT_OF_LIMITS"):
+        await client.write_correction(np.array([11.0, 0, 0, 0, 0, 0]))
+    reply = await client._request(MsgType.WRITE_CORRECTION, (5, 0, *([0.1] * 6)))
+    assert reply.result == Result.VERSION_MISMATCH
+    reply = await client._request(MsgType.WRITE_CORRECTION, (0, 12345, *([0.1] * 6)))
+    assert reply.result == Result.CHECKSUM_MISMATCH
+    assert (await client.read_correction()).version == 0
+
+
+async def test_unknown_and_malformed_requests(link) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    assert client._writer is not None
+    client._writer.write(Frame(MsgType.MOVE_JOINTS, 2, 0, b"\x00" * 7).encode())  # short body
+    await asyncio.sleep(0.05)
+    assert emu.garbage == 1
+    assert np.allclose(await client.read_joints(), world.arm.encoders_deg)  # link still fine
+
+
+async def test_stop_mid_move_real_time(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, _ = await make(robot, cell, time_scale=1.0)
+    try:
+        target = world.arm.encoders_deg + 40.0 * np.array([1, 0, 0, 0, 0, 0])
+        move = asyncio.create_task(client.move_joints(target, 10.0))  # ~1.25 s
+        await asyncio.sleep(0.3)
+        await client.stop()
+        with pytest.raises(RobotRejectedError, match="STOPPED"):
+            await move
+        assert not world.arm.moving
+        assert 0.0 < world.arm.encoders_deg[0] - (target[0] - 40.0) < 40.0
+    finally:
+        await client.close()
+        await emu.close()
+
+
+async def test_cut_mid_move_stops_arm_and_reconnects(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, px = await make(robot, cell, time_scale=1.0, proxy=True)
+    try:
+        target = world.arm.encoders_deg + np.array([40.0, 0, 0, 0, 0, 0])
+        move = asyncio.create_task(client.move_joints(target, 10.0))
+        await asyncio.sleep(0.3)
+        px.cut()
+        with pytest.raises(RobotConnectionError, match="link lost"):
+            await move
+        await asyncio.sleep(0.05)
+        assert not world.arm.moving  # the controller stopped it: no listening client
+        stopped_at = world.arm.encoders_deg.copy()
+        await asyncio.sleep(0.1)
+        assert np.array_equal(world.arm.encoders_deg, stopped_at)
+        # the link returns: the next call reconnects
+        assert np.allclose(await client.read_joints(), stopped_at, atol=1e-12)
+        assert client.counters.connects == 2
+    finally:
+        await client.close()
+        await px.close()
+        await emu.close()
+
+
+async def test_silent_link_times_out_and_stops(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, px = await make(robot, cell, proxy=True, request_timeout_s=0.2)
+    try:
+        px.faults.blackhole = True
+        with pytest.raises(RobotTimeoutError, match=r"no reply to READ_JOINTS within 0.20 s"):
+            await client.read_joints()
+    finally:
+        await client.close()
+        await px.close()
+        await emu.close()
+
+
+async def test_corrupt_bytes_drop_the_link_never_a_wrong_value(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, px = await make(robot, cell, proxy=True)
+    try:
+        px.faults.corrupt_probability = 0.05
+        results = []
+        for _ in range(20):
+            with contextlib.suppress(RobotConnectionError, RobotTimeoutError, RobotRejectedError):
+                results.append(await client.read_joints())
+        # whatever came through intact is the true reading; garbage was counted
+        for r in results:
+            assert np.allclose(r, world.arm.encoders_deg, atol=1e-9)
+        assert client.counters.garbage + client.counters.lost > 0
+    finally:
+        await client.close()
+        await px.close()
+        await emu.close()
+
+
+async def test_split_frames_are_reassembled(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, px = await make(robot, cell, proxy=True)
+    try:
+        px.faults.split = True
+        assert np.allclose(await client.read_joints(), world.arm.encoders_deg, atol=1e-12)
+        w = await client.write_correction(np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6]))
+        assert w.written.version == 1
+    finally:
+        await client.close()
+        await px.close()
+        await emu.close()
+
+
+async def test_correction_write_cut_is_never_half_done(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Cut the link at every point of a write: afterwards the controller holds one
+    complete version, old or new, and its checksum matches."""
+    from uscald.protocols.simple_message import checksum
+
+    new = (0.7, -0.3, 0.2, 0.1, -0.4, 0.9)
+    for delay in (0.0, 0.001, 0.003, 0.006, 0.01):
+        world, emu, client, px = await make(robot, cell, proxy=True)
+        try:
+            px.faults.delay_s = 0.002
+            write = asyncio.create_task(client.write_correction(np.array(new)))
+            await asyncio.sleep(delay)
+            px.cut()
+            with pytest.raises((RobotConnectionError, RobotTimeoutError)):
+                await write
+        except AssertionError:
+            raise
+        finally:
+            px.faults.delay_s = 0.0
+            c = await client.read_correction()
+            assert (c.version, c.values_deg) in ((0, (0.0,) * 6), (1, new))
+            assert c.checksum == checksum(c.values_deg)
+            await client.close()
+            await px.close()
+            await emu.close()
+
+
+async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, _ = await make(robot, cell, time_scale=1.0)
+    try:
+        assert client._state_writer is not None
+        client._state_writer.close()  # the stream goes quiet
+        target = world.arm.encoders_deg + np.array([30.0, 0, 0, 0, 0, 0])
+        with pytest.raises(RobotStateStaleError, match="motion stopped"):
+            await client.move_joints(target, 10.0)
+        await asyncio.sleep(0.05)
+        assert not world.arm.moving
+        assert world.arm.encoders_deg[0] < target[0]
+    finally:
+        await client.close()
+        await emu.close()
+
+
+def test_reply_layouts_match_the_spec_sizes() -> None:
+    """PROTOCOL.md lists the body sizes; the codec must agree."""
+    from uscald.protocols.simple_message import LAYOUTS
+
+    spec = {"VERSION": (12, 24), "READ_JOINTS": (4, 56), "MOVE_JOINTS": (60, 56),
+            "ROTATE_TOOL": (36, 56), "STOP": (4, 8), "GET_STATUS": (4, 36),
+            "READ_CORRECTION": (4, 68), "WRITE_CORRECTION": (60, 68),
+            "ROLLBACK_CORRECTION": (8, 68), "PERSIST_CORRECTION": (8, 68), "SET_TOOL": (52, 8)}
+    for mt, (req, rep) in LAYOUTS.items():
+        assert (req.size, rep.size) == spec[mt.name], mt.name
+    assert struct.calcsize("<i10f") == 44
