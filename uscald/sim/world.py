@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uscald.config import CellConfig
+from uscald.protocols.pulser_ascii import FACTORY
 from uscald.kinematics import Array, RobotModel
 from uscald.sim.clock import SimClock
 from uscald.sim.twin import MOUNT_ERRORS, HiddenTruth, NoiseProfile, noise_profile
@@ -30,6 +31,7 @@ class CellWorld:
     clock: SimClock
     rng: np.random.Generator
     arm: ArmState = field(default_factory=lambda: ArmState(np.zeros(6)))
+    pulser: dict[str, str] = field(default_factory=lambda: dict(FACTORY))
 
     @classmethod
     def build(

@@ -1,0 +1,107 @@
+"""Pulser-receiver: the real client (pyserial, socket:// URL) against the emulator."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+
+import pytest
+from fakes.flaky_serial import FlakySerial
+
+from uscald.devices.pulser import (
+    PulserError,
+    PulserReceiver,
+    PulserSettings,
+    PulserTimeoutError,
+)
+from uscald.sim.pulser import PulserEmulator
+from uscald.sim.world import CellWorld
+
+
+@pytest.fixture
+async def rig(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-def,type-arg]
+    world = CellWorld.build(robot, cell, seed=0)
+    emu = PulserEmulator(world)
+    await emu.start()
+    host, port = emu.url.removeprefix("socket://").split(":")
+    flaky = FlakySerial(host, int(port), seed=1)
+    await flaky.start()
+    client = PulserReceiver(PulserSettings(flaky.url, timeout_s=0.3))
+    yield world, emu, flaky, client
+    await client.close()
+    await flaky.close()
+    await emu.close()
+
+
+async def test_identity_and_settings_verified(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    assert (await client.open()).startswith("uscald,PR-SIM")
+    got = await client.configure({"EN": 52, "DA": 50, "PR": 2000, "GN": 32.5, "HP": 1,
+                                  "LP": 10, "TR": "INT"})
+    assert got == {"EN": "52", "DA": "50", "PR": "2000", "GN": "32.5", "HP": "1",
+                   "LP": "10", "TR": "INT"}
+    assert world.pulser["GN"] == "32.5"
+    assert await client.query("PR") == "2000"
+
+
+async def test_refusals_name_the_setting(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    with pytest.raises(PulserError, match=r"GN 32.3: not in -20.0..60.0 in steps of 0.5"):
+        await client.set("GN", 32.3)
+    with pytest.raises(PulserError, match="setting 'XX'"):
+        await client.set("XX", 1)
+    assert emu.answer(b"GN 32.3") == "ER 2"  # the device refuses too, not rounds
+    assert emu.answer(b"ZZ 1") == "ER 1"
+    assert emu.answer(b"GN") == "ER 3"
+    assert emu.answer(b"GN 1 2") == "ER 3"
+
+
+async def test_verify_catches_a_device_that_does_not_apply(rig, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    real = emu.answer
+
+    def forgetful(raw: bytes) -> str:
+        if raw.startswith(b"GN "):
+            return "OK"  # acknowledges, applies nothing
+        return real(raw)
+
+    monkeypatch.setattr(emu, "answer", forgetful)
+    from uscald.devices.pulser import PulserVerifyError
+
+    with pytest.raises(PulserVerifyError, match=r"gain \(GN\) written 40.0, read back 20.0"):
+        await client.set("GN", 40)
+
+
+async def test_late_replies_within_timeout(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    flaky.late(0.1)
+    assert await client.set("GN", 30) == "30.0"
+
+
+async def test_silent_device_times_out(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    flaky.silent()
+    with pytest.raises(PulserTimeoutError, match=r"no reply to 'GN\?' within 0.3 s"):
+        await client.query("GN")
+    flaky.healthy()
+    assert await client.query("GN") == "20.0"  # back when the line is
+
+
+async def test_garbled_replies_are_counted_and_never_accepted(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    flaky.garbled(0.3)
+    ok = 0
+    for _ in range(20):
+        try:
+            assert await client.set("GN", 25) == "25.0"
+            ok += 1
+        except PulserError:
+            pass
+    flaky.healthy()
+    assert client.bad_replies > 0
+    assert await client.query("GN") == "25.0"
+    assert ok < 20
