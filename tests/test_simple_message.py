@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import struct
 
 import pytest
@@ -99,10 +100,8 @@ def test_garbage_is_rejected_never_crashes(blob: bytes) -> None:
     try:
         for frame in dec.feed(blob):
             for parse in (Request.parse, Reply.parse):
-                try:
+                with contextlib.suppress(DecodeError):
                     parse(frame)
-                except DecodeError:
-                    pass
     except FramingError as exc:
         assert "frame length" in str(exc)
 

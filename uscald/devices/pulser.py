@@ -15,6 +15,7 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import serial
 
@@ -23,11 +24,13 @@ from uscald.protocols.pulser_ascii import (
     MAX_LINE,
     SETTINGS,
     PulserReplyError,
+    Setting,
     parse_ack,
     parse_query_reply,
 )
 
 log = logging.getLogger("uscald.devices.pulser")
+T = TypeVar("T")
 
 
 class PulserError(DeviceError):
@@ -92,7 +95,7 @@ class PulserReceiver:
             self._port.close()
             self._port = None
 
-    async def _run(self, fn, *args):  # type: ignore[no-untyped-def]
+    async def _run(self, fn: Callable[..., T], *args: object) -> T:
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
     def _transact_blocking(self, line: str) -> str:
@@ -103,7 +106,7 @@ class PulserReceiver:
         try:
             self._port.reset_input_buffer()  # a late reply to an earlier line is not ours
             self._port.write(line.encode("ascii") + b"\r")
-            raw = self._port.read_until(b"\r", size=4 * MAX_LINE)
+            raw: bytes = self._port.read_until(b"\r", size=4 * MAX_LINE)
         except serial.SerialException as exc:
             raise PulserError(f"{self.where}: {line!r}: {exc}") from None
         if not raw.endswith(b"\r"):
@@ -160,7 +163,7 @@ class PulserReceiver:
         return {mn: await self.set(mn, v) for mn, v in values.items()}
 
     @staticmethod
-    def _known(mnemonic: str):  # type: ignore[no-untyped-def]
+    def _known(mnemonic: str) -> Setting:
         s = SETTINGS.get(mnemonic)
         if s is None:
             raise PulserError(f"setting {mnemonic!r}: not one of {', '.join(SETTINGS)}")

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uscald.config import CellConfig
-from uscald.protocols.pulser_ascii import FACTORY
 from uscald.kinematics import Array, RobotModel
+from uscald.protocols.pulser_ascii import FACTORY
 from uscald.sim.clock import SimClock
 from uscald.sim.twin import MOUNT_ERRORS, HiddenTruth, NoiseProfile, noise_profile
 
