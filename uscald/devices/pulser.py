@@ -15,7 +15,7 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import TypeVar, cast
 
 import serial
 
@@ -63,7 +63,7 @@ class PulserSettings:
 class PulserReceiver:
     def __init__(self, settings: PulserSettings) -> None:
         self.settings = settings
-        self._port: serial.SerialBase | None = None
+        self._port: serial.Serial | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pulser")
         self.bad_replies = 0
 
@@ -83,10 +83,11 @@ class PulserReceiver:
 
     def _open_blocking(self) -> None:
         try:
-            self._port = serial.serial_for_url(
+            # every URL handler's class derives from serial.Serial's interface
+            self._port = cast(serial.Serial, serial.serial_for_url(
                 self.settings.url, baudrate=self.settings.baudrate,
                 timeout=self.settings.timeout_s, write_timeout=self.settings.timeout_s,
-            )
+            ))
         except (serial.SerialException, ValueError) as exc:
             raise PulserError(f"{self.where}: cannot open: {exc}") from None
 
