@@ -15,7 +15,7 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar, cast
+from typing import TypeVar
 
 import serial
 
@@ -83,11 +83,10 @@ class PulserReceiver:
 
     def _open_blocking(self) -> None:
         try:
-            # every URL handler's class derives from serial.Serial's interface
-            self._port = cast(serial.Serial, serial.serial_for_url(
+            self._port = serial.serial_for_url(
                 self.settings.url, baudrate=self.settings.baudrate,
                 timeout=self.settings.timeout_s, write_timeout=self.settings.timeout_s,
-            ))
+            )
         except (serial.SerialException, ValueError) as exc:
             raise PulserError(f"{self.where}: cannot open: {exc}") from None
 
