@@ -157,9 +157,20 @@ class CellConfig(_Strict):
 
 
 # ---------------------------------------------------------------- loading
-def _search_dirs(kind: str) -> list[Path]:
-    here = Path(__file__).resolve().parent.parent / "config" / kind
-    return [here, Path(sys.prefix) / "share" / "uscald" / kind]
+def _search_dirs(kind: str, top: str = "config") -> list[Path]:
+    """A checkout's folder first, then where a wheel installs it (<prefix>/share/uscald)."""
+    here = Path(__file__).resolve().parent.parent / top / kind
+    return [here, Path(sys.prefix) / "share" / "uscald" / (kind if top == "config" else
+                                                            f"{top}/{kind}")]
+
+
+def driver_file(device: str, name: str) -> Path:
+    """A file shipped with a driver (drivers/<device>/<name>), e.g. the digitizer's DBC."""
+    for d in _search_dirs(device, top="drivers"):
+        if (d / name).exists():
+            return d / name
+    raise ConfigError(f"driver file {device}/{name}: not found in "
+                      + ", ".join(str(d) for d in _search_dirs(device, top="drivers")))
 
 
 def _find(kind: str, name: str) -> Path:

@@ -1,0 +1,194 @@
+"""Digitizer over CAN: the real client against the emulator on python-can virtual buses,
+directly and through the faulty relay."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+from collections.abc import AsyncIterator
+
+import can
+import numpy as np
+import pytest
+from fakes.faulty_can import FaultyCanRelay
+
+from uscald.acoustics import sound_speed_water_m_s
+from uscald.devices.digitizer import (
+    Digitizer,
+    DigitizerBusError,
+    DigitizerError,
+    DigitizerQuietError,
+    DigitizerSettings,
+)
+from uscald.protocols.digitizer_can import GateConfig, GateResult, GateStatus, database
+from uscald.sim.digitizer import DigitizerEmulator
+from uscald.sim.echo import echo_geometry
+from uscald.sim.world import CellWorld
+
+_ids = itertools.count()
+
+
+def at_normal(world: CellWorld, face: int = 2) -> None:
+    """Put the world's arm at normal incidence on a face (as an echo search would)."""
+    from uscald.sim.twin import GeometricTwin
+
+    twin = GeometricTwin(world.robot, world.truth, world.noise, 0)
+    from uscald.config import load_cell
+
+    q = np.array(load_cell().teach[face].joints_deg)
+    world.arm.encoders_deg = twin.teach(q, face)
+
+
+@pytest.fixture
+async def rig(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-def,type-arg]
+    n = next(_ids)
+    dev, host = f"dig-dev-{n}", f"dig-host-{n}"
+    relay = FaultyCanRelay(dev, host, seed=n)
+    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    at_normal(world)
+    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=dev))
+    await emu.start()
+    client = Digitizer(DigitizerSettings(channel=host, watchdog_s=0.3))
+    await client.start()
+    yield world, emu, client, relay
+    await client.close()
+    await emu.close()
+    emu.bus.shutdown()
+    relay.close()
+
+
+async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    cfg = GateConfig(30_000.0, 150_000.0, 12.5, 4)
+    assert await client.configure_gate(cfg) == cfg
+    assert emu.config == cfg
+    with pytest.raises(DigitizerError, match=r'"Averaging" value greater than or equal to 1'):
+        await client.configure_gate(GateConfig(30_000.0, 150_000.0, 12.5, 0))
+    # the device checks too: a frame built without the DBC's range check is refused
+    m = database().get_message_by_name("GateConfig")
+    raw = m.encode({"GateStart": 30_000.0, "GateWidth": 150_000.0, "Threshold": 12.5,
+                    "Averaging": 0}, strict=False)
+    other_host = can.Bus(interface="virtual", channel=client.settings.channel)
+    other_host.send(can.Message(arbitration_id=m.frame_id, data=raw, is_extended_id=False))
+    other_host.shutdown()
+    ack = await asyncio.wait_for(client._acks.get(), 1.0)
+    assert ack.status.name == "BAD_VALUE" and emu.config == cfg
+
+
+async def test_burst_measures_the_water_path(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    burst = await client.acquire(64)
+    assert len(burst.results) == 64 and burst.missing == 0 and burst.repeated == 0
+    assert {r.status for r in burst.results} == {GateStatus.ECHO}
+    counters = [r.pulse_counter for r in burst.results]
+    assert counters == list(range(counters[0], counters[0] + 64))
+    geo = echo_geometry(world.robot, world.truth.mount, world.truth.block,
+                        world.true_joints_rad())
+    assert geo is not None
+    c = sound_speed_water_m_s(world.truth.water_temperature_c) * 1e3  # mm/s
+    L = np.array([r.time_of_flight_ns for r in burst.results]) * 1e-9 * c / 2
+    # 40 dB SNR and 0.3 ns of jitter: a few micrometres per pulse, no bias
+    assert abs(L.mean() - geo.water_path_mm) < 0.003  # mm
+    assert L.std() < 0.01
+
+
+async def test_echo_falls_6_db_at_half_a_degree(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    a0 = np.mean([r.amplitude_pct for r in (await client.acquire(16)).results])
+    world.arm.encoders_deg = world.arm.encoders_deg + np.array([0, 0, 0, 0, 0.5, 0])
+    a1 = np.mean([r.amplitude_pct for r in (await client.acquire(16)).results])
+    drop_db = 20 * np.log10(a0 / a1)
+    assert 4.0 < drop_db < 9.0
+
+
+async def test_gain_comes_from_the_pulser(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    a0 = np.mean([r.amplitude_pct for r in (await client.acquire(8)).results])
+    world.pulser["GN"] = "14.0"
+    a1 = np.mean([r.amplitude_pct for r in (await client.acquire(8)).results])
+    assert 20 * np.log10(a0 / a1) == pytest.approx(6.0, abs=0.3)
+
+
+async def test_ascan_over_isotp(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    r = (await client.acquire(1)).results[0]
+    counter, t0, samples = await client.read_ascan()
+    assert counter == r.pulse_counter and len(samples) == 2000
+    t_peak = t0 + np.argmax(np.abs(samples)) * 10.0
+    assert abs(t_peak - r.time_of_flight_ns) < 100.0  # within half a period of 5 MHz
+
+
+async def test_dropped_frames_are_counted_not_filled(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    relay.drop_probability = 0.1
+    burst = await client.acquire(200)
+    assert burst.missing > 0
+    assert len(burst.results) + burst.missing == 200
+    assert burst.missing == relay.dropped or relay.dropped - burst.missing <= 1  # last one
+    assert len({r.pulse_counter for r in burst.results}) == len(burst.results)
+
+
+async def test_repeated_counters_are_counted(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    relay.repeat_probability = 0.2
+    burst = await client.acquire(100)
+    assert burst.repeated == relay.repeated > 0
+    assert len(burst.results) == 100 and burst.missing == 0
+
+
+async def test_error_frames_fail_the_burst(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    relay.error_frames(10)
+    await asyncio.sleep(0.05)
+    with pytest.raises(DigitizerBusError, match="10 error frames"):
+        await client.acquire(10)
+
+
+async def test_bus_off_goes_quiet_and_the_watchdog_says_so(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    relay.go_bus_off()
+    t0 = time.monotonic()
+    with pytest.raises(DigitizerQuietError, match=r"bus quiet for 0.3 s after 0 of 10"):
+        await client.acquire(10)
+    assert time.monotonic() - t0 < 1.0
+
+
+async def test_garbage_frames_are_counted_and_survived(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    gate_id = database().get_message_by_name("GateResult").frame_id
+    relay.host_side.send(can.Message(arbitration_id=gate_id, data=b"\x01", is_extended_id=False))
+    relay.host_side.send(can.Message(arbitration_id=0x281, data=b"\x07" * 8,
+                                     is_extended_id=False))
+    await asyncio.sleep(0.05)
+    assert client.counters.bad_frames == 2
+    assert len((await client.acquire(5)).results) == 5
+
+
+def test_cantools_choices_are_not_strings() -> None:
+    """The trap our decoder avoids: cantools' choice values are NamedSignalValue."""
+    raw = GateResult(1, 50.0, 1000.0, GateStatus.ECHO).encode()
+    plain = database().get_message_by_name("GateResult").decode(raw)
+    assert not isinstance(plain["GateStatus"], str)
+    assert GateResult.decode(raw).status is GateStatus.ECHO
+
+
+async def test_close_does_not_block_the_loop(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Notifier.stop() joins its thread for up to 1 s; the client keeps it off the loop."""
+    client = Digitizer(DigitizerSettings(channel=f"close-{next(_ids)}"))
+    await client.start()
+    ticks = 0
+
+    async def tick() -> None:
+        nonlocal ticks
+        while True:
+            ticks += 1
+            await asyncio.sleep(0.01)
+
+    t = asyncio.create_task(tick())
+    await asyncio.sleep(0.02)
+    before = ticks
+    await client.close()
+    elapsed_ticks = ticks - before
+    t.cancel()
+    assert elapsed_ticks >= 1

@@ -1,0 +1,269 @@
+"""Typed async client of the digitizer over CAN (drivers/pulser/digitizer.dbc).
+
+Any python-can interface (`socketcan` on the cell PC, `virtual` in tests and the demo).
+Frames arrive through python-can's Notifier; the listener is a plain callback that
+hands each frame to the event loop (call_soon_threadsafe), because python-can 4.6.1
+does not keep references to the tasks of coroutine listeners, which may then be
+collected before they run. Missing pulse counters are counted and reported, never
+filled in. python-can raises nothing when frames simply stop, so a watchdog of our own
+fails a burst that goes quiet. A-scans come over ISO-TP on can-isotp's
+NotifierBasedCanStack, the stack that shares the bus with the Notifier.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import struct
+import time
+from dataclasses import dataclass, field
+
+import can
+import cantools
+import isotp
+import numpy as np
+
+from uscald.errors import DeviceError
+from uscald.kinematics import Array
+from uscald.protocols.digitizer_can import (
+    ISOTP_RX_ID,
+    ISOTP_TX_ID,
+    AckStatus,
+    Command,
+    Control,
+    GateConfig,
+    GateConfigAck,
+    GateResult,
+    frame_id,
+)
+
+log = logging.getLogger("uscald.devices.digitizer")
+
+
+class DigitizerError(DeviceError):
+    pass
+
+
+class DigitizerTimeoutError(DigitizerError, TimeoutError):
+    pass
+
+
+class DigitizerQuietError(DigitizerTimeoutError):
+    """The bus went quiet in the middle of a burst."""
+
+
+class DigitizerBusError(DigitizerError):
+    """Error frames or bus-off on the CAN bus."""
+
+
+@dataclass(frozen=True)
+class DigitizerSettings:
+    interface: str = "virtual"
+    channel: str = "uscald"
+    bitrate: int = 1_000_000
+    watchdog_s: float = 0.25
+    request_timeout_s: float = 0.5
+    error_frames_tolerated: int = 8
+
+
+@dataclass
+class Burst:
+    results: list[GateResult]
+    missing: int  # pulses whose GateResult never arrived (counter gaps)
+    repeated: int  # counters seen again or out of order
+
+
+@dataclass
+class BusCounters:
+    frames: int = 0
+    gate_results: int = 0
+    missing: int = 0
+    repeated: int = 0
+    bad_frames: int = 0
+    error_frames: int = 0
+    last_frame_at: float = 0.0
+    bus_errors: list[str] = field(default_factory=list)
+
+
+class _Handoff(can.Listener):
+    """Runs in the Notifier's thread: hand every frame to the loop, do nothing else."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue[can.Message]) -> None:
+        self.loop = loop
+        self.queue = queue
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.loop.call_soon_threadsafe(self.queue.put_nowait, msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.loop.call_soon_threadsafe(self.queue.put_nowait, exc)  # type: ignore[arg-type]
+
+
+class Digitizer:
+    def __init__(self, settings: DigitizerSettings | None = None,
+                 bus: can.BusABC | None = None) -> None:
+        self.settings = settings or DigitizerSettings()
+        self._own_bus = bus is None
+        self.bus = bus
+        self.counters = BusCounters()
+        self._notifier: can.Notifier | None = None
+        self._queue: asyncio.Queue[can.Message] = asyncio.Queue()
+        self._task: asyncio.Task[None] | None = None
+        self._results: asyncio.Queue[GateResult] = asyncio.Queue()
+        self._acks: asyncio.Queue[GateConfigAck] = asyncio.Queue()
+        self._last_counter: int | None = None
+        self._isotp: isotp.NotifierBasedCanStack | None = None
+        self._gate_id = frame_id("GateResult")
+        self._ack_id = frame_id("GateConfigAck")
+
+    @property
+    def where(self) -> str:
+        return f"digitizer on {self.settings.interface}:{self.settings.channel}"
+
+    async def start(self) -> None:
+        s = self.settings
+        if self.bus is None:
+            try:
+                self.bus = can.Bus(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
+            except (can.CanError, OSError, ValueError) as exc:
+                raise DigitizerError(f"{self.where}: cannot open the bus: {exc}") from None
+        loop = asyncio.get_running_loop()
+        self._notifier = can.Notifier(self.bus, [_Handoff(loop, self._queue)], timeout=0.1,
+                                      loop=loop)
+        self._isotp = isotp.NotifierBasedCanStack(
+            self.bus, self._notifier,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=ISOTP_TX_ID,
+                                  rxid=ISOTP_RX_ID),
+            params={"blocking_send": False, "tx_data_min_length": 8},
+        )
+        self._isotp.start()
+        self._task = asyncio.create_task(self._dispatch())
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        if self._isotp is not None:
+            self._isotp.stop()
+        if self._notifier is not None:
+            # Notifier.stop() joins its thread for up to its timeout (1 s): off the loop.
+            await asyncio.to_thread(self._notifier.stop)
+        if self._own_bus and self.bus is not None:
+            self.bus.shutdown()
+
+    # ------------------------------------------------------------ frames
+    async def _dispatch(self) -> None:
+        while True:
+            item = await self._queue.get()
+            if isinstance(item, Exception):
+                self.counters.bus_errors.append(str(item))
+                log.warning("%s: bus error: %s", self.where, item)
+                continue
+            try:
+                self.handle(item)
+            except Exception:  # the reader must outlive any frame: log it, keep reading
+                self.counters.bad_frames += 1
+                log.exception("%s: frame handling failed", self.where)
+
+    def handle(self, msg: can.Message) -> None:
+        c = self.counters
+        c.frames += 1
+        c.last_frame_at = time.monotonic()
+        if msg.is_error_frame:
+            c.error_frames += 1
+            return
+        try:
+            if msg.arbitration_id == self._gate_id:
+                self._gate_result(GateResult.decode(bytes(msg.data)))
+            elif msg.arbitration_id == self._ack_id:
+                self._acks.put_nowait(GateConfigAck.decode(bytes(msg.data)))
+        except (ValueError, KeyError, struct.error, cantools.database.DecodeError) as exc:
+            c.bad_frames += 1
+            log.warning("%s: bad frame 0x%x %s: %s", self.where, msg.arbitration_id,
+                        bytes(msg.data).hex(), exc)
+
+    def _gate_result(self, r: GateResult) -> None:
+        c = self.counters
+        c.gate_results += 1
+        if self._last_counter is not None:
+            gap = (r.pulse_counter - self._last_counter - 1) & 0xFFFF
+            if gap >= 0x8000:  # behind the last one: repeated or out of order
+                c.repeated += 1
+                return
+            c.missing += gap
+        self._last_counter = r.pulse_counter
+        self._results.put_nowait(r)
+
+    def _send(self, name: str, data: bytes) -> None:
+        assert self.bus is not None
+        try:
+            self.bus.send(can.Message(arbitration_id=frame_id(name), data=data,
+                                      is_extended_id=False), timeout=0.1)
+        except can.CanError as exc:
+            raise DigitizerBusError(f"{self.where}: cannot send {name}: {exc}") from None
+
+    def _check_bus(self) -> None:
+        c = self.counters
+        if c.error_frames > self.settings.error_frames_tolerated or c.bus_errors:
+            raise DigitizerBusError(
+                f"{self.where}: {c.error_frames} error frames"
+                + (f", {c.bus_errors[-1]}" if c.bus_errors else "") + ": bus not healthy")
+
+    # ---------------------------------------------------------- requests
+    async def configure_gate(self, cfg: GateConfig) -> GateConfig:
+        """Send the gate set-up and check that the digitizer applied exactly that."""
+        try:
+            raw = cfg.encode()
+        except cantools.database.EncodeError as exc:
+            raise DigitizerError(f"{self.where}: gate configuration: {exc}") from None
+        while not self._acks.empty():
+            self._acks.get_nowait()
+        self._send("GateConfig", raw)
+        try:
+            ack = await asyncio.wait_for(self._acks.get(), self.settings.request_timeout_s)
+        except TimeoutError:
+            raise DigitizerTimeoutError(
+                f"{self.where}: no GateConfigAck within {self.settings.request_timeout_s} s"
+            ) from None
+        if ack.status != AckStatus.OK:
+            raise DigitizerError(f"{self.where}: gate configuration refused: {ack.status.name}")
+        want = GateConfig.decode(raw)  # the values as the DBC's scaling carries them
+        if ack.applied != want:
+            raise DigitizerError(f"{self.where}: gate applied as {ack.applied}, sent {want}")
+        return ack.applied
+
+    async def acquire(self, count: int) -> Burst:
+        """Fire `count` pulses and collect their gate results. Lost frames are counted
+        (Burst.missing); a bus quiet for longer than the watchdog fails the burst."""
+        if not 0 < count <= 65535:
+            raise DigitizerError(f"pulse count {count}: must be 1..65535")
+        self._check_bus()
+        while not self._results.empty():
+            self._results.get_nowait()
+        missing0, repeated0 = self.counters.missing, self.counters.repeated
+        self._send("Control", Control(Command.ACQUIRE, count).encode())
+        got: list[GateResult] = []
+        while len(got) + (self.counters.missing - missing0) < count:
+            try:
+                got.append(await asyncio.wait_for(self._results.get(), self.settings.watchdog_s))
+            except TimeoutError:
+                with contextlib.suppress(DigitizerError):
+                    self._send("Control", Control(Command.STOP).encode())
+                raise DigitizerQuietError(
+                    f"{self.where}: bus quiet for {self.settings.watchdog_s} s after "
+                    f"{len(got)} of {count} gate results") from None
+            self._check_bus()
+        return Burst(got, self.counters.missing - missing0, self.counters.repeated - repeated0)
+
+    async def read_ascan(self, timeout_s: float = 2.0) -> tuple[int, float, Array]:
+        """The last A-scan: (pulse counter, time of its first sample in ns, samples)."""
+        assert self._isotp is not None
+        self._send("Control", Control(Command.SEND_ASCAN).encode())
+        payload = await asyncio.to_thread(self._isotp.recv, True, timeout_s)
+        if payload is None:
+            raise DigitizerTimeoutError(f"{self.where}: no A-scan within {timeout_s} s")
+        counter, n, t0 = struct.unpack_from("<IHf", payload)
+        samples = np.frombuffer(payload, dtype="<i2", count=n, offset=10).astype(float)
+        return counter, float(t0), samples

@@ -1,0 +1,152 @@
+"""Emulated digitizer on a python-can bus (the `virtual` interface in tests and the demo).
+
+Follows drivers/pulser/digitizer.dbc: GateConfig is answered by GateConfigAck, Control
+ACQUIRE fires Count pulses (one GateResult each, counters consecutive, at the
+pulser's PRF on the world's clock) and SEND_ASCAN sends the last A-scan over ISO-TP.
+Each pulse is computed from the world (uscald.sim.echo): the real beam against the real
+block at the arm's real pose, the pulser's gain and energy, the water's sound speed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import struct
+
+import can
+import cantools
+import isotp
+import numpy as np
+
+from uscald.protocols.digitizer_can import (
+    ISOTP_RX_ID,
+    ISOTP_TX_ID,
+    AckStatus,
+    Command,
+    Control,
+    GateConfig,
+    GateConfigAck,
+    GateResult,
+    GateStatus,
+    frame_id,
+)
+from uscald.sim.echo import SAMPLE_RATE_HZ, ProbeModel, a_scan, echo_geometry, gate
+from uscald.sim.world import CellWorld
+
+log = logging.getLogger("uscald.sim.digitizer")
+ASCAN_SAMPLES = 2000
+
+
+class DigitizerEmulator:
+    def __init__(self, world: CellWorld, bus: can.BusABC, probe: ProbeModel | None = None) -> None:
+        self.world = world
+        self.bus = bus
+        self.probe = probe or ProbeModel()
+        self.config = GateConfig(start_ns=20_000.0, width_ns=190_000.0, threshold_pct=10.0,
+                                 averaging=1)
+        self.counter = 0
+        self.pulses = 0
+        self.last_scan: tuple[np.ndarray, float] | None = None
+        self._burst: asyncio.Task[None] | None = None
+        self._reader = can.AsyncBufferedReader()
+        self._notifier: can.Notifier | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._isotp: isotp.NotifierBasedCanStack | None = None
+        self._ids = {frame_id("GateConfig"): self._on_config, frame_id("Control"): self._on_control}
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._notifier = can.Notifier(self.bus, [self._reader], timeout=0.1, loop=loop)
+        self._isotp = isotp.NotifierBasedCanStack(
+            self.bus, self._notifier,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=ISOTP_RX_ID,
+                                  rxid=ISOTP_TX_ID),
+            params={"blocking_send": False, "tx_data_min_length": 8},
+        )
+        self._isotp.start()
+        self._task = asyncio.create_task(self._serve())
+
+    async def close(self) -> None:
+        for t in (self._burst, self._task):
+            if t is not None:
+                t.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await t
+        if self._isotp is not None:
+            self._isotp.stop()
+        if self._notifier is not None:
+            # Notifier.stop() joins its thread for up to its timeout: not on the loop.
+            await asyncio.to_thread(self._notifier.stop)
+
+    async def _serve(self) -> None:
+        while True:
+            msg = await self._reader.get_message()
+            handler = self._ids.get(msg.arbitration_id)
+            if handler is None or msg.is_error_frame:
+                continue
+            try:
+                await handler(bytes(msg.data))
+            except (ValueError, KeyError, cantools.database.DecodeError) as exc:
+                log.warning("digitizer: bad frame 0x%x %s: %s", msg.arbitration_id,
+                            bytes(msg.data).hex(), exc)
+
+    def _send(self, name: str, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=frame_id(name), data=data, is_extended_id=False))
+
+    async def _on_config(self, data: bytes) -> None:
+        cfg = GateConfig.decode(data)
+        ok = (cfg.width_ns >= 10 and 1 <= cfg.averaging <= 64 and 0 <= cfg.threshold_pct <= 100)
+        busy = self._burst is not None and not self._burst.done()
+        status = AckStatus.BUSY if busy else (AckStatus.OK if ok else AckStatus.BAD_VALUE)
+        if status == AckStatus.OK:
+            self.config = cfg
+        self._send("GateConfigAck", GateConfigAck(status, self.config).encode())
+
+    async def _on_control(self, data: bytes) -> None:
+        ctl = Control.decode(data)
+        if ctl.command == Command.STOP:
+            if self._burst is not None:
+                self._burst.cancel()
+        elif ctl.command == Command.ACQUIRE:
+            if self._burst is None or self._burst.done():
+                self._burst = asyncio.create_task(self._fire(ctl.count))
+        elif ctl.command == Command.SEND_ASCAN and self.last_scan is not None:
+            counts, t0 = self.last_scan
+            # At most ASCAN_SAMPLES around the peak: an ISO-TP frame holds 4095 bytes.
+            i = int(np.argmax(np.abs(counts)))
+            lo = max(0, min(i - ASCAN_SAMPLES // 2, len(counts) - ASCAN_SAMPLES))
+            counts = counts[lo : lo + ASCAN_SAMPLES]
+            t0 = t0 + lo * 1e9 / SAMPLE_RATE_HZ
+            payload = struct.pack("<IHf", self.counter, len(counts), t0) + counts.astype(
+                "<i2").tobytes()
+            assert self._isotp is not None
+            self._isotp.send(payload)
+
+    def pulse(self) -> GateResult:
+        """One pulse: the echo of the world as it is now, gated."""
+        w = self.world
+        geo = echo_geometry(w.robot, w.truth.mount, w.truth.block, w.true_joints_rad())
+        cfg = self.config
+        acc = None
+        for _ in range(cfg.averaging):
+            counts, t0 = a_scan(geo, self.probe, w.truth.water_temperature_c,
+                                float(w.pulser["GN"]), float(w.pulser["EN"]), cfg.start_ns,
+                                cfg.width_ns, w.rng)
+            acc = counts if acc is None else acc + counts
+        assert acc is not None
+        counts = np.round(acc / cfg.averaging)
+        self.last_scan = (counts, t0)
+        amp, tof, found, sat = gate(counts, t0, cfg.threshold_pct)
+        status = (GateStatus.SATURATED if sat else GateStatus.ECHO) if found else GateStatus.NO_ECHO
+        self.counter = (self.counter + 1) & 0xFFFF
+        self.pulses += 1
+        return GateResult(self.counter, min(amp, 102.375), tof, status)
+
+    async def _fire(self, count: int) -> None:
+        prf = float(self.world.pulser["PR"])
+        for i in range(count):
+            self._send("GateResult", self.pulse().encode())
+            await self.world.clock.sleep(1.0 / prf)
+            if i % 32 == 31:
+                await asyncio.sleep(0)
