@@ -16,7 +16,10 @@ import asyncio
 import contextlib
 import logging
 import struct
+import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -87,17 +90,43 @@ class BusCounters:
 
 
 class _Handoff(can.Listener):
-    """Runs in the Notifier's thread: hand every frame to the loop, do nothing else."""
+    """Runs in the Notifier's thread: hand frames to the loop, do nothing else.
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue[can.Message]) -> None:
+    Frames go into a deque; the loop is woken only when it is not already due to drain
+    it, and drains BATCH_S after the first frame of a batch, so a saturated bus costs a
+    wake-up every BATCH_S (about 16 frames at 8,000 frames/s), not one per frame.
+    """
+
+    BATCH_S = 0.002
+
+    def __init__(self, loop: asyncio.AbstractEventLoop,
+                 drain: Callable[[list[can.Message | Exception]], None]) -> None:
         self.loop = loop
-        self.queue = queue
+        self.drain = drain
+        self.pending: deque[can.Message | Exception] = deque()
+        self._scheduled = False
+        self._lock = threading.Lock()
+
+    def _push(self, item: can.Message | Exception) -> None:
+        with self._lock:
+            self.pending.append(item)
+            if self._scheduled:
+                return
+            self._scheduled = True
+        self.loop.call_soon_threadsafe(self.loop.call_later, self.BATCH_S, self._run)
+
+    def _run(self) -> None:
+        with self._lock:
+            items = list(self.pending)
+            self.pending.clear()
+            self._scheduled = False
+        self.drain(items)
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.loop.call_soon_threadsafe(self.queue.put_nowait, msg)
+        self._push(msg)
 
     def on_error(self, exc: Exception) -> None:
-        self.loop.call_soon_threadsafe(self.queue.put_nowait, exc)  # type: ignore[arg-type]
+        self._push(exc)
 
 
 class Digitizer:
@@ -108,12 +137,9 @@ class Digitizer:
         self.bus = bus
         self.counters = BusCounters()
         self._notifier: can.Notifier | None = None
-        self._queue: asyncio.Queue[can.Message] = asyncio.Queue()
-        self._task: asyncio.Task[None] | None = None
         self._results: asyncio.Queue[GateResult] = asyncio.Queue()
         self._acks: asyncio.Queue[GateConfigAck] = asyncio.Queue()
         self._last_counter: int | None = None
-        self._isotp: isotp.NotifierBasedCanStack | None = None
         self._gate_id = frame_id("GateResult")
         self._ack_id = frame_id("GateConfigAck")
 
@@ -129,24 +155,10 @@ class Digitizer:
             except (can.CanError, OSError, ValueError) as exc:
                 raise DigitizerError(f"{self.where}: cannot open the bus: {exc}") from None
         loop = asyncio.get_running_loop()
-        self._notifier = can.Notifier(self.bus, [_Handoff(loop, self._queue)], timeout=0.1,
+        self._notifier = can.Notifier(self.bus, [_Handoff(loop, self._drain)], timeout=0.1,
                                       loop=loop)
-        self._isotp = isotp.NotifierBasedCanStack(
-            self.bus, self._notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=ISOTP_TX_ID,
-                                  rxid=ISOTP_RX_ID),
-            params={"blocking_send": False, "tx_data_min_length": 8},
-        )
-        self._isotp.start()
-        self._task = asyncio.create_task(self._dispatch())
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        if self._isotp is not None:
-            self._isotp.stop()
         if self._notifier is not None:
             # Notifier.stop() joins its thread for up to its timeout (1 s): off the loop.
             await asyncio.to_thread(self._notifier.stop)
@@ -154,9 +166,8 @@ class Digitizer:
             self.bus.shutdown()
 
     # ------------------------------------------------------------ frames
-    async def _dispatch(self) -> None:
-        while True:
-            item = await self._queue.get()
+    def _drain(self, items: list[can.Message | Exception]) -> None:
+        for item in items:
             if isinstance(item, Exception):
                 self.counters.bus_errors.append(str(item))
                 log.warning("%s: bus error: %s", self.where, item)
@@ -259,9 +270,21 @@ class Digitizer:
 
     async def read_ascan(self, timeout_s: float = 2.0) -> tuple[int, float, Array]:
         """The last A-scan: (pulse counter, time of its first sample in ns, samples)."""
-        assert self._isotp is not None
-        self._send("Control", Control(Command.SEND_ASCAN).encode())
-        payload = await asyncio.to_thread(self._isotp.recv, True, timeout_s)
+        assert self.bus is not None and self._notifier is not None
+        # The ISO-TP stack listens only while an A-scan is read: its threads see every
+        # frame on the bus, which would cost the gate-result reader a tenth of a core.
+        stack = isotp.NotifierBasedCanStack(
+            self.bus, self._notifier,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=ISOTP_TX_ID,
+                                  rxid=ISOTP_RX_ID),
+            params={"blocking_send": False, "tx_data_min_length": 8},
+        )
+        stack.start()
+        try:
+            self._send("Control", Control(Command.SEND_ASCAN).encode())
+            payload = await asyncio.to_thread(stack.recv, True, timeout_s)
+        finally:
+            await asyncio.to_thread(stack.stop)
         if payload is None:
             raise DigitizerTimeoutError(f"{self.where}: no A-scan within {timeout_s} s")
         counter, n, t0 = struct.unpack_from("<IHf", payload)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import IntEnum
-from functools import lru_cache
+from functools import cache, lru_cache
 
 import cantools
 
@@ -47,16 +47,21 @@ def database() -> cantools.database.can.Database:
     return db
 
 
-def _decode(name: str, data: bytes) -> dict[str, float]:
+@cache
+def message(name: str) -> cantools.database.can.Message:
+    return database().get_message_by_name(name)
+
+
+def _decode(name: str, data: bytes) -> Mapping[str, float]:
     """Signals of one frame as plain numbers (choices raw, scaling applied)."""
-    d = database().get_message_by_name(name).decode(data, decode_choices=False, scaling=True)
+    d = message(name).decode(data, decode_choices=False, scaling=True)
     if not isinstance(d, Mapping):
         raise ValueError(f"{name}: not a plain message")
-    return {k: float(v) for k, v in d.items() if isinstance(v, int | float)}
+    return d  # type: ignore[return-value]  # numbers only, with decode_choices=False
 
 
 def frame_id(name: str) -> int:
-    return int(database().get_message_by_name(name).frame_id)
+    return int(message(name).frame_id)
 
 
 @dataclass(frozen=True)
@@ -67,7 +72,7 @@ class GateResult:
     status: GateStatus
 
     def encode(self) -> bytes:
-        m = database().get_message_by_name("GateResult")
+        m = message("GateResult")
         return bytes(m.encode({"PulseCounter": self.pulse_counter,
                                "Amplitude": self.amplitude_pct,
                                "TimeOfFlight": self.time_of_flight_ns,
@@ -88,7 +93,7 @@ class GateConfig:
     averaging: int
 
     def encode(self) -> bytes:
-        m = database().get_message_by_name("GateConfig")
+        m = message("GateConfig")
         return bytes(m.encode({"GateStart": self.start_ns, "GateWidth": self.width_ns,
                                "Threshold": self.threshold_pct, "Averaging": self.averaging}))
 
@@ -105,7 +110,7 @@ class GateConfigAck:
     applied: GateConfig
 
     def encode(self) -> bytes:
-        m = database().get_message_by_name("GateConfigAck")
+        m = message("GateConfigAck")
         a = self.applied
         return bytes(m.encode({"AckStatus": int(self.status), "AppliedGateStart": a.start_ns,
                                "AppliedGateWidth": a.width_ns,
@@ -126,7 +131,7 @@ class Control:
     count: int = 0
 
     def encode(self) -> bytes:
-        m = database().get_message_by_name("Control")
+        m = message("Control")
         return bytes(m.encode({"Command": int(self.command), "Count": self.count}))
 
     @classmethod
