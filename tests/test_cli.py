@@ -112,3 +112,42 @@ def test_first_order_demo_runs_the_paper_method() -> None:
     assert out["method"] == "first-order" and out["n_observations"] == 9
     assert 0.2 < err[1] < 0.3  # the paper's chord bias on joint 2 (step/2)
     assert out["verification"]["after_max_mm"] < out["verification"]["before_max_mm"]
+
+
+def test_sim_process_serves_real_clients(robot) -> None:  # type: ignore[no-untyped-def]
+    """`uscald sim` as a developer runs it: endpoints on one JSON line, real clients work,
+    SIGINT ends it cleanly."""
+    import asyncio
+    import signal
+
+    from uscald.devices.controller import ControllerSettings, StaubliController
+    from uscald.devices.pulser import PulserReceiver, PulserSettings
+
+    p = subprocess.Popen([sys.executable, "-m", "uscald", "sim", "--seed", "4", "--offsets",
+                          "1,2,3,4,5,6"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        assert p.stdout is not None
+        ends = json.loads(p.stdout.readline())
+
+        async def use() -> tuple[np.ndarray, str]:
+            c = StaubliController(robot, ControllerSettings(
+                motion_port=ends["controller"]["motion_port"],
+                state_port=ends["controller"]["state_port"]))
+            await c.connect()
+            q = await c.read_joints()
+            await c.move_joints(q + 0.5, 10.0)
+            moved = await c.read_joints() - q
+            await c.close()
+            pr = PulserReceiver(PulserSettings(ends["pulser"]["url"]))
+            await pr.open()
+            gain = await pr.set("GN", 26.5)
+            await pr.close()
+            return moved, gain
+
+        moved, gain = asyncio.run(use())
+        assert np.allclose(moved, 0.5, atol=1e-9) and gain == "26.5"
+    finally:
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=10) == 0
+        assert p.stderr is not None and "Traceback" not in p.stderr.read()

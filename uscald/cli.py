@@ -54,6 +54,16 @@ def _seed(text: str) -> int:
     return v
 
 
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{v} is not a port number (0..65535)")
+    return v
+
+
 def _offsets(text: str) -> tuple[float, ...]:
     parts = [p.strip() for p in text.split(",")]
     if len(parts) != 6:
@@ -91,6 +101,24 @@ def _build_parser() -> _Parser:
     demo.add_argument("--json", action="store_true", help="one JSON line on standard output")
     demo.add_argument("--save-observations", metavar="FILE", default=None,
                       help="write the measured observations to FILE (JSON) for `uscald solve`")
+
+    sim = sub.add_parser(
+        "sim", help="run the emulated controller and pulser-receiver",
+        description="Run the emulated cell's controller (simple_message on TCP) and "
+        "pulser-receiver (pyserial socket:// URL) on 127.0.0.1 until interrupted; print "
+        "their endpoints as one JSON line. The digitizer's python-can virtual bus lives "
+        "in this process only.",
+    )
+    sim.add_argument("--controller-port", type=_port, default=0, help="motion port (0: any)")
+    sim.add_argument("--state-port", type=_port, default=0, help="state port (0: any)")
+    sim.add_argument("--pulser-port", type=_port, default=0, help="pulser TCP port (0: any)")
+    sim.add_argument("--seed", type=_seed, default=0, help="seed of the hidden truth")
+    sim.add_argument("--offsets", type=_offsets, default=None, metavar="A,B,C,D,E,F",
+                     help="the arm's true joint offsets, deg (default: drawn from the seed)")
+    sim.add_argument("--noise", choices=("none", "realistic"), default="realistic")
+    sim.add_argument("--cell", default="demo_cell", help="cell config name or file")
+    sim.add_argument("--real-time", action="store_true",
+                     help="move in real time (default: modelled time, as fast as possible)")
 
     solve = sub.add_parser(
         "solve", help="identify the joint offsets from an observation file",
@@ -155,6 +183,37 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from uscald.config import load_cell
+    from uscald.sim.cell import EmulatedCell
+
+    cell = load_cell(args.cell)
+    robot = load_robot(cell.robot)
+    offsets = None if args.offsets is None else np.array(args.offsets)
+
+    async def run() -> None:
+        emu = EmulatedCell(robot, cell, args.seed, offsets_deg=offsets, noise=args.noise,
+                           time_scale=1.0 if args.real_time else 0.0)
+        try:
+            ends = await emu.start(args.controller_port, args.state_port, args.pulser_port)
+        except OSError as exc:
+            raise UscaldError(f"cannot listen: {exc.strerror or exc}") from None
+        print(json.dumps({**ends.as_dict(), "seed": args.seed,
+                          "time_scale": emu.world.clock.time_scale}), flush=True)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await stop.wait()
+        await emu.close()
+
+    asyncio.run(run())
+    return 0
+
+
 def _cmd_solve(args: argparse.Namespace) -> int:
     from uscald.config import load_cell
     from uscald.identification.exact import identify
@@ -188,6 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_fk(args)
         if args.command == "solve":
             return _cmd_solve(args)
+        if args.command == "sim":
+            return _cmd_sim(args)
         return _cmd_demo(args)
     except SystemExit as exc:  # --help, --version
         return int(exc.code or 0)

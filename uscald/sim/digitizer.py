@@ -47,6 +47,7 @@ class DigitizerEmulator:
                                  averaging=1)
         self.counter = 0
         self.pulses = 0
+        self.bad_frames = 0
         self.last_scan: tuple[np.ndarray, float] | None = None
         self._burst: asyncio.Task[None] | None = None
         self._reader = can.AsyncBufferedReader()
@@ -88,6 +89,7 @@ class DigitizerEmulator:
             try:
                 await handler(bytes(msg.data))
             except (ValueError, KeyError, cantools.database.DecodeError) as exc:
+                self.bad_frames += 1
                 log.warning("digitizer: bad frame 0x%x %s: %s", msg.arbitration_id,
                             bytes(msg.data).hex(), exc)
 
