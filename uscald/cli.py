@@ -120,6 +120,16 @@ def _build_parser() -> _Parser:
     sim.add_argument("--real-time", action="store_true",
                      help="move in real time (default: modelled time, as fast as possible)")
 
+    corr = sub.add_parser(
+        "correction", help="show the controller's joint correction",
+        description="Read the joint correction held by uscald's VAL3 application and print "
+        "the values for the controller's own zero adjustment.",
+    )
+    corr.add_argument("--host", default="127.0.0.1", help="controller address")
+    corr.add_argument("--motion-port", type=_port, default=11000)
+    corr.add_argument("--state-port", type=_port, default=11002)
+    corr.add_argument("--json", action="store_true", help="one JSON line on standard output")
+
     solve = sub.add_parser(
         "solve", help="identify the joint offsets from an observation file",
         description="Exact identification from recorded observations (JSON, as written by "
@@ -214,6 +224,38 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_correction(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from uscald.devices.controller import (
+        ControllerSettings,
+        StaubliController,
+        zero_adjustment_lines,
+    )
+
+    async def read() -> object:
+        c = StaubliController(load_robot(), ControllerSettings(
+            host=args.host, motion_port=args.motion_port, state_port=args.state_port,
+            reconnect_window_s=1.0))
+        await c.connect()
+        try:
+            return await c.read_correction()
+        finally:
+            await c.close()
+
+    corr = asyncio.run(read())
+    from uscald.devices.controller import Correction
+
+    assert isinstance(corr, Correction)
+    if args.json:
+        print(json.dumps({"version": corr.version, "checksum": corr.checksum,
+                          "persisted_version": corr.persisted_version,
+                          "correction_deg": list(corr.values_deg)}))
+    else:
+        print("\n".join(zero_adjustment_lines(corr)))
+    return 0
+
+
 def _cmd_solve(args: argparse.Namespace) -> int:
     from uscald.config import load_cell
     from uscald.identification.exact import identify
@@ -249,6 +291,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_solve(args)
         if args.command == "sim":
             return _cmd_sim(args)
+        if args.command == "correction":
+            return _cmd_correction(args)
         return _cmd_demo(args)
     except SystemExit as exc:  # --help, --version
         return int(exc.code or 0)

@@ -76,6 +76,18 @@ class Correction:
     values_deg: tuple[float, ...]
 
 
+def zero_adjustment_lines(c: Correction) -> list[str]:
+    """For the service engineer: what the controller's own zero adjustment must take for
+    the correction to live in the arm's calibration instead of the VAL3 application."""
+    lines = [f"joint correction version {c.version} (persisted: version {c.persisted_version}),"
+             f" checksum {c.checksum & 0xFFFFFFFF:08x}"]
+    for j, v in enumerate(c.values_deg):
+        lines.append(f"  J{j + 1}: reading must change by {v:+.5f} deg "
+                     "(enter in the controller's zero adjustment of this joint)")
+    lines.append("after entering them, write a zero correction so that it is not applied twice")
+    return lines
+
+
 @dataclass(frozen=True)
 class CorrectionWrite:
     previous: Correction
