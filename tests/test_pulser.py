@@ -105,3 +105,30 @@ async def test_garbled_replies_are_counted_and_never_accepted(rig) -> None:  # t
     assert client.bad_replies > 0
     assert await client.query("GN") == "25.0"
     assert ok < 20
+
+
+async def test_over_a_raw_pty(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The emulator on a pseudo-terminal, as on a serial device path: it sets the slave
+    raw, so the CR that ends each line arrives as CR."""
+    import termios
+
+    world = CellWorld.build(robot, cell, seed=0)
+    emu = PulserEmulator(world)
+    path = await emu.start_pty()
+    assert emu._pty is not None
+    attrs = termios.tcgetattr(emu._pty[1])
+    assert not attrs[0] & termios.ICRNL and not attrs[3] & termios.ICANON
+    client = PulserReceiver(PulserSettings(path, timeout_s=0.5))
+    try:
+        assert (await client.open()).startswith("uscald")
+        assert await client.set("PR", 2500) == "2500"
+    finally:
+        await client.close()
+        await emu.close()
+
+
+async def test_split_bytes_reassembled(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    flaky.faults.split = True
+    assert await client.set("LP", 20) == "20"

@@ -9,6 +9,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
+import tty
 
 from uscald.protocols.pulser_ascii import (
     ERR_SYNTAX,
@@ -32,6 +34,7 @@ class PulserEmulator:
         self.errors = 0
         self._server: asyncio.Server | None = None
         self._handlers: set[asyncio.Task[object]] = set()
+        self._pty: tuple[int, int] | None = None
 
     @property
     def url(self) -> str:
@@ -42,7 +45,40 @@ class PulserEmulator:
         self._server = await asyncio.start_server(self._client, self.host, port)
         return self.url
 
+    async def start_pty(self) -> str:
+        """Serve on a pseudo-terminal instead; returns the slave's path for pyserial.
+
+        The slave is put in raw mode here: a cooked pty turns the CR that ends every
+        line into LF and echoes input back, which no real RS-232 port does.
+        """
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        self._pty = (master, slave)
+        os.set_blocking(master, False)
+        loop = asyncio.get_running_loop()
+        buf = bytearray()
+
+        def readable() -> None:
+            try:
+                data = os.read(master, 256)
+            except OSError:
+                return
+            buf.extend(data)
+            while b"\r" in buf:
+                i = buf.index(b"\r")
+                raw = bytes(buf[:i]).lstrip(b"\n")
+                del buf[: i + 1]
+                os.write(master, self.answer(raw).encode("ascii") + b"\r")
+
+        loop.add_reader(master, readable)
+        return os.ttyname(slave)
+
     async def close(self) -> None:
+        if self._pty is not None:
+            asyncio.get_running_loop().remove_reader(self._pty[0])
+            for fd in self._pty:
+                os.close(fd)
+            self._pty = None
         if self._server is not None:
             self._server.close()
         for t in list(self._handlers):
