@@ -152,6 +152,19 @@ async def test_bus_off_goes_quiet_and_the_watchdog_says_so(rig) -> None:  # type
     with pytest.raises(DigitizerQuietError, match=r"bus quiet for 0.3 s after 0 of 10"):
         await client.acquire(10)
     assert time.monotonic() - t0 < 1.0
+    relay.bus_off = False  # the bus recovers: the next burst works
+    assert len((await client.acquire(10)).results) == 10
+
+
+async def test_no_frame_lost_in_a_long_burst(rig) -> None:  # type: ignore[no-untyped-def]
+    """The hand-off from the Notifier's thread is a plain callback batching into the
+    loop (no coroutine listener whose task could be collected): every frame arrives."""
+    from uscald.devices.digitizer import _Handoff
+
+    world, emu, client, relay = rig
+    assert not asyncio.iscoroutinefunction(_Handoff.on_message_received)
+    burst = await client.acquire(3000)
+    assert len(burst.results) == 3000 and burst.missing == 0
 
 
 async def test_garbage_frames_are_counted_and_survived(rig) -> None:  # type: ignore[no-untyped-def]
