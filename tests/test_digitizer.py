@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from fakes.faulty_can import FaultyCanRelay
 
-from uscald.acoustics import sound_speed_water_m_s
+from uscald.acoustics import water_path_mm
 from uscald.devices.digitizer import (
     Digitizer,
     DigitizerBusError,
@@ -86,8 +86,8 @@ async def test_burst_measures_the_water_path(rig) -> None:  # type: ignore[no-un
     geo = echo_geometry(world.robot, world.truth.mount, world.truth.block,
                         world.true_joints_rad())
     assert geo is not None
-    c = sound_speed_water_m_s(world.truth.water_temperature_c) * 1e3  # mm/s
-    L = np.array([r.time_of_flight_ns for r in burst.results]) * 1e-9 * c / 2
+    tof_s = np.array([r.time_of_flight_ns for r in burst.results]) * 1e-9
+    L = water_path_mm(tof_s, world.truth.water_temperature_c)
     # 40 dB SNR and 0.3 ns of jitter: a few micrometres per pulse, no bias
     assert abs(L.mean() - geo.water_path_mm) < 0.003  # mm
     assert L.std() < 0.01
