@@ -225,10 +225,9 @@ async def test_correction_write_cut_is_never_half_done(robot, cell) -> None:  # 
             write = asyncio.create_task(client.write_correction(np.array(new)))
             await asyncio.sleep(delay)
             px.cut()
-            with pytest.raises((RobotConnectionError, RobotTimeoutError)):
+            # a cut after the write's last reply leaves it done; any earlier, it fails
+            with contextlib.suppress(RobotConnectionError, RobotTimeoutError):
                 await write
-        except AssertionError:
-            raise
         finally:
             px.faults.delay_s = 0.0
             c = await client.read_correction()

@@ -122,11 +122,12 @@ async def test_ascan_over_isotp(rig) -> None:  # type: ignore[no-untyped-def]
 async def test_dropped_frames_are_counted_not_filled(rig) -> None:  # type: ignore[no-untyped-def]
     world, emu, client, relay = rig
     relay.drop_probability = 0.1
-    burst = await client.acquire(200)
-    assert burst.missing > 0
-    assert len(burst.results) + burst.missing == 200
-    assert burst.missing == relay.dropped or relay.dropped - burst.missing <= 1  # last one
-    assert len({r.pulse_counter for r in burst.results}) == len(burst.results)
+    for _ in range(5):  # some bursts lose their last frames too: counted all the same
+        dropped0 = relay.dropped
+        burst = await client.acquire(200)
+        assert len(burst.results) + burst.missing == 200
+        assert burst.missing == relay.dropped - dropped0 > 0
+        assert len({r.pulse_counter for r in burst.results}) == len(burst.results)
 
 
 async def test_repeated_counters_are_counted(rig) -> None:  # type: ignore[no-untyped-def]
@@ -149,7 +150,7 @@ async def test_bus_off_goes_quiet_and_the_watchdog_says_so(rig) -> None:  # type
     world, emu, client, relay = rig
     relay.go_bus_off()
     t0 = time.monotonic()
-    with pytest.raises(DigitizerQuietError, match=r"bus quiet for 0.3 s after 0 of 10"):
+    with pytest.raises(DigitizerQuietError, match=r"bus quiet for 0\.3 s after 0 of 10"):
         await client.acquire(10)
     assert time.monotonic() - t0 < 1.0
     relay.bus_off = False  # the bus recovers: the next burst works

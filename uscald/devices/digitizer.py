@@ -73,8 +73,9 @@ class DigitizerSettings:
 @dataclass
 class Burst:
     results: list[GateResult]
-    missing: int  # pulses whose GateResult never arrived (counter gaps)
+    missing: int  # pulses fired whose GateResult never arrived
     repeated: int  # counters seen again or out of order
+    quiet_tail: bool = False  # the burst ended in silence: its last frames were lost
 
 
 @dataclass
@@ -246,8 +247,13 @@ class Digitizer:
         return ack.applied
 
     async def acquire(self, count: int) -> Burst:
-        """Fire `count` pulses and collect their gate results. Lost frames are counted
-        (Burst.missing); a bus quiet for longer than the watchdog fails the burst."""
+        """Fire `count` pulses and collect their gate results.
+
+        Lost frames are counted, never filled in: inside the burst by the gaps of the
+        pulse counter, at its end by the count asked for (a burst whose last frames are
+        lost ends in silence: `quiet_tail`, and `missing` includes them). A burst in
+        which no frame at all arrives within the watchdog time fails.
+        """
         if not 0 < count <= 65535:
             raise DigitizerError(f"pulse count {count}: must be 1..65535")
         self._check_bus()
@@ -262,9 +268,15 @@ class Digitizer:
             except TimeoutError:
                 with contextlib.suppress(DigitizerError):
                     self._send("Control", Control(Command.STOP).encode())
-                raise DigitizerQuietError(
-                    f"{self.where}: bus quiet for {self.settings.watchdog_s} s after "
-                    f"{len(got)} of {count} gate results") from None
+                if not got:
+                    raise DigitizerQuietError(
+                        f"{self.where}: bus quiet for {self.settings.watchdog_s} s after "
+                        f"0 of {count} gate results") from None
+                tail = count - len(got) - (self.counters.missing - missing0)
+                self.counters.missing += tail
+                log.warning("%s: burst ended quiet, last %d of %d gate results lost",
+                            self.where, tail, count)
+                return Burst(got, count - len(got), self.counters.repeated - repeated0, True)
             self._check_bus()
         return Burst(got, self.counters.missing - missing0, self.counters.repeated - repeated0)
 
