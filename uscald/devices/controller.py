@@ -132,9 +132,15 @@ class StaubliController:
         try:
             r, w = await open_with_retry(s.host, s.motion_port, s.connect_timeout_s,
                                          s.reconnect_window_s, s.backoff)
-            sr, sw = await open_stream(s.host, s.state_port, s.connect_timeout_s)
         except (ConnectionError, TimeoutError) as exc:
             raise RobotConnectionError(f"{self.where}: cannot connect: {exc}") from None
+        try:
+            sr, sw = await open_stream(s.host, s.state_port, s.connect_timeout_s)
+        except (ConnectionError, TimeoutError) as exc:
+            w.close()
+            raise RobotConnectionError(
+                f"controller {s.host}:{s.state_port} (state port): cannot connect: {exc}"
+            ) from None
         self._writer, self._state_writer = w, sw
         self.counters.connects += 1
         self._tasks = [asyncio.create_task(self._read_motion(r)),
