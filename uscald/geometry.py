@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from uscald.kinematics import Array, rotvec_to_matrix, unit
+from uscald.kinematics import Array, rotvec_to_matrix, unit, xyz_rotation
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 COAXIAL_TOLERANCE = 1e-6
@@ -95,13 +95,7 @@ class TransducerMount:
 def tilt_matrix(tilt_rad: Array) -> Array:
     """The block's small rotation from its nominal orientation: Rx(tx) Ry(ty) Rz(tz)
     about base axes (so that each angle has an exact, simple derivative)."""
-    tx, ty, tz = (float(v) for v in tilt_rad)
-    out: Array = (
-        rotvec_to_matrix(np.array([tx, 0.0, 0.0]))
-        @ rotvec_to_matrix(np.array([0.0, ty, 0.0]))
-        @ rotvec_to_matrix(np.array([0.0, 0.0, tz]))
-    )
-    return out
+    return xyz_rotation(tilt_rad)
 
 
 def tilt_rates(tilt_rad: Array) -> Array:

@@ -220,6 +220,16 @@ def rotvec_to_matrix(rotvec: Array) -> Array:
     return m
 
 
+def xyz_rotation(angles_rad: Array) -> Array:
+    """Rx(a) Ry(b) Rz(c): successive rotations about x, then the new y, then the new z
+    (VAL3's trsf convention, and the block tilt's)."""
+    a, b, c = (float(v) for v in angles_rad)
+    out: Array = (rotvec_to_matrix(np.array([a, 0.0, 0.0]))
+                  @ rotvec_to_matrix(np.array([0.0, b, 0.0]))
+                  @ rotvec_to_matrix(np.array([0.0, 0.0, c])))
+    return out
+
+
 def unit(v: Array) -> Array:
     v = np.asarray(v, dtype=float)
     n = np.linalg.norm(v, axis=-1, keepdims=True)

@@ -18,7 +18,7 @@ import struct
 
 import numpy as np
 
-from uscald.kinematics import Array, rotvec_to_matrix
+from uscald.kinematics import Array, xyz_rotation
 from uscald.motion_time import SETTLE_S, move_duration_s, profile_fraction
 from uscald.protocols.simple_message import (
     LAYOUTS,
@@ -270,10 +270,8 @@ class ControllerEmulator:
         robot = self.world.robot
         q = np.radians(self.reported_deg())
         F = robot.flange(q)
-        R = (rotvec_to_matrix(np.array([r[0], 0, 0])) @ rotvec_to_matrix(np.array([0, r[1], 0]))
-             @ rotvec_to_matrix(np.array([0, 0, r[2]])))
         Rel = np.eye(4)
-        Rel[:3, :3] = R
+        Rel[:3, :3] = xyz_rotation(r)
         target = F @ self.tool @ Rel @ np.linalg.inv(self.tool)
         q_new, ok = robot.inverse(target, q)
         if not ok or np.max(np.abs(q_new - q)) > math.radians(90):
@@ -333,9 +331,7 @@ class ControllerEmulator:
             return Result.BAD_REQUEST, ()
         r = np.radians(v[3:])
         T = np.eye(4)
-        T[:3, :3] = (rotvec_to_matrix(np.array([r[0], 0, 0]))
-                     @ rotvec_to_matrix(np.array([0, r[1], 0]))
-                     @ rotvec_to_matrix(np.array([0, 0, r[2]])))
+        T[:3, :3] = xyz_rotation(r)
         T[:3, 3] = v[:3]
         self.tool = T
         return Result.OK, ()
