@@ -265,3 +265,26 @@ def test_reply_layouts_match_the_spec_sizes() -> None:
     for mt, (req, rep) in LAYOUTS.items():
         assert (req.size, rep.size) == spec[mt.name], mt.name
     assert struct.calcsize("<i10f") == 44
+
+
+async def test_rotate_tool_turns_about_the_tool_origin(link, robot) -> None:  # type: ignore[no-untyped-def]
+    """ROTATE_TOOL: the tool frame turns by Rx Ry Rz about its own origin, which stays."""
+    from uscald.kinematics import xyz_rotation
+
+    world, emu, client = link
+    await client.set_tool(np.array([30.0, 0.0, 120.0]), np.array([0.0, 90.0, 0.0]))
+
+    def tool_pose(q_deg: np.ndarray) -> np.ndarray:
+        T = robot.flange(np.radians(q_deg))
+        tool = np.eye(4)
+        tool[:3, :3] = xyz_rotation(np.radians([0.0, 90.0, 0.0]))
+        tool[:3, 3] = [30.0, 0.0, 120.0]
+        return T @ tool
+
+    before = tool_pose(await client.read_joints())
+    after = tool_pose(await client.rotate_tool(2.0, -1.5, 0.5, 20.0))
+    assert np.allclose(after[:3, 3], before[:3, 3], atol=1e-6)
+    want = before[:3, :3] @ xyz_rotation(np.radians([2.0, -1.5, 0.5]))
+    assert np.allclose(after[:3, :3], want, atol=1e-9)
+    with pytest.raises(MotionLimitError, match="more than 10 deg"):
+        await client.rotate_tool(12.0, 0.0, 0.0, 20.0)
