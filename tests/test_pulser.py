@@ -132,3 +132,16 @@ async def test_split_bytes_reassembled(rig) -> None:  # type: ignore[no-untyped-
     await client.open()
     flaky.faults.split = True
     assert await client.set("LP", 20) == "20"
+
+
+async def test_link_cut_then_reopened(rig) -> None:  # type: ignore[no-untyped-def]
+    """The line is cut (socket:// gone): the call fails naming the port, the next one
+    reopens the port and works."""
+    world, emu, flaky, client = rig
+    await client.open()
+    flaky.cut()
+    with pytest.raises(PulserError, match=r"pulser-receiver socket://127.0.0.1:\d+: "):
+        for _ in range(3):  # the first write may still land in the socket's buffer
+            await client.query("GN")
+    assert await client.set("GN", 21.5) == "21.5"
+    assert client.reopens == 1

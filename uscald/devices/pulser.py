@@ -66,6 +66,8 @@ class PulserReceiver:
         self._port: serial.Serial | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pulser")
         self.bad_replies = 0
+        self.reopens = 0
+        self._opened = False
 
     @property
     def where(self) -> str:
@@ -74,10 +76,12 @@ class PulserReceiver:
     async def open(self) -> str:
         """Open the port and return the identity line."""
         await self._run(self._open_blocking)
+        self._opened = True
         ident = await self.transact("ID?", _identity)
         return ident[3:]
 
     async def close(self) -> None:
+        self._opened = False
         await self._run(self._close_blocking)
         self._pool.shutdown(wait=False)
 
@@ -100,15 +104,19 @@ class PulserReceiver:
 
     def _transact_blocking(self, line: str) -> str:
         if self._port is None:
-            raise PulserError(f"{self.where}: not open")
+            if not self._opened:
+                raise PulserError(f"{self.where}: not open")
+            self._open_blocking()  # the link was lost: reopen it (a cable, a socket://)
+            self.reopens += 1
         if len(line) > MAX_LINE:
             raise PulserError(f"{self.where}: command {line!r} longer than {MAX_LINE} characters")
         try:
             self._port.reset_input_buffer()  # a late reply to an earlier line is not ours
             self._port.write(line.encode("ascii") + b"\r")
             raw: bytes = self._port.read_until(b"\r", size=4 * MAX_LINE)
-        except serial.SerialException as exc:
-            raise PulserError(f"{self.where}: {line!r}: {exc}") from None
+        except (serial.SerialException, OSError) as exc:
+            self._close_blocking()  # reopened by the next call
+            raise PulserError(f"{self.where}: {line!r}: link lost: {exc}") from None
         if not raw.endswith(b"\r"):
             raise PulserTimeoutError(
                 f"{self.where}: no reply to {line!r} within {self.settings.timeout_s} s"
