@@ -108,12 +108,14 @@ class PulserReceiver:
                 raise PulserError(f"{self.where}: not open")
             self._open_blocking()  # the link was lost: reopen it (a cable, a socket://)
             self.reopens += 1
+        port = self._port
+        assert port is not None  # _open_blocking raises rather than leave it None
         if len(line) > MAX_LINE:
             raise PulserError(f"{self.where}: command {line!r} longer than {MAX_LINE} characters")
         try:
-            self._port.reset_input_buffer()  # a late reply to an earlier line is not ours
-            self._port.write(line.encode("ascii") + b"\r")
-            raw: bytes = self._port.read_until(b"\r", size=4 * MAX_LINE)
+            port.reset_input_buffer()  # a late reply to an earlier line is not ours
+            port.write(line.encode("ascii") + b"\r")
+            raw: bytes = port.read_until(b"\r", size=4 * MAX_LINE)
         except (serial.SerialException, OSError) as exc:
             self._close_blocking()  # reopened by the next call
             raise PulserError(f"{self.where}: {line!r}: link lost: {exc}") from None
