@@ -159,11 +159,7 @@ def plan_poses(
         for o in [*taught, *measured]
     ]
     allp = fixed + cands
-    obs = ObservationSet(
-        np.array([p.joints_deg for p in allp]),
-        np.array([p.face for p in allp]),
-        np.array([p.predicted_water_path_mm for p in allp]),
-    )
+    obs = _as_observations(allp)
     model = build_model(robot, mount, block, obs, options)
     x0 = model.initial_guess()
     x0[:6] = prior
@@ -209,6 +205,15 @@ def plan_poses(
     return PosePlan(order, float(np.linalg.slogdet(M)[1]), o1, cond, len(cands))
 
 
+def _as_observations(poses: list[PlannedPose]) -> ObservationSet:
+    """Planned poses as the observations they are predicted to give."""
+    return ObservationSet(
+        np.array([p.joints_deg for p in poses]),
+        np.array([p.face for p in poses]),
+        np.array([p.predicted_water_path_mm for p in poses]),
+    )
+
+
 def _gain(rows: Array, M: Array, ridge: float) -> Array:
     """log det(M + Jc^T Jc) - log det M = log det(I3 + Jc M^-1 Jc^T), for every candidate."""
     Minv = np.linalg.inv(M + ridge * np.eye(M.shape[0]))
@@ -236,12 +241,8 @@ def information_log_det(
     options: IdentificationOptions | None = None,
 ) -> float:
     """The D-criterion of any pose set (to compare a plan against, say, random poses)."""
-    obs = ObservationSet(
-        np.array([p.joints_deg for p in poses]),
-        np.array([p.face for p in poses]),
-        np.array([p.predicted_water_path_mm for p in poses]),
-    )
-    model = build_model(robot, mount, block, obs, options or IdentificationOptions())
+    model = build_model(robot, mount, block, _as_observations(poses),
+                        options or IdentificationOptions())
     _, J = model.evaluate(model.initial_guess())
     assert J is not None
     return float(np.linalg.slogdet(J.T @ J)[1])

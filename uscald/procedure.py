@@ -14,7 +14,7 @@ real devices through the same calls later.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from uscald.errors import NoEchoError
@@ -97,7 +97,7 @@ def calibrate(
 
     coarse_plan = plan_poses(
         robot, mount, block, taught,
-        PlanSettings(**{**settings.coarse.__dict__, "seed": settings.seed}), options,
+        replace(settings.coarse, seed=settings.seed), options,
     )
     say(f"coarse: measuring {len(coarse_plan.poses)} poses")
     got, missed = _measure(source, [(p.joints_deg, p.face) for p in coarse_plan.poses], miss_types)
@@ -106,7 +106,7 @@ def calibrate(
 
     fine_plan = plan_poses(
         robot, mount, block, taught,
-        PlanSettings(**{**settings.fine.__dict__, "seed": settings.seed + 1}), options,
+        replace(settings.fine, seed=settings.seed + 1), options,
         measured=tuple(got), prior_offsets_deg=coarse.offsets_deg,
     )
     say(f"fine: measuring {len(fine_plan.poses)} poses")
