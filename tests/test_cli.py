@@ -72,16 +72,24 @@ def test_demo_json_noise_free() -> None:
     assert len(lines) == 1
     out = json.loads(lines[0])
     assert out["true_offsets_deg"] == [1, -2, 3, -4, 5, -1]
-    assert np.max(np.abs(np.subtract(out["estimated_offsets_deg"], out["true_offsets_deg"]))) < 1e-6
+    # Through the devices even without noise the search stops within its tolerance
+    # (refine_tolerance_deg, 0.004 deg): the offsets follow to a fraction of it.
+    assert np.max(np.abs(np.subtract(out["estimated_offsets_deg"], out["true_offsets_deg"]))) < 5e-4
+    assert out["search_error_deg"]["max"] < 0.005
     assert len(out["offset_sigma_deg"]) == 6
     assert out["verification"]["before_max_mm"] > 10.0
-    assert out["verification"]["after_max_mm"] < 1e-3
+    assert out["verification"]["after_max_mm"] < 5e-3
+    for key in ("robot_time_s", "moves", "pulses", "wall_time_s"):
+        assert out[key] > 0, key
+    assert out["search_precision_deg"] >= 0
+    assert out["moves"] >= out["n_observations"] and out["pulses"] >= out["moves"]
 
 
 def test_demo_is_reproducible_from_seed() -> None:
     a = json.loads(run("demo", "--json", "--seed", "5").stdout)
     b = json.loads(run("demo", "--json", "--seed", "5").stdout)
     c = json.loads(run("demo", "--json", "--seed", "6").stdout)
+    assert a.pop("wall_time_s") > 0 and b.pop("wall_time_s") > 0  # the one thing that varies
     assert a == b
     assert a["true_offsets_deg"] != c["true_offsets_deg"]
     assert all(abs(v) <= 5 for v in a["true_offsets_deg"])

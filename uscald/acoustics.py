@@ -26,3 +26,31 @@ def water_path_mm(time_of_flight_s: float | Array, temperature_c: float) -> floa
     c_mm_s = sound_speed_water_m_s(temperature_c) * 1e3
     out: float | Array = 0.5 * np.asarray(time_of_flight_s) * c_mm_s
     return out
+
+
+def sound_speed_newton_laplace_m_s(
+    heat_capacity_ratio: float, isothermal_bulk_modulus_pa: float, density_kg_m3: float
+) -> float:
+    """The paper's eq. (1): c = sqrt(gamma K_T / rho_L), the Newton-Laplace speed of sound
+    of a liquid from its heat-capacity ratio gamma = c_p / c_v, isothermal bulk modulus
+    K_T and density rho_L. For water at 20 degC (gamma 1.0069, K_T 2.179 GPa, rho 998.2
+    kg/m^3) it gives 1482.6 m/s, Marczak's 1482.4 within 0.02 %."""
+    for name, v in (("heat_capacity_ratio", heat_capacity_ratio),
+                    ("isothermal_bulk_modulus_pa", isothermal_bulk_modulus_pa),
+                    ("density_kg_m3", density_kg_m3)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} {v}: must be a positive finite number")
+    return float(np.sqrt(heat_capacity_ratio * isothermal_bulk_modulus_pa / density_kg_m3))
+
+
+def water_path_sigma_mm(
+    time_of_flight_s: float, tof_sigma_s: float, temperature_c: float, temperature_sigma_k: float
+) -> float:
+    """Standard deviation of `water_path_mm`: the timing's and the thermometer's, the
+    latter through dc/dT (about 3 m/s per K at 20 degC), independent."""
+    c = float(sound_speed_water_m_s(temperature_c))
+    dc_dT = (float(sound_speed_water_m_s(temperature_c + 0.01))
+             - float(sound_speed_water_m_s(temperature_c - 0.01))) / 0.02
+    d_time = 0.5 * c * 1e3 * tof_sigma_s
+    d_temp = 0.5 * time_of_flight_s * dc_dT * 1e3 * temperature_sigma_k
+    return float(np.hypot(d_time, d_temp))

@@ -21,6 +21,7 @@ from uscald import __version__
 from uscald.config import ConfigError, load_robot
 from uscald.errors import UscaldError
 from uscald.identification.observations import JOINT_NAMES
+from uscald.sim import UDP_MULTICAST_PORT
 
 EXIT_USAGE = 2
 
@@ -103,15 +104,17 @@ def _build_parser() -> _Parser:
                       help="write the measured observations to FILE (JSON) for `uscald solve`")
 
     sim = sub.add_parser(
-        "sim", help="run the emulated controller and pulser-receiver",
-        description="Run the emulated cell's controller (simple_message on TCP) and "
-        "pulser-receiver (pyserial socket:// URL) on 127.0.0.1 until interrupted; print "
-        "their endpoints as one JSON line. The digitizer's python-can virtual bus lives "
-        "in this process only.",
+        "sim", help="run the emulated cell's three devices",
+        description="Run the emulated cell's controller (simple_message on TCP), "
+        "pulser-receiver (pyserial socket:// URL) and digitizer (python-can "
+        "udp_multicast, reachable from any process on this machine) on 127.0.0.1 until "
+        "interrupted; print their endpoints as one JSON line.",
     )
     sim.add_argument("--controller-port", type=_port, default=0, help="motion port (0: any)")
     sim.add_argument("--state-port", type=_port, default=0, help="state port (0: any)")
     sim.add_argument("--pulser-port", type=_port, default=0, help="pulser TCP port (0: any)")
+    sim.add_argument("--can-port", type=_port, default=UDP_MULTICAST_PORT,
+                     help="udp_multicast port of the digitizer's bus (one per emulated cell)")
     sim.add_argument("--seed", type=_seed, default=0, help="seed of the hidden truth")
     sim.add_argument("--offsets", type=_offsets, default=None, metavar="A,B,C,D,E,F",
                      help="the arm's true joint offsets, deg (default: drawn from the seed)")
@@ -163,10 +166,30 @@ def _cmd_fk(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from uscald.calibration import ProgressEvent
     from uscald.demo import DemoRequest, run_demo
 
     req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell)
-    out = run_demo(req, progress=lambda m: print(f"uscald: {m}", file=sys.stderr))
+    # Progress on standard error: a bar where it is a terminal, a line per phase elsewhere.
+    bar = tqdm(total=1000, file=sys.stderr, unit="", leave=False, disable=None,
+               bar_format="{desc:<34.34}|{bar}| {percentage:3.0f}% [{elapsed}]")
+    phase = [""]
+
+    def event(e: ProgressEvent) -> None:
+        if e.phase != phase[0]:
+            phase[0] = e.phase
+            if bar.disable:
+                print(f"uscald: {e.phase}: {e.message}", file=sys.stderr)
+        bar.set_description_str(f"{e.phase}: {e.message}", refresh=False)
+        bar.update(max(0, round(1000 * e.fraction) - bar.n))
+
+    try:
+        out = run_demo(req, progress=lambda m: bar.write(f"uscald: {m}", file=sys.stderr),
+                       events=event)
+    finally:
+        bar.close()
     observations = out.pop("_observations")
     if args.save_observations:
         from uscald.records import save_observations
@@ -206,7 +229,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     async def run() -> None:
         emu = EmulatedCell(robot, cell, args.seed, offsets_deg=offsets, noise=args.noise,
-                           time_scale=1.0 if args.real_time else 0.0)
+                           time_scale=1.0 if args.real_time else 0.0,
+                           can_interface="udp_multicast", can_port=args.can_port)
         try:
             ends = await emu.start(args.controller_port, args.state_port, args.pulser_port)
         except OSError as exc:

@@ -11,7 +11,7 @@ import math
 import sys
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -146,6 +146,47 @@ class TeachPose(_Strict):
     joints_deg: Vec6
 
 
+class PulserConfig(_Strict):
+    """The pulser-receiver settings a calibration writes and verifies by read-back
+    (drivers/pulser/COMMANDS.md). `gain_db` sets the normal-incidence echo near
+    `expected_echo_pct`; the echo search raises it while it acquires."""
+
+    energy_uj: Literal[13, 26, 52, 104] = 26
+    damping_ohm: Literal[15, 17, 20, 25, 34, 50, 100, 500] = 50
+    prf_hz: Annotated[int, Field(ge=100, le=5000, multiple_of=100)] = 1000
+    gain_db: Annotated[float, Field(ge=-20.0, le=52.0, multiple_of=0.5)] = 20.0
+    high_pass_mhz: Literal[0, 1, 5] = 1
+    low_pass_mhz: Literal[3, 10, 20, 35] = 10
+    expected_echo_pct: Annotated[float, Field(gt=0, le=100)] = 60.0
+
+    def commands(self) -> dict[str, str | float | int]:
+        return {"EN": self.energy_uj, "DA": self.damping_ohm, "PR": self.prf_hz,
+                "GN": f"{self.gain_db:.1f}", "HP": self.high_pass_mhz,
+                "LP": self.low_pass_mhz, "TR": "INT"}
+
+
+class RunChecks(_Strict):
+    """What a calibration must satisfy before and after it solves; a failed check fails
+    the run with its reason and writes nothing."""
+
+    max_zero_error_deg: Annotated[float, Field(gt=0, le=10)] = 5.0
+    water_temperature_range_c: tuple[Finite, Finite] = (10.0, 35.0)
+    max_residual_rms_deg: Annotated[float, Field(gt=0)] = 0.02
+    max_residual_rms_mm: Annotated[float, Field(gt=0)] = 0.05
+    max_variance_factor: Annotated[float, Field(gt=0)] = 25.0
+    max_condition_number: Annotated[float, Field(gt=1)] = 1000.0
+    max_offset_sigma_deg: Annotated[float, Field(gt=0)] = 0.01
+    max_correction_deg: Annotated[float, Field(gt=0, le=10)] = 10.0
+    max_verification_height_mm: Annotated[float, Field(gt=0)] = 0.1
+
+    @model_validator(mode="after")
+    def _range(self) -> RunChecks:
+        lo, hi = self.water_temperature_range_c
+        if not lo < hi:
+            raise ValueError(f"water_temperature_range_c [{lo}, {hi}]: min not below max")
+        return self
+
+
 class CellConfig(_Strict):
     name: str
     robot: str = DEFAULT_ROBOT
@@ -154,6 +195,8 @@ class CellConfig(_Strict):
     water_temperature_c: Annotated[float, Field(ge=0, le=60)] = 20.0
     teach: Annotated[list[TeachPose], Field(min_length=3)]
     verification_reference_deg: Vec6
+    pulser: PulserConfig = PulserConfig()
+    checks: RunChecks = RunChecks()
 
 
 # ---------------------------------------------------------------- loading

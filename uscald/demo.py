@@ -1,22 +1,43 @@
-"""`uscald demo`: a whole calibration on the emulated cell, then the paper's verification.
+"""`uscald demo`: a whole calibration of the emulated cell through its wire protocols.
 
-Until the emulated devices exist (issue 3), the procedure measures on the geometric
-twin directly. The output keys are kept when the demo moves onto the devices.
+`--method exact` (the default) starts the emulated cell (uscald.sim.cell: controller on
+TCP, pulser-receiver on a socket:// serial URL, digitizer on a python-can bus), opens
+the three real device clients on those endpoints and runs uscald.calibration on them:
+the emulators hold the hidden truth and the run reaches it only through the wire. Then,
+as the harness that knows the truth, it scores the result: the offsets against the true
+ones, each observation's real incidence, and the paper's verification (20 points on a
+plane 30 mm above the block) before and after, as 3-D deviations of the real tool point.
+
+`--method first-order` runs the paper's own protocol on the geometric twin: it needs
+the flange's posture R60 at the calibration pose, which the paper's simulation read from
+the vendor's software and which no single beam measures on a real cell.
 """
 
 from __future__ import annotations
 
+import asyncio
+import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from uscald.config import load_cell, load_robot
+from uscald.calibration import (
+    CalibrationRun,
+    DeviceEndpoints,
+    ProgressSink,
+    RunOptions,
+    close_devices,
+    open_devices,
+    run_calibration,
+)
+from uscald.config import CellConfig, load_cell, load_robot
 from uscald.geometry import TransducerMount
-from uscald.identification.observations import CalibrationResult
-from uscald.kinematics import Array
-from uscald.procedure import calibrate
+from uscald.kinematics import Array, RobotModel
+from uscald.search import EchoPeak
+from uscald.sim.cell import EmulatedCell
 from uscald.sim.paper import run_paper_case
 from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
 from uscald.verification import commanded, verification_plan
@@ -34,7 +55,9 @@ class DemoRequest:
     robot: str | None = None
 
 
-def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
+             events: ProgressSink | None = None) -> dict[str, Any]:
+    """The demo; `progress` takes lines of text, `events` the run's ProgressEvents."""
     say = progress or (lambda _m: None)
     if req.method not in METHODS:
         raise ValueError(f"method {req.method!r}: expected one of {', '.join(METHODS)}")
@@ -47,33 +70,56 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None) ->
     extra: dict[str, Any] = {}
 
     if req.method == "exact":
-        rng = np.random.default_rng(req.seed)
-        truth = HiddenTruth.draw(
-            rng, block, mount, offsets_deg=offsets, errors=MOUNT_ERRORS["realistic"],
-            noise=prof, water_temperature_c=cell.water_temperature_c,
-        )
-        twin = GeometricTwin(robot, truth, prof, req.seed)
-        teach = [(np.array(t.joints_deg), t.face) for t in cell.teach]
-        report = calibrate(robot, mount, block, teach, twin, progress=say)
-        result: CalibrationResult = report.result
-        observations = report.observations
+        t0 = time.perf_counter()
+        dev = asyncio.run(_through_devices(req, cell, robot, offsets, events))
+        truth, result, run = dev.truth, dev.run.result, dev.run
+        twin = GeometricTwin(robot, truth, prof, req.seed)  # the truth's kinematics only
+        observations = run.observations
+        err_inc = _incidence_errors_deg(robot, truth, run.peaks)
+        ver = run.verification
         extra.update(
-            planned_poses=report.planned, missed_poses=report.missed,
-            plan_log_det=report.log_det, plan_o1_index=report.o1_index, notes=report.notes,
+            planned_poses=len(run.peaks) + run.missed, missed_poses=run.missed,
+            notes=run.notes, robot_time_s=dev.robot_time_s, moves=dev.moves,
+            pulses=dev.pulses, wall_time_s=time.perf_counter() - t0,
+            search_precision_deg=float(np.median([p.precision_deg for p in run.peaks])),
+            search_error_deg={"median": float(np.median(err_inc)),
+                              "max": float(np.max(err_inc))},
+            moves_per_observation={
+                "median": float(np.median([p.moves for p in run.peaks])),
+                "median_refine_only": float(np.median(
+                    [float(p.moves) for p in run.peaks if not p.acquired] or [math.nan])),
+                "max": int(max(p.moves for p in run.peaks))},
+            acquisitions=sum(1 for p in run.peaks if p.acquired),
+            budget=run.budget.as_dict(),
+            water_temperature_c=run.water_temperature_c,
+            correction={"before_version": run.correction_before.version,
+                        "written_version": None if run.correction_written is None
+                        else run.correction_written.version,
+                        "written_deg": None if run.correction_written is None
+                        else list(run.correction_written.values_deg)},
+            checks=[{"name": k.name, "value": k.value, "limit": k.limit, "passed": k.passed}
+                    for k in run.checks],
+            measured_verification=None if ver is None else {
+                "measured": ver.measured,
+                "max_abs_height_error_mm": ver.max_abs_height_error_mm,
+                "min_amplitude_ratio": float(np.min(ver.amplitude_ratio)),
+                "passed": ver.passed},
         )
+        searches = len(run.peaks)
     else:
         calib = np.array(cell.teach[-1].joints_deg)
         say("first-order: placing the block for the calibration posture and measuring")
         offsets_fo = offsets
         if offsets_fo is None:
             offsets_fo = np.random.default_rng(req.seed).uniform(-5.0, 5.0, 6)
-        run = run_paper_case(
+        paper = run_paper_case(
             robot, mount, offsets_fo, prof, req.seed, pose_deg=calib,
             errors=MOUNT_ERRORS["realistic"], run_exact=False,
         )
-        truth, twin, result = run.truth, run.twin, run.first_order
+        truth, twin, result = paper.truth, paper.twin, paper.first_order
         observations = []
         extra.update(calibration_pose_deg=calib.tolist())
+        searches = twin.searches
 
     say("verifying at 20 poses on a plane 30 mm above the top face")
     plan = verification_plan(robot, mount, block, np.array(cell.verification_reference_deg))
@@ -103,10 +149,52 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None) ->
             for p in result.parameters
         ],
         "warnings": result.warnings,
-        "echo_searches": twin.searches,
+        "echo_searches": searches,
     }
     out.update(extra)
     out["_observations"] = observations  # for --save-observations; not part of the JSON
+    return out
+
+
+@dataclass
+class _DeviceRun:
+    run: CalibrationRun
+    truth: HiddenTruth
+    moves: int
+    pulses: int
+    robot_time_s: float
+
+
+async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel,
+                           offsets: Array | None,
+                           events: ProgressSink | None) -> _DeviceRun:
+    emu = EmulatedCell(robot, cell, req.seed, offsets_deg=offsets, noise=req.noise)
+    ends = await emu.start()
+    try:
+        devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
+        try:
+            run = await run_calibration(robot, cell, devices, RunOptions(seed=req.seed),
+                                        progress=events)
+        finally:
+            await close_devices(devices)
+        assert emu.digitizer is not None
+        pulses = emu.digitizer.pulses
+        prf = float(cell.pulser.prf_hz)
+        return _DeviceRun(run, emu.world.truth, emu.controller.moves, pulses,
+                          emu.controller.modelled_motion_s + pulses / prf)
+    finally:
+        await emu.close()
+
+
+def _incidence_errors_deg(robot: RobotModel, truth: HiddenTruth,
+                          peaks: list[EchoPeak]) -> Array:
+    """The real angle between the beam and each face's normal at each observation."""
+    q = np.radians(np.array([p.joints_deg for p in peaks]) + truth.offsets_deg)
+    R = robot.flange(q)[:, :3, :3]
+    u = R @ truth.mount.beam
+    n = truth.block.face_normals[[p.face for p in peaks]]
+    cos = np.clip(-np.einsum("ij,ij->i", u, n), -1.0, 1.0)
+    out: Array = np.degrees(np.arccos(cos))
     return out
 
 

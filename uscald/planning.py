@@ -96,13 +96,19 @@ def _candidates_around(
         return []
     F_t = robot.flange(q_t)
     p_t = F_t[:3, 3] + F_t[:3, :3] @ mount.face_mm
-    half = min(settings.hit_shift_mm, block.size_mm / 2.0 - settings.hit_margin_mm)
+    # Hit points within hit_shift_mm of the taught one and on the face, hit_margin_mm
+    # from its edges: the taught hit is where the operator (or the first search) found
+    # the echo, not necessarily the face's centre.
+    depth_t = np.array([-(t @ (p_t - block.corner_mm)) for t in (t1, t2)])
+    lo_d = np.maximum(-settings.hit_shift_mm, settings.hit_margin_mm - depth_t)
+    hi_d = np.minimum(settings.hit_shift_mm, block.size_mm - settings.hit_margin_mm - depth_t)
     lo = max(mount.water_path_min_mm + settings.water_path_margin_mm,
              taught.water_path_mm - settings.water_path_change_mm)
     hi = min(mount.water_path_max_mm - settings.water_path_margin_mm,
              taught.water_path_mm + settings.water_path_change_mm)
     m = settings.candidates_per_face
-    du = rng.uniform(-half, half, (m, 2))
+    # Depth grows along -t, so a move du along +t is a depth change of -du.
+    du = rng.uniform(-hi_d, -np.minimum(lo_d, hi_d), (m, 2))
     L = rng.uniform(lo, hi, m) if hi > lo else np.full(m, taught.water_path_mm)
     roll = np.radians(rng.uniform(-settings.roll_deg, settings.roll_deg, m))
     T = np.repeat(F_t[None], m, axis=0)

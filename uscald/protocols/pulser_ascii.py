@@ -18,6 +18,7 @@ class Setting:
     lo: Decimal | None = None
     hi: Decimal | None = None
     step: Decimal | None = None
+    read_only: bool = False  # a reading (query only): setting it is ER 1
 
     def parse_value(self, text: str) -> str:
         """The canonical printed form of `text`, or ValueError if not allowed."""
@@ -60,9 +61,12 @@ SETTINGS: dict[str, Setting] = {
         Setting("HP", "high-pass filter", "MHz", ("0", "1", "5")),
         Setting("LP", "low-pass filter", "MHz", ("3", "10", "20", "35")),
         Setting("TR", "trigger source", "", ("INT", "EXT")),
+        Setting("WT", "water temperature", "C", lo=Decimal("-10.0"), hi=Decimal("99.9"),
+                step=Decimal("0.1"), read_only=True),
     )
 }
 
+# The settings RS restores (WT is a reading, not a setting).
 FACTORY = {"EN": "26", "DA": "50", "PR": "1000", "GN": "20.0", "HP": "1", "LP": "10",
            "TR": "INT"}
 

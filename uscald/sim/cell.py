@@ -9,8 +9,10 @@ import can
 
 from uscald.config import CellConfig
 from uscald.kinematics import Array, RobotModel
+from uscald.sim import UDP_MULTICAST_GROUP, UDP_MULTICAST_PORT
 from uscald.sim.controller import ControllerEmulator
 from uscald.sim.digitizer import DigitizerEmulator
+from uscald.sim.echo import ProbeModel
 from uscald.sim.pulser import PulserEmulator
 from uscald.sim.world import CellWorld
 
@@ -23,25 +25,45 @@ class Endpoints:
     pulser_url: str
     can_interface: str
     can_channel: str
+    can_port: int | None = None  # udp_multicast only
 
     def as_dict(self) -> dict[str, Any]:
+        dig: dict[str, Any] = {"interface": self.can_interface, "channel": self.can_channel}
+        if self.can_port is not None:
+            dig["port"] = self.can_port
         return {
             "controller": {"host": self.host, "motion_port": self.motion_port,
                            "state_port": self.state_port},
             "pulser": {"url": self.pulser_url},
-            "digitizer": {"interface": self.can_interface, "channel": self.can_channel},
+            "digitizer": dig,
         }
 
 
+
+
 class EmulatedCell:
+    """The three emulators around one world. The digitizer's bus is python-can's
+    `virtual` (this process only) or `udp_multicast` (any process on this machine:
+    `can_port` keeps cells apart)."""
+
     def __init__(self, robot: RobotModel, cell: CellConfig, seed: int, *,
                  offsets_deg: Array | None = None, noise: str = "realistic",
-                 time_scale: float = 0.0, can_channel: str | None = None) -> None:
+                 time_scale: float = 0.0, can_interface: str = "virtual",
+                 can_channel: str | None = None, can_port: int = UDP_MULTICAST_PORT) -> None:
+        if can_interface not in ("virtual", "udp_multicast"):
+            raise ValueError(f"can_interface {can_interface!r}: the emulated digitizer runs "
+                             "on 'virtual' or 'udp_multicast'")
         self.world = CellWorld.build(robot, cell, seed, offsets_deg=offsets_deg, noise=noise,
                                      time_scale=time_scale)
         self.controller = ControllerEmulator(self.world)
         self.pulser = PulserEmulator(self.world)
-        self.can_channel = can_channel or f"uscald-sim-{seed}"
+        self.can_interface = can_interface
+        self.can_channel = can_channel or (
+            f"uscald-sim-{seed}" if can_interface == "virtual" else UDP_MULTICAST_GROUP)
+        self.can_port = can_port
+        # No noise: a probe with no electronic noise and no trigger jitter.
+        self.probe = ProbeModel() if noise == "realistic" else ProbeModel(
+            snr_db=300.0, trigger_jitter_ns=0.0)
         self.bus: can.BusABC | None = None
         self.digitizer: DigitizerEmulator | None = None
 
@@ -50,10 +72,13 @@ class EmulatedCell:
         m, s = await self.controller.start(controller_port, state_port)
         url = await self.pulser.start(pulser_port)
         if digitizer:
-            self.bus = can.Bus(interface="virtual", channel=self.can_channel)
-            self.digitizer = DigitizerEmulator(self.world, self.bus)
+            extra: dict[str, Any] = (
+                {"port": self.can_port} if self.can_interface == "udp_multicast" else {})
+            self.bus = can.Bus(interface=self.can_interface, channel=self.can_channel, **extra)
+            self.digitizer = DigitizerEmulator(self.world, self.bus, self.probe)
             await self.digitizer.start()
-        return Endpoints("127.0.0.1", m, s, url, "virtual", self.can_channel)
+        return Endpoints("127.0.0.1", m, s, url, self.can_interface, self.can_channel,
+                         self.can_port if self.can_interface == "udp_multicast" else None)
 
     async def close(self) -> None:
         if self.digitizer is not None:

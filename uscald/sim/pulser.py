@@ -106,6 +106,9 @@ class PulserEmulator:
         if setting is None:
             return self._err(ERR_UNKNOWN)
         rest = line[2:]
+        if setting.read_only:
+            return (setting.query_reply(self.reading(mn)) if rest == "?"
+                    else self._err(ERR_UNKNOWN))
         if rest == "?":
             return setting.query_reply(self.world.pulser[mn])
         if not rest.startswith(" ") or len(rest.split()) != 1:
@@ -115,6 +118,13 @@ class PulserEmulator:
         except ValueError:
             return self._err(ERR_VALUE)
         return "OK"
+
+    def reading(self, mn: str) -> str:
+        """A read-only input: the water-temperature probe reads the true temperature
+        plus the thermometer's error, to its 0.1 K resolution."""
+        assert mn == "WT"
+        t = self.world.truth.water_temperature_c + self.world.truth.thermometer_error_k
+        return SETTINGS["WT"].parse_value(f"{min(max(t, -10.0), 99.9):.1f}")
 
     def _err(self, code: int) -> str:
         self.errors += 1

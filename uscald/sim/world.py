@@ -13,14 +13,42 @@ from uscald.protocols.pulser_ascii import FACTORY
 from uscald.sim.clock import SimClock
 from uscald.sim.twin import MOUNT_ERRORS, HiddenTruth, NoiseProfile, noise_profile
 
+# Lever arm turning the tool point's repeatability (mm) into joint angles: about the
+# TX90L's reach at the demo cell's poses.
+REPEATABILITY_LEVER_MM = 800.0
 
-@dataclass
+
 class ArmState:
-    encoders_deg: Array
-    drives_powered: bool = True
-    e_stopped: bool = False
-    mode_auto: bool = True
-    moving: bool = False
+    """The arm's encoders and drives. The real joints differ from what the encoders read
+    by the arm's repeatability and the encoders' resolution: a new draw each time the
+    encoders are set (each settled pose), from the world's generator."""
+
+    def __init__(self, encoders_deg: Array, *, drives_powered: bool = True,
+                 e_stopped: bool = False, mode_auto: bool = True, moving: bool = False,
+                 noise: NoiseProfile | None = None,
+                 rng: np.random.Generator | None = None) -> None:
+        self.drives_powered = drives_powered
+        self.e_stopped = e_stopped
+        self.mode_auto = mode_auto
+        self.moving = moving
+        self._noise = noise
+        self._rng = rng
+        self.error_deg = np.zeros(6)
+        self._enc = np.asarray(encoders_deg, dtype=float).copy()
+
+    @property
+    def encoders_deg(self) -> Array:
+        return self._enc
+
+    @encoders_deg.setter
+    def encoders_deg(self, value: Array) -> None:
+        self._enc = np.asarray(value, dtype=float).copy()
+        n, rng = self._noise, self._rng
+        if n is None or rng is None:
+            return
+        rep = np.degrees(n.repeatability_sigma_mm / REPEATABILITY_LEVER_MM)
+        self.error_deg = (rng.normal(0.0, rep, 6) if rep > 0 else np.zeros(6)) + (
+            rng.uniform(-0.5, 0.5, 6) * n.encoder_quantum_deg)
 
 
 @dataclass
@@ -52,8 +80,11 @@ class CellWorld:
             water_temperature_c=cell.water_temperature_c,
         )
         start = np.array(cell.teach[0].joints_deg)
-        return cls(robot, truth, prof, SimClock(time_scale), rng, ArmState(start))
+        arm = ArmState(start, noise=prof, rng=np.random.default_rng([seed, 1]))
+        return cls(robot, truth, prof, SimClock(time_scale), rng, arm)
 
     def true_joints_rad(self) -> Array:
-        out: Array = np.radians(self.arm.encoders_deg + self.truth.offsets_deg)
+        """Where the joints really are: encoders, the zero's offsets, the arm's own error."""
+        out: Array = np.radians(self.arm.encoders_deg + self.truth.offsets_deg
+                                + self.arm.error_deg)
         return out

@@ -1,0 +1,540 @@
+"""A calibration run through the devices: pre-flight, teach, plan, acquire, solve,
+validate, apply, verify.
+
+The run is given the cell's configuration (the nominal robot, transducer, block, teach
+poses, pulser settings and checks) and three device clients, and nothing else: every
+reading comes over the wire, and nothing here imports the emulated cell
+(tests/test_calibration.py holds it to that). The phases:
+
+- **pre-flight**: every device answers; the robot is powered, in remote (auto) mode,
+  not e-stopped and free to move; the water temperature (the pulser-receiver's probe)
+  is within the configured range; the pulser settings are written and read back; the
+  teach poses lie inside the joint limits; the controller's correction is read (it is
+  kept, and the new one is written on top of it); and an echo is found at the first
+  taught face (the first echo-peak search; none in the whole cone fails the run here).
+- **teach**: the other taught faces, each search predicted from a provisional zero
+  fitted to the observations so far (identification.sequential).
+- **coarse** and **fine**: the core's Ds-optimal plans (uscald.planning, the same as
+  the twin's procedure), each pose re-predicted from the latest provisional zero before
+  the arm moves, so that the searches after the first few only refine.
+- **solve**: the exact identification of all observations.
+- **validate**: residual RMS, variance factor, condition number, each offset's sigma and
+  the new correction's size against the cell's checks; any failure fails the run and
+  nothing is written.
+- **apply**: the new correction (the previous one plus the offsets) written to the
+  controller, verified by read-back (devices.controller); skipped in a dry run.
+- **verify**: the paper's 20 points on a plane 30 mm above the top face (section 5.2):
+  with the correction applied, the arm goes to each point with the beam at the face and
+  the water path is measured; the height error is the measured path less the one the
+  identified cell predicts, and the echo's amplitude against the normal-incidence one
+  says whether the beam is still normal. In a dry run the deviation is predicted from
+  the offsets' sigmas instead. A verification over the limit rolls the correction back.
+
+Each observation reaches the sink the moment it is taken; progress goes out as phase
+and fraction. Any failure, and cancellation, stops the arm and leaves it settled before
+the run ends; no offset is written unless validation passed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from uscald.config import CellConfig
+from uscald.devices.controller import Correction, StaubliController
+from uscald.devices.digitizer import Digitizer
+from uscald.devices.pulser import PulserReceiver
+from uscald.errors import DeviceError, NoEchoError, UscaldError
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.exact import identify
+from uscald.identification.model import IdentificationOptions
+from uscald.identification.observations import (
+    JOINT_NAMES,
+    CalibrationResult,
+    IdentificationError,
+    Observation,
+)
+from uscald.identification.sequential import (
+    Prior,
+    ProvisionalZero,
+    predict_normal_incidence,
+    provisional_zero,
+)
+from uscald.kinematics import Array, JointLimitError, RobotModel
+from uscald.planning import PlanSettings, plan_poses
+from uscald.procedure import COARSE, FINE
+from uscald.search import Budget, EchoPeak, EchoSearch, SearchSettings
+from uscald.verification import top_face, verification_plan
+
+log = logging.getLogger("uscald.calibration")
+
+
+class Phase(StrEnum):
+    PREFLIGHT = "preflight"
+    TEACH = "teach"
+    COARSE = "coarse"
+    FINE = "fine"
+    SOLVE = "solve"
+    VALIDATE = "validate"
+    APPLY = "apply"
+    VERIFY = "verify"
+
+
+class CalibrationFailedError(UscaldError):
+    """The run stopped at `phase`; the message says why and what to check."""
+
+    def __init__(self, phase: Phase, message: str) -> None:
+        super().__init__(f"{phase.value}: {message}")
+        self.phase = phase
+        self.reason = message
+
+
+@dataclass(frozen=True)
+class CellDevices:
+    """The three device clients a run is given, opened and connected."""
+
+    controller: StaubliController
+    pulser: PulserReceiver
+    digitizer: Digitizer
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    dry_run: bool = False  # write no correction; the verification is predicted
+    seed: int = 0  # of the pose plans
+    search: SearchSettings = field(default_factory=SearchSettings)
+    coarse: PlanSettings = COARSE
+    fine: PlanSettings = FINE
+    identification: IdentificationOptions = field(default_factory=IdentificationOptions)
+    verification_pulses: int = 16
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    phase: Phase
+    fraction: float  # of the whole run, 0..1
+    message: str
+
+
+@dataclass(frozen=True)
+class MeasuredObservation:
+    phase: Phase
+    index: int
+    peak: EchoPeak
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    value: float
+    limit: float
+    passed: bool
+
+    def describe(self) -> str:
+        return f"{self.name} {self.value:.4g} {'<=' if self.passed else '>'} {self.limit:.4g}"
+
+
+@dataclass
+class Verification:
+    measured: bool  # False: predicted (dry run)
+    points: int
+    height_error_mm: Array  # (n,) measured less predicted water path (or 2-sigma predicted)
+    amplitude_ratio: Array  # (n,) echo amplitude / normal-incidence amplitude (measured)
+    max_abs_height_error_mm: float
+    passed: bool
+
+
+@dataclass
+class CalibrationRun:
+    result: CalibrationResult
+    peaks: list[EchoPeak]
+    checks: list[Check]
+    budget: Budget
+    correction_before: Correction
+    correction_written: Correction | None
+    verification: Verification | None
+    water_temperature_c: float
+    missed: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def observations(self) -> list[Observation]:
+        return [p.observation() for p in self.peaks]
+
+
+Sink = Callable[[MeasuredObservation], None]
+ProgressSink = Callable[[ProgressEvent], None]
+
+
+class _Run:
+    def __init__(self, robot: RobotModel, cell: CellConfig, devices: CellDevices,
+                 options: RunOptions, sink: Sink | None, progress: ProgressSink | None) -> None:
+        self.robot = robot
+        self.cell = cell
+        self.dev = devices
+        self.opt = options
+        self.sink = sink or (lambda _o: None)
+        self.say = progress or (lambda _e: None)
+        self.mount: TransducerMount = cell.transducer.to_mount()
+        self.block: CalibrationBlock = cell.block.to_block()
+        self.peaks: list[EchoPeak] = []
+        self.phase = Phase.PREFLIGHT
+        self.missed = 0
+        self.total = len(cell.teach) + options.coarse.n_poses + options.fine.n_poses
+        self.prior = Prior(offset_deg=cell.checks.max_zero_error_deg / math.sqrt(3.0))
+        self.search: EchoSearch | None = None
+        self.notes: list[str] = []
+
+    # ---------------------------------------------------------- reporting
+    def progress(self, message: str, fraction_of_phase: float = 0.0) -> None:
+        done = min(len(self.peaks) + self.missed, self.total)
+        f = 0.02 + 0.88 * done / self.total
+        if self.phase in (Phase.SOLVE, Phase.VALIDATE, Phase.APPLY, Phase.VERIFY):
+            f = 0.9 + 0.1 * fraction_of_phase
+        self.say(ProgressEvent(self.phase, min(f, 1.0), message))
+
+    def _took(self, peak: EchoPeak) -> None:
+        self.peaks.append(peak)
+        self.sink(MeasuredObservation(self.phase, len(self.peaks) - 1, peak))
+
+    # ---------------------------------------------------------- phases
+    async def preflight(self) -> tuple[float, Correction]:
+        self.phase = Phase.PREFLIGHT
+        self.progress("checking the devices")
+        ctl, pul, dig = self.dev.controller, self.dev.pulser, self.dev.digitizer
+        await ctl.version()
+        st = await ctl.get_status()
+        problems = []
+        if st.drives_powered != 1:
+            problems.append("the arm's drives are not powered")
+        if st.e_stopped == 1:
+            problems.append("an emergency stop is active")
+        if st.in_error == 1:
+            problems.append(f"the controller reports error {st.error_code}")
+        if st.mode != 2:
+            problems.append("the controller is not in remote (auto) mode")
+        if st.motion_possible != 1 and not problems:
+            problems.append("the controller says no motion is possible")
+        if problems:
+            raise CalibrationFailedError(Phase.PREFLIGHT, f"{ctl.where}: " + "; ".join(problems))
+        temp = float(await pul.query("WT"))
+        lo, hi = self.cell.checks.water_temperature_range_c
+        if not lo <= temp <= hi:
+            raise CalibrationFailedError(
+                Phase.PREFLIGHT,
+                f"water temperature {temp:.1f} degC (probe on {pul.where}) is outside the "
+                f"range [{lo:g}, {hi:g}] degC this cell is calibrated in: let the tank "
+                "settle or check the probe")
+        await pul.configure(self.cell.pulser.commands())
+        for t in self.cell.teach:
+            bad = self.robot.limit_violations(np.array(t.joints_deg))
+            if bad:
+                raise CalibrationFailedError(
+                    Phase.PREFLIGHT, f"teach pose of face {t.face}: {'; '.join(bad)}")
+        corr = await ctl.read_correction()
+        self.search = EchoSearch(
+            self.robot, self.mount, self.block, ctl, pul, dig,
+            settings=replace(self.opt.search,
+                             expected_echo_pct=self.cell.pulser.expected_echo_pct),
+            water_temperature_c=temp, gain_db=self.cell.pulser.gain_db,
+            prf_hz=float(self.cell.pulser.prf_hz))
+        await self.search.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
+        return temp, corr
+
+    def zero(self) -> ProvisionalZero:
+        return provisional_zero(self.robot, self.mount, self.block,
+                                [p.observation() for p in self.peaks],
+                                self.opt.identification, self.prior)
+
+    async def measure(self, q_deg: Array, face: int, *, required: bool) -> EchoPeak | None:
+        """One observation: predicted from the provisional zero, found by the search."""
+        assert self.search is not None
+        z = self.zero()
+        pred = predict_normal_incidence(self.robot, self.mount, self.block, z, q_deg, face)
+        name = self.block.face_name(face)
+        why = None
+        if pred is None:
+            why = f"face {name}: the wrist cannot aim the beam at it from {np.round(q_deg, 2)}"
+        elif self.robot.limit_violations(pred.joints_deg):
+            why = (f"face {name}: the predicted pose is outside the joint limits: "
+                   + "; ".join(self.robot.limit_violations(pred.joints_deg)))
+        elif not (self.mount.water_path_min_mm <= pred.water_path_mm
+                  <= self.mount.water_path_max_mm) and pred.water_path_sigma_mm < 10.0:
+            why = (f"face {name}: predicted water path {pred.water_path_mm:.1f} mm is outside "
+                   f"the transducer's range [{self.mount.water_path_min_mm:g}, "
+                   f"{self.mount.water_path_max_mm:g}] mm")
+        try:
+            if why is not None:
+                raise NoEchoError(why)
+            assert pred is not None
+            peak = await self.search.find_peak(face, pred, z.offsets_deg)
+        except NoEchoError as exc:
+            if required:
+                raise CalibrationFailedError(self.phase, str(exc)) from None
+            self.missed += 1
+            log.warning("%s: skipped: %s", self.phase.value, exc)
+            return None
+        self._took(peak)
+        return peak
+
+    async def teach(self) -> list[Observation]:
+        taught: list[Observation] = []
+        for i, t in enumerate(self.cell.teach):
+            self.phase = Phase.PREFLIGHT if i == 0 else Phase.TEACH
+            self.progress(f"finding the echo of face {self.block.face_name(t.face)} "
+                          f"({i + 1} of {len(self.cell.teach)} taught poses)")
+            peak = await self.measure(np.array(t.joints_deg), t.face, required=True)
+            assert peak is not None
+            taught.append(peak.observation())
+        return taught
+
+    async def round(self, phase: Phase, settings: PlanSettings, taught: list[Observation],
+                    measured: tuple[Observation, ...], prior_deg: Array) -> None:
+        self.phase = phase
+        plan = plan_poses(self.robot, self.mount, self.block, taught, settings,
+                          self.opt.identification, measured=measured,
+                          prior_offsets_deg=prior_deg)
+        for i, pose in enumerate(plan.poses):
+            self.progress(f"{phase.value}: pose {i + 1} of {len(plan.poses)}")
+            await self.measure(pose.joints_deg, pose.face, required=False)
+
+    def solve(self) -> CalibrationResult:
+        self.phase = Phase.SOLVE
+        self.progress(f"identifying from {len(self.peaks)} observations")
+        opts = self.opt.identification
+        try:
+            return identify(self.robot, self.mount, self.block,
+                            [p.observation() for p in self.peaks], opts)
+        except IdentificationError as exc:
+            raise CalibrationFailedError(Phase.SOLVE, str(exc)) from None
+
+    def validate(self, result: CalibrationResult, before: Correction) -> list[Check]:
+        self.phase = Phase.VALIDATE
+        self.progress("validating", 0.2)
+        c = self.cell.checks
+        res = result.residuals
+        new = np.array(before.values_deg) + result.offsets_deg
+        checks = [
+            Check("residual RMS of the angles (deg)",
+                  float(np.sqrt(np.mean(res[:, :2] ** 2))), c.max_residual_rms_deg, True),
+            Check("residual RMS of the water paths (mm)",
+                  float(np.sqrt(np.mean(res[:, 2] ** 2))), c.max_residual_rms_mm, True),
+            Check("variance factor", result.variance_factor, c.max_variance_factor, True),
+            Check("condition number", result.condition_number, c.max_condition_number, True),
+        ]
+        for j, name in enumerate(JOINT_NAMES):
+            checks.append(Check(f"{name} offset sigma (deg)", float(result.offset_sigma_deg[j]),
+                                c.max_offset_sigma_deg, True))
+        for j, name in enumerate(JOINT_NAMES):
+            checks.append(Check(f"{name} new correction (deg)", float(abs(new[j])),
+                                c.max_correction_deg, True))
+        checks = [replace(k, passed=bool(np.isfinite(k.value) and k.value <= k.limit))
+                  for k in checks]
+        failed = [k for k in checks if not k.passed]
+        if failed:
+            raise CalibrationFailedError(
+                Phase.VALIDATE, "the identification does not meet the cell's checks: "
+                + "; ".join(k.describe() for k in failed) + "; no correction was written")
+        return checks
+
+    async def apply(self, result: CalibrationResult, before: Correction) -> Correction:
+        self.phase = Phase.APPLY
+        self.progress("writing the correction", 0.4)
+        new = np.array(before.values_deg) + result.offsets_deg
+        written = await self.dev.controller.write_correction(new)
+        return written.written
+
+    async def verify(self, result: CalibrationResult, applied: bool) -> Verification:
+        self.phase = Phase.VERIFY
+        self.progress("verifying at 20 points 30 mm above the top face", 0.5)
+        plan = verification_plan(self.robot, self.mount, self.block,
+                                 np.array(self.cell.verification_reference_deg))
+        n = len(plan.targets_mm)
+        if not applied:
+            # Predicted: 2 sigma of the tool point's height from the offsets' sigmas.
+            J = self.robot.jacobian(np.radians(plan.joints_deg), self.mount.face_mm)
+            k = top_face(self.block)
+            nk = self.block.face_normals[k]
+            dh = np.einsum("i,nij->nj", nk, J[:, :3, :])
+            sig = np.sqrt(np.sum((dh * np.radians(result.offset_sigma_deg)) ** 2, axis=1))
+            h = 2.0 * sig
+            m = float(np.max(h))
+            return Verification(False, n, h, np.ones(n), m,
+                                m <= self.cell.checks.max_verification_height_mm)
+        assert self.search is not None
+        k = top_face(self.block)
+        nk = self.block.face_normals[k]
+        ck = result.parameter(f"face_{k}_offset").value if any(
+            p.name == f"face_{k}_offset" for p in result.parameters) else float(
+            self.block.face_offsets_mm[k])
+        scale = next((p.value for p in result.parameters if p.name == "sound_speed_scale"), 1.0)
+        heights = np.empty(n)
+        ratios = np.empty(n)
+        ref = self.search.reference_amplitude_pct or self.cell.pulser.expected_echo_pct
+        for i, (q, target) in enumerate(zip(plan.joints_deg, plan.targets_mm, strict=True)):
+            self.progress(f"verification point {i + 1} of {n}", 0.5 + 0.5 * i / n)
+            expected = (float(nk @ target) - ck) / scale
+            await self.search.set_gate(expected - 10.0, expected + 10.0)
+            await self.search.move(q, travel=True)
+            shot = await self.search.shoot(self.opt.verification_pulses)
+            if not shot.has_echo:
+                raise CalibrationFailedError(
+                    Phase.VERIFY, f"verification point {i + 1}: no echo from the top face "
+                    "with the correction applied")
+            heights[i] = shot.water_path_mm(self.search.temperature_c) - expected
+            ratios[i] = shot.amplitude_pct / ref
+        m = float(np.max(np.abs(heights)))
+        return Verification(True, n, heights, ratios, m,
+                            m <= self.cell.checks.max_verification_height_mm)
+
+
+async def run_calibration(
+    robot: RobotModel,
+    cell: CellConfig,
+    devices: CellDevices,
+    options: RunOptions | None = None,
+    *,
+    sink: Sink | None = None,
+    progress: ProgressSink | None = None,
+) -> CalibrationRun:
+    """A whole calibration through the devices. Raises CalibrationFailedError (with the phase
+    and the reason) on any failure, after stopping the arm; re-raises cancellation after
+    stopping the arm. No correction is written unless validation passed."""
+    opt = options or RunOptions()
+    run = _Run(robot, cell, devices, opt, sink, progress)
+    written: Correction | None = None
+    try:
+        temp, before = await run.preflight()
+        taught = await run.teach()
+        await run.round(Phase.COARSE, replace(opt.coarse, seed=opt.seed), taught, (),
+                        run.zero().offsets_deg)
+        coarse_obs = tuple(p.observation() for p in run.peaks[len(taught):])
+        try:
+            coarse = identify(robot, run.mount, run.block, [*taught, *coarse_obs],
+                              opt.identification).offsets_deg
+        except IdentificationError:
+            coarse = run.zero().offsets_deg
+        await run.round(Phase.FINE, replace(opt.fine, seed=opt.seed + 1), taught, coarse_obs,
+                        coarse)
+        result = run.solve()
+        checks = run.validate(result, before)
+        if not opt.dry_run:
+            written = await run.apply(result, before)
+        verification = await run.verify(result, applied=not opt.dry_run)
+        if not verification.passed and written is not None:
+            back = await devices.controller.rollback_correction()
+            raise CalibrationFailedError(
+                Phase.VERIFY,
+                f"the height error at the verification points reached "
+                f"{verification.max_abs_height_error_mm:.3f} mm (limit "
+                f"{cell.checks.max_verification_height_mm} mm): the correction was rolled "
+                f"back to version {back.version}")
+        run.phase = Phase.VERIFY
+        run.progress("done", 1.0)
+    except asyncio.CancelledError:
+        await _leave_stopped(devices.controller)
+        raise
+    except CalibrationFailedError:
+        await _leave_stopped(devices.controller)
+        raise
+    except (DeviceError, NoEchoError, JointLimitError) as exc:
+        await _leave_stopped(devices.controller)
+        raise CalibrationFailedError(run.phase, f"{exc}") from None
+    assert run.search is not None
+    if run.missed:
+        run.notes.append(f"{run.missed} planned poses found no echo and were skipped")
+    return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
+                          verification, temp, run.missed, run.notes)
+
+
+async def _leave_stopped(controller: StaubliController) -> None:
+    """Stop the arm and wait until it is settled; if the link is gone, the controller
+    stops the arm itself when its client goes (drivers/staubli_val3/PROTOCOL.md)."""
+    with contextlib.suppress(DeviceError, OSError):
+        await controller.stop()
+        for _ in range(50):
+            st = await controller.get_status()
+            if st.in_motion != 1:
+                return
+            await asyncio.sleep(0.02)
+
+
+@dataclass(frozen=True)
+class DeviceEndpoints:
+    """Where the cell's three devices are: the controller's TCP ports, the pulser's
+    pyserial URL, the digitizer's python-can interface and channel (and its extra bus
+    arguments, such as udp_multicast's port)."""
+
+    host: str
+    motion_port: int
+    state_port: int
+    pulser_url: str
+    can_interface: str
+    can_channel: str
+    can_options: tuple[tuple[str, int | str], ...] = ()
+
+    @classmethod
+    def of(cls, d: dict[str, Any]) -> DeviceEndpoints:
+        """From the JSON line `uscald sim` prints (controller, pulser, digitizer)."""
+        c, p, g = d["controller"], d["pulser"], d["digitizer"]
+        opts = (("port", int(g["port"])),) if "port" in g else ()
+        return cls(c["host"], int(c["motion_port"]), int(c["state_port"]), p["url"],
+                   g["interface"], g["channel"], opts)
+
+
+async def open_devices(robot: RobotModel, ends: DeviceEndpoints) -> CellDevices:
+    """Connect the three clients; on any failure, close what was opened and raise
+    CalibrationFailedError naming the device."""
+    import can
+
+    from uscald.devices.controller import ControllerSettings
+    from uscald.devices.digitizer import DigitizerError, DigitizerSettings
+    from uscald.devices.pulser import PulserSettings
+
+    ctl = StaubliController(robot, ControllerSettings(
+        host=ends.host, motion_port=ends.motion_port, state_port=ends.state_port))
+    pul = PulserReceiver(PulserSettings(ends.pulser_url))
+    dset = DigitizerSettings(interface=ends.can_interface, channel=ends.can_channel)
+    opened: list[Callable[[], object]] = []
+    try:
+        await ctl.connect()
+        opened.append(ctl.close)
+        await pul.open()
+        opened.append(pul.close)
+        bus = None
+        if ends.can_options:
+            try:
+                extra: dict[str, Any] = dict(ends.can_options)
+                bus = can.Bus(interface=ends.can_interface, channel=ends.can_channel, **extra)
+            except (can.CanError, OSError, ValueError) as exc:
+                raise DigitizerError(f"digitizer on {ends.can_interface}:{ends.can_channel}:"
+                                     f" cannot open the bus: {exc}") from None
+        dig = Digitizer(dset, bus=bus)
+        await dig.start()
+        if bus is not None:
+            opened.append(bus.shutdown)
+        opened.append(dig.close)
+    except DeviceError as exc:
+        for close in reversed(opened):
+            with contextlib.suppress(Exception):
+                r = close()
+                if asyncio.iscoroutine(r):
+                    await r
+        raise CalibrationFailedError(Phase.PREFLIGHT, f"{exc}") from None
+    return CellDevices(ctl, pul, dig)
+
+
+async def close_devices(devices: CellDevices) -> None:
+    await devices.digitizer.close()
+    if devices.digitizer.bus is not None:
+        devices.digitizer.bus.shutdown()
+    await devices.pulser.close()
+    await devices.controller.close()

@@ -1,0 +1,532 @@
+"""The echo-peak posture search: normal incidence on a face, through the devices.
+
+Given a face and a predicted pose (identification.sequential), the search finds the
+encoder reading at which the real beam is normal to the face, using nothing but what
+the devices report: the settled joint reading (controller), the echo's amplitude and
+time of flight per pulse (digitizer), at the gain the pulser-receiver holds. The
+algorithm and its budget are in docs/search.md; in short:
+
+1. **Travel** to the prediction and fire. An echo above the gate's threshold means the
+   beam is within the main lobe (about 0.7 deg of normal for the 5 MHz, 12.7 mm probe):
+   go to 3.
+2. **Acquire** (no echo): step and shoot over hexagonal rings around the prediction,
+   out to the cone the cell's worst zero error needs, at a spacing finer than the
+   detectable beam (`acquire_spacing_deg`), with the gain raised by
+   `acquire_gain_boost_db` so that the detectable part of the main lobe is wider. The
+   first ring point with an echo ends it; none in the whole cone is a NoEchoError.
+3. **Climb** (after an acquisition, or when the echo is weak): at the reference gain,
+   move to the best of six neighbours `climb_step_deg` away until none is better.
+   From the first side lobe (about 1.1 deg off normal) the neighbour towards the centre
+   lands in the main lobe, so the climb leaves the side lobe for the main lobe.
+4. **Refine**: a three-point fit of the log-amplitude along each tilt axis at
+   +-`refine_half_span_deg` around the centre gives the peak,
+   x0 = s (ln A+ - ln A-) / (2 (2 ln A0 - ln A+ - ln A-)), exact for a Gaussian lobe and
+   unbiased for any symmetric lobe once centred; recentre and repeat until the step is
+   below `refine_tolerance_deg`. No beam model is assumed beyond a symmetric peak.
+5. **Read** at the peak: the settled joint reading, a burst for the amplitude and the
+   time of flight (the gate's mean or, where asked, the A-scan cross-correlated against
+   the reference echo: uscald.tof). A peak weaker than `side_lobe_ratio` x the first
+   normal-incidence amplitude of the run is a side lobe, never an observation.
+
+Tilts are rotations of the whole tool about the transducer's face centre, about two
+axes normal to the predicted beam; their joint targets come from the daemon's model
+(the nominal arm with the provisional zero) by inverse kinematics from the prediction,
+and go to the controller as absolute MOVE_JOINTS targets: every point of a search is
+defined from one centre, so nothing drifts from step to step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from uscald.acoustics import sound_speed_water_m_s, water_path_mm
+from uscald.devices.controller import StaubliController
+from uscald.devices.digitizer import Digitizer
+from uscald.devices.pulser import PulserReceiver
+from uscald.errors import NoEchoError
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.observations import Observation
+from uscald.identification.sequential import Prediction
+from uscald.kinematics import Array, RobotModel, rotvec_to_matrix, unit
+from uscald.motion_time import SETTLE_S, move_duration_s
+from uscald.protocols.digitizer_can import SAMPLE_RATE_HZ, GateConfig, GateStatus
+from uscald.tof import ReferenceEcho, TimeOfFlight, tof_from_ascan
+
+log = logging.getLogger("uscald.search")
+
+TOF_METHODS = ("gate", "ascan")
+Tilt = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    speed_pct: float = 25.0
+    cone_half_angle_deg: float = 12.0
+    acquire_spacing_deg: float = 1.3
+    acquire_gain_boost_db: float = 8.0
+    acquire_pulses: int = 2
+    climb_step_deg: float = 0.8
+    escape_radius_deg: float = 1.1  # from a side lobe's ring to the main lobe
+    climb_max_steps: int = 12
+    refine_half_span_deg: float = 0.35
+    refine_pulses: int = 4
+    refine_tolerance_deg: float = 0.004
+    refine_max_iterations: int = 4
+    final_pulses: int = 16
+    side_lobe_ratio: float = 0.3
+    expected_echo_pct: float = 60.0  # at normal incidence, until the run measures it
+    gate_margin_mm: float = 25.0
+    threshold_pct: float = 10.0
+    tof_method: str = "gate"
+
+    def __post_init__(self) -> None:
+        if self.tof_method not in TOF_METHODS:
+            raise ValueError(f"tof_method {self.tof_method!r}: expected one of "
+                             f"{', '.join(TOF_METHODS)}")
+        for name in ("cone_half_angle_deg", "acquire_spacing_deg", "climb_step_deg",
+                     "refine_half_span_deg", "refine_tolerance_deg", "speed_pct"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"search {name} {v}: must be positive")
+
+
+@dataclass
+class Budget:
+    """What the searches cost: exact counts, and the robot time the motion model gives."""
+
+    moves: int = 0
+    pulses: int = 0
+    travel_s: float = 0.0  # moves to a predicted pose
+    search_s: float = 0.0  # moves of the search itself
+    settle_s: float = 0.0
+    pulse_s: float = 0.0
+
+    @property
+    def robot_time_s(self) -> float:
+        return self.travel_s + self.search_s + self.settle_s + self.pulse_s
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"moves": self.moves, "pulses": self.pulses, "travel_s": self.travel_s,
+                "search_s": self.search_s, "settle_s": self.settle_s,
+                "pulse_s": self.pulse_s, "robot_time_s": self.robot_time_s}
+
+
+@dataclass(frozen=True)
+class Shot:
+    """The bursts fired at one pose: mean amplitude and its scatter, echoes, times."""
+
+    amplitude_pct: float
+    log_sigma: float  # standard deviation of ln(amplitude) of one pulse
+    echoes: int
+    pulses: int
+    tof_ns: Array
+
+    @property
+    def has_echo(self) -> bool:
+        return self.echoes > 0
+
+    def water_path_mm(self, temperature_c: float) -> float:
+        """The mean time of flight of the echoes as a water path at `temperature_c`."""
+        return float(water_path_mm(float(np.mean(self.tof_ns)) * 1e-9, temperature_c))
+
+
+@dataclass(frozen=True)
+class EchoPeak:
+    """Normal incidence on a face, as found by the search."""
+
+    face: int
+    joints_deg: Array  # settled reading at the peak
+    water_path_mm: float
+    water_path_sigma_mm: float
+    time_of_flight: TimeOfFlight
+    amplitude_pct: float
+    precision_deg: float  # the search's own 1-sigma estimate, per tilt axis
+    moves: int
+    pulses: int
+    acquired: bool  # an acquisition over the cone was needed
+    offset_from_prediction_deg: float
+    amplitude_map: tuple[tuple[float, float, float], ...] = field(default=())
+
+    def observation(self) -> Observation:
+        return Observation(self.joints_deg, self.face, self.water_path_mm)
+
+
+def hex_rings(spacing: float, radius: float) -> list[tuple[float, float]]:
+    """Points of a hexagonal lattice within `radius`, ring by ring outwards, each ring
+    walked around (so that consecutive points are one spacing apart)."""
+    pts = [(0.0, 0.0)]
+    dirs = [(math.cos(math.radians(60 * i)), math.sin(math.radians(60 * i))) for i in range(6)]
+    k = 1
+    while k * spacing * math.sqrt(3) / 2 <= radius:
+        x, y = k * spacing * dirs[4][0], k * spacing * dirs[4][1]
+        for side in range(6):
+            dx, dy = dirs[side]
+            for _ in range(k):
+                if math.hypot(x, y) <= radius:
+                    pts.append((x, y))
+                x, y = x + dx * spacing, y + dy * spacing
+        k += 1
+    return pts
+
+
+# The search's measuring closure: fire `n` pulses at a tilt (deg) from the prediction.
+_At = Callable[[Tilt, int], Awaitable["Shot"]]
+
+
+class EchoSearch:
+    """Searches of one run: the device clients, the model, the reference echo."""
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        mount: TransducerMount,
+        block: CalibrationBlock,
+        controller: StaubliController,
+        pulser: PulserReceiver,
+        digitizer: Digitizer,
+        *,
+        settings: SearchSettings,
+        water_temperature_c: float,
+        gain_db: float,
+        prf_hz: float,
+    ) -> None:
+        self.robot = robot
+        self.mount = mount
+        self.block = block
+        self.controller = controller
+        self.pulser = pulser
+        self.digitizer = digitizer
+        self.settings = settings
+        self.temperature_c = water_temperature_c
+        self.gain_db = gain_db
+        self.prf_hz = prf_hz
+        self.budget = Budget()
+        self.reference_amplitude_pct: float | None = None
+        self.reference_echo: ReferenceEcho | None = None
+        self._gate: GateConfig | None = None
+        self._gain_now = gain_db
+        self._here: Array | None = None
+
+    # ----------------------------------------------------------- devices
+    async def _set_gain(self, gain_db: float) -> None:
+        if gain_db != self._gain_now:
+            await self.pulser.set("GN", f"{gain_db:.1f}")
+            self._gain_now = gain_db
+
+    async def set_gate(self, lo_mm: float, hi_mm: float) -> None:
+        """Gate the water paths lo..hi (mm) at the run's sound speed."""
+        c = float(sound_speed_water_m_s(self.temperature_c)) * 1e3  # mm/s
+        lo = max(self.mount.water_path_min_mm - 5.0, lo_mm)
+        hi = min(self.mount.water_path_max_mm + 5.0, hi_mm)
+        start = 10.0 * math.floor(2e9 * lo / c / 10.0)
+        width = 10.0 * math.ceil(2e9 * (hi - lo) / c / 10.0)
+        cfg = GateConfig(start, max(width, 100.0), self.settings.threshold_pct, 1)
+        if cfg != self._gate:
+            self._gate = await self.digitizer.configure_gate(cfg)
+
+    async def move(self, q_deg: Array, travel: bool = False) -> Array:
+        """One joint move, counted; returns the settled reading."""
+        here = self._here if self._here is not None else self.controller.joints_deg
+        if here is not None:
+            t = move_duration_s(np.asarray(q_deg) - here, np.array(self.robot.speed_max_deg_s),
+                                self.settings.speed_pct)
+            if travel:
+                self.budget.travel_s += t
+            else:
+                self.budget.search_s += t
+        self.budget.settle_s += SETTLE_S
+        self.budget.moves += 1
+        reading = await self.controller.move_joints(q_deg, self.settings.speed_pct)
+        self._here = reading
+        return reading
+
+    async def shoot(self, n: int) -> Shot:
+        burst = await self.digitizer.acquire(n)
+        self.budget.pulses += n
+        self.budget.pulse_s += n / self.prf_hz
+        res = burst.results
+        if not res:
+            raise NoEchoError(f"{self.digitizer.where}: none of {n} gate results arrived")
+        amp = np.array([max(r.amplitude_pct, 0.025) for r in res])
+        echo = [r for r in res if r.status in (GateStatus.ECHO, GateStatus.SATURATED)]
+        la = np.log(amp)
+        return Shot(float(np.exp(la.mean())), float(la.std(ddof=1)) if len(la) > 1 else 0.05,
+                    len(echo), len(res), np.array([r.time_of_flight_ns for r in echo]))
+
+    # ----------------------------------------------------------- geometry
+    def standoff(self, centre: Prediction, zero_deg: Array, back_mm: float) -> Prediction | None:
+        """The predicted pose moved back along the beam by `back_mm` (closer if negative)."""
+        if back_mm == 0:
+            return centre
+        u = centre.beam
+        dq = np.radians(zero_deg)
+        q0 = np.radians(centre.joints_deg) + dq
+        T = self.robot.flange(q0)
+        T[:3, 3] -= back_mm * u
+        q, ok = self.robot.inverse(T, q0)
+        q_enc = np.degrees(q - dq)
+        if not ok or not self.robot.within_limits(q_enc):
+            return None
+        return replace(centre, joints_deg=q_enc, water_path_mm=centre.water_path_mm + back_mm,
+                       face_point_mm=centre.face_point_mm - back_mm * u)
+
+    def standoffs(self, centre: Prediction) -> list[float]:
+        """Standoffs (mm, along the beam) whose water-path windows cover where the face
+        may be: +-2.2 sigma of the prediction, the farthest first, so that the transducer
+        never starts closer to the face than the prediction allows."""
+        m = self.mount
+        w_lo, w_hi = m.water_path_min_mm + 5.0, m.water_path_max_mm - 5.0
+        k = 2.2 * centre.water_path_sigma_mm
+        lo, hi = centre.water_path_mm - k, centre.water_path_mm + k
+        if w_lo <= lo and hi <= w_hi:
+            return [0.0]
+        out = [w_lo - lo]  # the nearest plausible face at the window's near end
+        covered = lo + (w_hi - w_lo)
+        while covered < hi and len(out) < 4:
+            out.append(out[-1] - (w_hi - w_lo) + 10.0)
+            covered += w_hi - w_lo - 10.0
+        return out
+
+    def _reachable(self, centre: Prediction, zero_deg: Array, tilt: Tilt) -> bool:
+        return bool(self.tilt_targets(centre, zero_deg, np.array([tilt]))[1][0])
+
+    def tilt_targets(self, centre: Prediction, zero_deg: Array,
+                     tilts_deg: Array) -> tuple[Array, np.ndarray]:
+        """Encoder targets that turn the tool by tilts (k, 2) deg about the face centre,
+        about two axes normal to the predicted beam; and which of them are reachable."""
+        u = centre.beam
+        t1, _ = self.block.tangents(_face_of(self.block, u))
+        e1 = unit(t1 - (t1 @ u) * u)
+        e2 = np.cross(u, e1)
+        dq = np.radians(zero_deg)
+        q0 = np.radians(centre.joints_deg) + dq
+        F0 = self.robot.flange(q0)
+        p = centre.face_point_mm
+        tilts = np.radians(np.atleast_2d(tilts_deg))
+        T = np.repeat(F0[None], len(tilts), axis=0)
+        R = rotvec_to_matrix(tilts[:, :1] * e1 + tilts[:, 1:] * e2)
+        T[:, :3, :3] = R @ F0[:3, :3]
+        T[:, :3, 3] = p + np.einsum("kij,j->ki", R, F0[:3, 3] - p)
+        q, ok = self.robot.inverse(T, np.repeat(q0[None], len(tilts), axis=0))
+        q_enc = np.degrees(q - dq)
+        ok = ok & self.robot.within_limits(q_enc)
+        return q_enc, ok
+
+    # ----------------------------------------------------------- the search
+    async def find_peak(self, face: int, centre: Prediction, zero_deg: Array) -> EchoPeak:
+        """Normal incidence on `face` near the predicted pose `centre`."""
+        s = self.settings
+        moves0, pulses0 = self.budget.moves, self.budget.pulses
+        name = self.block.face_name(face)
+        self.robot.check_limits(centre.joints_deg)
+        await self._set_gain(self.gain_db)
+        # The cone the prediction's uncertainty needs (3.5 sigma), at least two rings, at
+        # most the configured one (the worst zero error the cell allows).
+        cone = min(s.cone_half_angle_deg, max(3.5 * centre.direction_sigma_deg,
+                                              2.0 * s.acquire_spacing_deg))
+        found: tuple[Prediction, Tilt, float] | None = None
+        acquired = False
+        tried: list[str] = []
+        for back in self.standoffs(centre):
+            at_pose = self.standoff(centre, zero_deg, back)
+            if at_pose is None:
+                tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
+                continue
+            await self.set_gate(at_pose.water_path_mm - s.gate_margin_mm - 2.2
+                                * centre.water_path_sigma_mm,
+                                at_pose.water_path_mm + s.gate_margin_mm + 2.2
+                                * centre.water_path_sigma_mm)
+            await self.move(at_pose.joints_deg, travel=True)
+            first = await self.shoot(s.refine_pulses)
+            if first.has_echo:
+                found = (at_pose, (0.0, 0.0), first.water_path_mm(self.temperature_c))
+                break
+            hit = await self._acquire(at_pose, zero_deg, cone)
+            tried.append(f"{at_pose.water_path_mm:.0f} mm")
+            if hit is not None:
+                found = (at_pose, hit[0], hit[1])
+                acquired = True
+                break
+        if found is None:
+            raise NoEchoError(
+                f"face {name}: no echo anywhere within {cone:.1f} deg of the predicted pose "
+                f"(predicted water paths tried: {', '.join(tried)}): check that the block "
+                "is in place and immersed, that the transducer is wet and connected, and "
+                "the pulser's gain")
+        centre, c, L_seen = found
+        # From here the echo is known: gate it closely, whatever the prediction said.
+        await self.set_gate(L_seen - s.gate_margin_mm, L_seen + s.gate_margin_mm)
+        measured: dict[Tilt, Shot] = {}
+
+        async def at(tilt: Tilt, n: int) -> Shot:
+            key = _key(tilt)
+            if key in measured and measured[key].pulses >= n:
+                return measured[key]
+            q, ok = self.tilt_targets(centre, zero_deg, np.array([tilt]))
+            if not ok[0]:
+                raise NoEchoError(
+                    f"face {name}: the search would leave the joint range at tilt "
+                    f"({tilt[0]:.2f}, {tilt[1]:.2f}) deg from the predicted pose")
+            await self.move(q[0])
+            shot = await self.shoot(n)
+            measured[key] = shot
+            return shot
+
+        here = await at(c, s.refine_pulses)
+        ref = self.reference_amplitude_pct
+        expect = ref if ref is not None else s.expected_echo_pct
+        if acquired or ref is None or here.amplitude_pct < 0.7 * ref:
+            c = await self._climb(c, at)
+        c, sigma = await self._refine(c, at)
+        for _ in range(2):
+            if (await at(c, s.refine_pulses)).amplitude_pct >= s.side_lobe_ratio * expect:
+                break
+            # A side lobe's ring: the main lobe is about one ring radius away, in an
+            # unknown direction. Look around once, then climb and refine from the best.
+            log.info("face %s: peak at %.1f %%FSH looks like a side lobe; looking around",
+                     name, measured[_key(c)].amplitude_pct)
+            ring = [(c[0] + s.escape_radius_deg * math.cos(math.radians(30 * i)),
+                     c[1] + s.escape_radius_deg * math.sin(math.radians(30 * i)))
+                    for i in range(12)]
+            shots: dict[Tilt, Shot] = {}
+            for t in ring:
+                if self._reachable(centre, zero_deg, t):
+                    shots[t] = await at(t, s.refine_pulses)
+            if not shots:
+                break
+            best = max(shots, key=lambda t: shots[t].amplitude_pct)
+            c = await self._climb(best, at)
+            c, sigma = await self._refine(c, at)
+        # Read at the peak.
+        q, ok = self.tilt_targets(centre, zero_deg, np.array([c]))
+        if not ok[0]:
+            raise NoEchoError(f"face {name}: the peak lies outside the joint range")
+        reading = await self.move(q[0])
+        final = await self.shoot(s.final_pulses)
+        best_seen = max(v.amplitude_pct for v in measured.values())
+        if not final.has_echo or final.tof_ns.size == 0:
+            raise NoEchoError(f"face {name}: the echo was lost at the peak")
+        if ref is not None and final.amplitude_pct < s.side_lobe_ratio * ref:
+            raise NoEchoError(
+                f"face {name}: the strongest echo found ({final.amplitude_pct:.1f} %FSH) is "
+                f"under {s.side_lobe_ratio:.0%} of the normal-incidence echo ({ref:.1f} %FSH): "
+                "a side lobe or another face, not normal incidence")
+        if final.amplitude_pct < 0.9 * best_seen:
+            log.warning("face %s: peak amplitude %.1f %% below a searched point's %.1f %%",
+                        name, final.amplitude_pct, best_seen)
+        if ref is None:
+            self.reference_amplitude_pct = final.amplitude_pct
+        tof = await self._time_of_flight(final)
+        L = float(water_path_mm(tof.value_s, self.temperature_c))
+        c_mm_s = float(sound_speed_water_m_s(self.temperature_c)) * 1e3
+        amap = tuple((k[0], k[1], v.amplitude_pct) for k, v in measured.items())
+        return EchoPeak(
+            face=face, joints_deg=reading, water_path_mm=L,
+            water_path_sigma_mm=0.5 * c_mm_s * tof.sigma_s,
+            time_of_flight=tof, amplitude_pct=final.amplitude_pct, precision_deg=sigma,
+            moves=self.budget.moves - moves0, pulses=self.budget.pulses - pulses0,
+            acquired=acquired, offset_from_prediction_deg=float(math.hypot(*c)),
+            amplitude_map=amap,
+        )
+
+    async def _acquire(self, centre: Prediction, zero_deg: Array,
+                       cone_deg: float) -> tuple[Tilt, float] | None:
+        """Step and shoot over the cone at the raised gain; the first tilt with an echo
+        and the water path it gave, or None."""
+        s = self.settings
+        await self._set_gain(min(self.gain_db + s.acquire_gain_boost_db, 60.0))
+        try:
+            pts = hex_rings(s.acquire_spacing_deg, cone_deg)[1:]
+            if not pts:
+                return None
+            q, ok = self.tilt_targets(centre, zero_deg, np.array(pts))
+            for (a, b), qi, oki in zip(pts, q, ok, strict=True):
+                if not oki:
+                    continue
+                await self.move(qi)
+                shot = await self.shoot(s.acquire_pulses)
+                if shot.has_echo:
+                    return (a, b), shot.water_path_mm(self.temperature_c)
+            return None
+        finally:
+            await self._set_gain(self.gain_db)
+
+    async def _climb(self, c: tuple[float, float], at: _At) -> tuple[float, float]:
+        s = self.settings
+        h = s.climb_step_deg
+        here = await at(c, s.refine_pulses)
+        for _ in range(s.climb_max_steps):
+            best, best_shot = c, here
+            for i in range(6):
+                a = math.radians(60 * i)
+                nb = (c[0] + h * math.cos(a), c[1] + h * math.sin(a))
+                try:
+                    shot = await at(nb, s.refine_pulses)
+                except NoEchoError:
+                    continue
+                if shot.amplitude_pct > best_shot.amplitude_pct:
+                    best, best_shot = nb, shot
+            if best == c:
+                return c
+            log.debug("climb: (%.2f, %.2f) %.2f -> (%.2f, %.2f) %.2f", *c, here.amplitude_pct,
+                      *best, best_shot.amplitude_pct)
+            c, here = best, best_shot
+        return c
+
+    async def _refine(self, c: tuple[float, float], at: _At) -> tuple[tuple[float, float], float]:
+        s = self.settings
+        h = s.refine_half_span_deg
+        sigma = h
+        for _ in range(s.refine_max_iterations):
+            A0 = await at(c, s.refine_pulses)
+            step = [0.0, 0.0]
+            sig = [h, h]
+            for ax in (0, 1):
+                e = (1.0, 0.0) if ax == 0 else (0.0, 1.0)
+                plus = await at((c[0] + h * e[0], c[1] + h * e[1]), s.refine_pulses)
+                minus = await at((c[0] - h * e[0], c[1] - h * e[1]), s.refine_pulses)
+                lp, lm, l0 = (math.log(plus.amplitude_pct), math.log(minus.amplitude_pct),
+                              math.log(A0.amplitude_pct))
+                den = 2.0 * l0 - lp - lm
+                if den <= 0.02:  # not a peak here: climb towards the stronger side
+                    step[ax] = h if lp > lm else -h
+                    continue
+                step[ax] = float(np.clip(h * (lp - lm) / (2.0 * den), -1.5 * h, 1.5 * h))
+                # Noise of ln A per point, pulses averaged: propagated to x0.
+                sl = math.sqrt((plus.log_sigma**2 + minus.log_sigma**2) / s.refine_pulses)
+                sig[ax] = h * sl / (2.0 * den)
+            c = (c[0] + step[0], c[1] + step[1])
+            sigma = float(np.sqrt(0.5 * (sig[0] ** 2 + sig[1] ** 2)))
+            log.debug("refine: A0 %.2f step (%.4f, %.4f) sigma %.4f", A0.amplitude_pct,
+                      step[0], step[1], sigma)
+            # Done when the step is within the tolerance or within the noise of its own
+            # estimate (another iteration would move by noise alone).
+            if math.hypot(*step) < max(s.refine_tolerance_deg, 2.5 * sigma):
+                break
+        return c, sigma
+
+    async def _time_of_flight(self, final: Shot) -> TimeOfFlight:
+        tofs = final.tof_ns * 1e-9
+        gate = TimeOfFlight(float(np.mean(tofs)),
+                            float(np.std(tofs, ddof=1) / math.sqrt(len(tofs)))
+                            if len(tofs) > 1 else 1e-9, "gate")
+        if self.settings.tof_method == "gate":
+            return gate
+        _, t0_ns, samples = await self.digitizer.read_ascan()
+        dt = 1.0 / SAMPLE_RATE_HZ
+        if self.reference_echo is None:
+            self.reference_echo = ReferenceEcho.from_ascan(samples, t0_ns * 1e-9, dt)
+        return tof_from_ascan(samples, t0_ns * 1e-9, dt, self.reference_echo)
+
+
+def _key(tilt: Tilt) -> Tilt:
+    return (round(tilt[0], 6), round(tilt[1], 6))
+
+
+def _face_of(block: CalibrationBlock, beam: Array) -> int:
+    return int(np.argmax(-block.face_normals @ beam))
