@@ -352,6 +352,11 @@ class EchoSearch:
                 found = (at_pose, hit[0], hit[1])
                 acquired = True
                 break
+        if found is None and all("out of reach" in t for t in tried):
+            raise NoEchoError(
+                f"face {name} is out of reach: no joint solution puts the transducer at the "
+                f"water paths it needs ({', '.join(tried)}); check the block's position in "
+                "the cell config and the taught poses")
         if found is None:
             raise NoEchoError(
                 f"face {name}: no echo anywhere within {cone:.1f} deg of the predicted pose "

@@ -1,0 +1,226 @@
+"""The calibration run through the devices, against the emulated cell.
+
+The run is given the cell's nominal configuration and three device clients; the
+emulators hold the truth. Each failure the procedure promises to survive is made to
+happen, over several seeds, and the test checks what its name says: the run fails at
+that phase with a message for the operator, the arm is left stopped and settled, and
+the controller's correction is untouched.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import subprocess
+import sys
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+import numpy as np
+import pytest
+
+from uscald.calibration import (
+    CalibrationFailedError,
+    CellDevices,
+    DeviceEndpoints,
+    MeasuredObservation,
+    Phase,
+    ProgressEvent,
+    RunOptions,
+    close_devices,
+    open_devices,
+    run_calibration,
+)
+from uscald.config import CellConfig
+from uscald.geometry import CalibrationBlock
+from uscald.kinematics import RobotModel
+from uscald.sim.cell import EmulatedCell
+
+
+@asynccontextmanager
+async def emulated(robot: RobotModel, cell: CellConfig, seed: int,
+                   **kw: Any) -> AsyncIterator[tuple[EmulatedCell, CellDevices]]:
+    emu = EmulatedCell(robot, cell, seed, can_channel=f"cal-{seed}-{id(cell)}", **kw)
+    ends = await emu.start()
+    devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
+    try:
+        yield emu, devices
+    finally:
+        await close_devices(devices)
+        await emu.close()
+
+
+def assert_left_safe(emu: EmulatedCell) -> None:
+    """The arm settled and the controller's correction never written."""
+    assert not emu.world.arm.moving
+    assert emu.controller.version == 0
+    assert np.all(emu.controller.correction == 0.0)
+
+
+def test_the_run_sees_nothing_of_the_emulated_cell() -> None:
+    # The procedure's modules import nothing of uscald.sim (ophyd-async's contract).
+    code = ("import sys, uscald.calibration, uscald.search, uscald.tof, "
+            "uscald.identification.sequential; "
+            "print(sorted(m for m in sys.modules if m.startswith('uscald.sim')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]"
+
+
+async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    taken: list[MeasuredObservation] = []
+    events: list[ProgressEvent] = []
+    async with emulated(robot, cell, 11) as (emu, devices):
+        # The run gets the three clients and the nominal config: nothing else.
+        run = await run_calibration(robot, cell, devices, RunOptions(seed=11),
+                                    sink=taken.append, progress=events.append)
+        truth = emu.world.truth.offsets_deg
+        err = run.result.offsets_deg - truth
+        assert np.max(np.abs(err)) < 0.01
+        assert np.all(np.abs(err) < 3 * run.result.offset_sigma_deg + 0.002)
+        # Sunk one by one as taken, in order; every observation of the result among them.
+        assert [m.index for m in taken] == list(range(len(run.peaks)))
+        assert len(taken) == run.result.n_observations
+        assert {m.phase for m in taken} >= {Phase.PREFLIGHT, Phase.TEACH, Phase.COARSE,
+                                           Phase.FINE}
+        f = [e.fraction for e in events]
+        assert f == sorted(f) and f[-1] == 1.0
+        # Written, read back, verified on the block with the correction applied.
+        assert emu.controller.version == 1
+        assert np.allclose(emu.controller.correction, run.result.offsets_deg)
+        assert run.verification is not None and run.verification.measured
+        assert run.verification.max_abs_height_error_mm < 0.05
+        assert not emu.world.arm.moving
+        # The moves the budget counts are the moves the controller made.
+        assert run.budget.moves == emu.controller.moves
+
+
+async def test_a_dry_run_writes_nothing_and_predicts_the_verification(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    async with emulated(robot, cell, 12) as (emu, devices):
+        run = await run_calibration(robot, cell, devices, RunOptions(seed=12, dry_run=True))
+        assert run.correction_written is None
+        assert_left_safe(emu)
+        assert run.verification is not None and not run.verification.measured
+        assert run.verification.max_abs_height_error_mm < 0.05
+
+
+def _failing(robot: RobotModel, cell: CellConfig, seed: int, phase: Phase, words: str,
+             *, mutate: Callable[[EmulatedCell], None] | None = None,
+             during: Callable[[EmulatedCell, CellDevices, MeasuredObservation], None]
+             | None = None, **kw: Any) -> None:
+    async def go() -> None:
+        async with emulated(robot, cell, seed, **kw) as (emu, devices):
+            if mutate is not None:
+                mutate(emu)
+
+            def sink(m: MeasuredObservation) -> None:
+                if during is not None:
+                    during(emu, devices, m)
+
+            with pytest.raises(CalibrationFailedError) as err:
+                await run_calibration(robot, cell, devices, RunOptions(seed=seed), sink=sink)
+            assert err.value.phase == phase, err.value
+            assert words in str(err.value), err.value
+            await asyncio.sleep(0.05)
+            assert_left_safe(emu)
+
+    asyncio.run(go())
+
+
+SEEDS = range(3)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_water_out_of_range_fails_the_preflight(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    def hot(emu: EmulatedCell) -> None:
+        emu.world.truth = dataclasses.replace(emu.world.truth, water_temperature_c=45.0)
+
+    _failing(robot, cell, seed, Phase.PREFLIGHT, "is outside the range [10, 35] degC", mutate=hot)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_pose_outside_the_limits_fails_the_preflight(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    teach = list(cell.teach)
+    teach[1] = teach[1].model_copy(update={"joints_deg": [0.0, 150.0, 20.0, 180.0, 67.5, 90.0]})
+    bad = cell.model_copy(update={"teach": teach})
+    _failing(robot, bad, seed, Phase.PREFLIGHT, "J2 = 150.0000 deg is outside its range")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_no_echo_in_the_cone_fails_at_the_first_pose(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    def block_gone(emu: EmulatedCell) -> None:
+        b = emu.world.truth.block
+        far = CalibrationBlock(b.corner_mm + np.array([0.0, 0.0, -400.0]), b.normals,
+                               b.size_mm, b.tilt_rad)
+        emu.world.truth = dataclasses.replace(emu.world.truth, block=far)
+
+    _failing(robot, cell, seed, Phase.PREFLIGHT, "no echo anywhere within", mutate=block_gone)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_face_out_of_reach_fails_naming_it(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    far = cell.model_copy(update={"block": cell.block.model_copy(
+        update={"corner_mm": [2725.0, 140.0, -235.0]})})
+    _failing(robot, far, seed, Phase.PREFLIGHT, "face -x is out of reach")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_silent_pulser_fails_the_preflight(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    def silence(emu: EmulatedCell) -> None:
+        emu.pulser.answer = lambda raw: ""  # type: ignore[method-assign]
+
+    _failing(robot, cell, seed, Phase.PREFLIGHT, "pulser-receiver", mutate=silence)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_controller_lost_mid_run_fails_that_step(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    def cut(emu: EmulatedCell, devices: CellDevices, m: MeasuredObservation) -> None:
+        if m.index == 4 + seed:
+            asyncio.get_running_loop().create_task(emu.controller.close())
+
+    _failing(robot, cell, seed, Phase.COARSE, "controller", during=cut)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_digitizer_lost_mid_run_fails_and_the_arm_is_stopped(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    def cut(emu: EmulatedCell, devices: CellDevices, m: MeasuredObservation) -> None:
+        if m.index == 2 + seed:
+            assert emu.digitizer is not None
+            asyncio.get_running_loop().create_task(emu.digitizer.close())
+
+    _failing(robot, cell, seed, Phase.COARSE, "digitizer", during=cut)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_failed_check_writes_no_offset(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    strict = cell.model_copy(update={"checks": cell.checks.model_copy(
+        update={"max_offset_sigma_deg": 1e-6})})
+    _failing(robot, strict, seed, Phase.VALIDATE, "offset sigma (deg)")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+async def test_cancel_stops_the_arm_and_writes_nothing(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    # Moves take real time here (a twentieth of the arm's), so the cancel lands mid-move.
+    async with emulated(robot, cell, 20 + seed, time_scale=0.05) as (emu, devices):
+        task: asyncio.Task[Any] | None = None
+        moving_at_cancel: list[bool] = []
+
+        async def cancel_in_next_move() -> None:
+            while not emu.world.arm.moving:
+                await asyncio.sleep(0.0005)
+            await asyncio.sleep(0.001 * seed)
+            moving_at_cancel.append(emu.world.arm.moving)
+            assert task is not None
+            task.cancel()
+
+        def sink(m: MeasuredObservation) -> None:
+            if m.index == 3 + seed:
+                asyncio.get_running_loop().create_task(cancel_in_next_move())
+
+        task = asyncio.create_task(run_calibration(robot, cell, devices,
+                                                   RunOptions(seed=seed), sink=sink))
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert moving_at_cancel == [True]  # the cancel did come in the middle of a move
+        assert_left_safe(emu)
