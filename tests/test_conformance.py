@@ -46,11 +46,16 @@ class ControllerAdapter:
         return tuple(np.round(reached, 9))
 
     async def garbage(self) -> int:
+        # one client per port: the real client steps aside for the garbage sender
+        assert self.client is not None
+        await self.client.close()
+        await asyncio.sleep(0.05)
         r, w = await asyncio.open_connection("127.0.0.1", self.ends.motion_port)
         w.write(b"\xff\xff\xff\x7f" + bytes(30))
         await w.drain()
         await asyncio.sleep(0.05)
         w.close()
+        await self.client.connect()
         return self.cell.controller.garbage
 
     async def disconnect(self) -> None:

@@ -51,7 +51,7 @@ async def link(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-
 
 async def test_version_and_state_stream(link) -> None:  # type: ignore[no-untyped-def]
     world, emu, client = link
-    assert await client.version() == (1, 0, 1, 6)
+    assert await client.version() == (2, 0, 1, 6)
     assert client.state_age_s < 0.1
     assert np.allclose(client.joints_deg, world.arm.encoders_deg, atol=1e-4)  # float32 radians
     assert np.allclose(await client.read_joints(), world.arm.encoders_deg, atol=1e-12)
@@ -106,8 +106,12 @@ async def test_correction_write_readback_rollback(link) -> None:  # type: ignore
     assert (await client.persist_correction()).persisted_version == 1
     back = await client.rollback_correction()
     assert back.version == 2 and back.values_deg == (0.0,) * 6
+    # the history keeps every version: back to version 1's values, then to the factory
+    again = await client.rollback_correction(to_version=1)
+    assert again.version == 3 and again.values_deg == tuple(new)
+    assert (await client.rollback_correction(to_version=0)).values_deg == (0.0,) * 6
     with pytest.raises(RobotRejectedError, match="NOTHING_TO_ROLL_BACK"):
-        await client.rollback_correction()
+        await client.rollback_correction(to_version=4)  # not below the current version
 
 
 async def test_correction_guards(link) -> None:  # type: ignore[no-untyped-def]
@@ -255,16 +259,23 @@ async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ig
 
 
 def test_reply_layouts_match_the_spec_sizes() -> None:
-    """PROTOCOL.md lists the body sizes; the codec must agree."""
-    from uscald.protocols.simple_message import LAYOUTS
+    """PROTOCOL.md lists the body sizes on the wire (CRC included); the codec must agree,
+    for every request the spec lists and no other."""
+    import re
+    from pathlib import Path
 
-    spec = {"VERSION": (12, 24), "READ_JOINTS": (4, 56), "MOVE_JOINTS": (60, 56),
-            "ROTATE_TOOL": (36, 56), "STOP": (4, 8), "GET_STATUS": (4, 36),
-            "READ_CORRECTION": (4, 68), "WRITE_CORRECTION": (60, 68),
-            "ROLLBACK_CORRECTION": (8, 68), "PERSIST_CORRECTION": (8, 68), "SET_TOOL": (52, 8)}
-    for mt, (req, rep) in LAYOUTS.items():
-        assert (req.size, rep.size) == spec[mt.name], mt.name
+    from uscald.protocols.simple_message import LAYOUTS, UscaldState, wire_sizes
+
+    text = (Path(__file__).resolve().parents[1] / "drivers" / "staubli_val3"
+            / "PROTOCOL.md").read_text()
+    spec = {m[0]: (int(m[1]), int(m[2]))
+            for m in re.findall(r"^\| ([A-Z_]+) \| (\d+) \| (\d+) \|$", text, re.M)}
+    assert set(spec) == {mt.name for mt in LAYOUTS}
+    for mt in LAYOUTS:
+        assert wire_sizes(mt) == spec[mt.name], mt.name
     assert struct.calcsize("<i10f") == 44
+    assert UscaldState.FORMAT.size + 4 == int(re.findall(r"`crc` i \(below\): (\d+) bytes",
+                                                         text)[0])
 
 
 async def test_rotate_tool_turns_about_the_tool_origin(link, robot) -> None:  # type: ignore[no-untyped-def]

@@ -22,6 +22,7 @@ from uscald.protocols.simple_message import (
     Result,
     RobotStatus,
     checksum,
+    sealed,
 )
 
 i32 = st.integers(-(2**31), 2**31 - 1)
@@ -112,8 +113,8 @@ def test_bad_length_names_the_bytes() -> None:
 
 
 def test_wrong_body_size_is_a_decode_error() -> None:
-    f = Frame(MsgType.MOVE_JOINTS, 2, 0, bytes(10))
-    with pytest.raises(DecodeError, match="MOVE_JOINTS: body of 10 bytes, expected 60"):
+    f = sealed(MsgType.MOVE_JOINTS, 2, 0, bytes(10))
+    with pytest.raises(DecodeError, match="MOVE_JOINTS: body of 14 bytes, expected 64"):
         Request.parse(f)
 
 

@@ -1,15 +1,102 @@
-"""The VAL3 application cannot run here; these checks hold it to the protocol file and
-the Python codec where it can be read: message types and body sizes, project files."""
+"""The VAL3 application cannot run here; these checks hold its structure to what a CS8/CS9
+needs and to the protocol file and the codec: every task loops, one task sends on the
+motion port, request and reply sizes are the codec's, every I/O result is checked,
+NaN cannot pass a range check, the STOP latch, the watchdog, no floor()."""
 
 from __future__ import annotations
 
 import re
 import xml.dom.minidom
+from dataclasses import dataclass
 from pathlib import Path
 
-from uscald.protocols.simple_message import LAYOUTS, MsgType
+from uscald.protocols.simple_message import (
+    LAYOUTS,
+    PROTOCOL_VERSION,
+    MsgType,
+    UscaldState,
+    wire_sizes,
+)
+from uscald.sim import controller as emu
 
-APP = Path(__file__).resolve().parents[1] / "drivers" / "staubli_val3" / "uscald"
+DRIVER = Path(__file__).resolve().parents[1] / "drivers" / "staubli_val3"
+APP = DRIVER / "uscald"
+NS_PARAM = "http://www.staubli.com/robotics/VAL3/Param/1"
+
+
+@dataclass
+class Program:
+    name: str
+    lib: str  # "" for the application, "usCorr" for the library
+    code: str
+    locals: dict[str, int]  # name -> size
+    params: set[str]
+
+    @property
+    def lines(self) -> list[str]:
+        """Statements: comments and blank lines dropped."""
+        out = []
+        for raw in self.code.splitlines():
+            line = raw.split("//", 1)[0].strip()
+            if line:
+                out.append(line)
+        return out
+
+    def calls(self) -> set[str]:
+        return {("usCorr:" if lib else ("usCorr:" if self.lib else "")) + name
+                for lib, name in re.findall(r"\bcall (usCorr:)?(\w+)\(", self.code)}
+
+
+def _programs() -> dict[str, Program]:
+    out: dict[str, Program] = {}
+    for folder, lib in ((APP, ""), (APP / "usCorr", "usCorr")):
+        for f in sorted(folder.glob("*.pgx")):
+            doc = xml.dom.minidom.parse(str(f))
+            for p in doc.getElementsByTagName("Program"):
+                code = p.getElementsByTagName("Code")[0].firstChild
+                assert code is not None, f
+                locs = {e.getAttribute("name"): int(e.getAttribute("size"))
+                        for e in p.getElementsByTagName("Local")}
+                params = {e.getAttribute("name")
+                          for e in p.getElementsByTagNameNS(NS_PARAM, "Parameter")}
+                name = (f"{lib}:" if lib else "") + p.getAttribute("name")
+                out[name] = Program(name, lib, code.data, locs, params)
+    return out
+
+
+PROGRAMS = _programs()
+ALL_CODE = "\n".join(p.code for p in PROGRAMS.values())
+
+
+def _tasks() -> dict[str, tuple[str, bool]]:
+    """Task entry program -> (task name, synchronous)."""
+    code = PROGRAMS["start"].code
+    out = {prog: (name, True) for name, prog in
+           re.findall(r'taskCreateSync "(\w+)", [\d.]+, \w+, (\w+)\(\)', code)}
+    out.update({prog: (name, False) for name, prog in
+                re.findall(r'taskCreate "(\w+)", \d+, (\w+)\(\)', code)})
+    return out
+
+
+def _reachable(entry: str) -> set[str]:
+    seen, todo = set(), [entry]
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        todo += sorted(PROGRAMS[p].calls())
+    return seen
+
+
+def _data(dtx: Path) -> dict[str, xml.dom.minidom.Element]:
+    doc = xml.dom.minidom.parse(str(dtx))
+    return {d.getAttribute("name"): d for d in doc.getElementsByTagName("Data")}
+
+
+def _value(dtx: Path, name: str) -> float:
+    el = _data(dtx)[name].getElementsByTagName("Value")[0]
+    return float(el.getAttribute("value"))
 
 
 def test_every_file_is_xml_and_every_program_is_listed() -> None:
@@ -20,20 +107,178 @@ def test_every_file_is_xml_and_every_program_is_listed() -> None:
         assert listed == on_disk, project
         for f in [*on_disk, *(d.getAttribute("file") for d in doc.getElementsByTagName("Data"))]:
             xml.dom.minidom.parse(str(project.parent / f))
+    # every program called exists
+    for p in PROGRAMS.values():
+        assert p.calls() <= set(PROGRAMS), (p.name, p.calls() - set(PROGRAMS))
 
 
-def test_dispatch_accepts_exactly_the_request_sizes_of_the_spec() -> None:
-    code = (APP / "dispatch.pgx").read_text()
+def test_every_task_body_loops() -> None:
+    """A task body runs once: a synchronous task that does not loop reads one burst and
+    is never scheduled again. Every task: while true ... endWhile around the whole body;
+    synchronous ones end each cycle with delay(0)."""
+    tasks = _tasks()
+    assert {n for n, _ in tasks.values()} == {"uscaldRx", "uscaldState", "uscaldMotion"}
+    for prog, (name, sync) in tasks.items():
+        lines = PROGRAMS[prog].lines
+        assert lines[:2] == ["begin", "while true"] and lines[-2:] == ["endWhile", "end"], name
+        depth = 0
+        for i, line in enumerate(lines[1:-1], start=1):
+            depth += line.startswith("while ") - (line == "endWhile")
+            assert depth > 0 or i == len(lines) - 2, f"{name}: loop ends at line {i}"
+        if sync:
+            assert lines[-3] == "delay(0)", name
+        assert "return" not in lines, f"{name}: a return would end the task"
+
+
+def test_one_task_sends_on_the_motion_port() -> None:
+    """Two tasks writing one socket interleave frames: only the receiver sends, every
+    frame from its own buffer with one sioSet, and there is no shared transmit buffer."""
+    senders = {n for n, p in PROGRAMS.items() if "sioSet(siMotion" in p.code}
+    assert senders
+    rx, motion, state = (_reachable(p) for p in ("receiver", "motionTask", "streamState"))
+    assert senders <= rx
+    assert not senders & motion and not senders & state
+    assert "nTx" not in _data(APP / "uscald.dtx")
+    for name in senders:
+        for buf in re.findall(r"sioSet\(siMotion, (\w+)\)", PROGRAMS[name].code):
+            p = PROGRAMS[name]
+            assert buf in p.locals or buf in p.params, (name, buf)
+
+
+def test_request_sizes_are_the_codecs() -> None:
+    code = PROGRAMS["dispatch"].code
     found = re.findall(r"l_nType == (\d+) and l_nBody == (\d+)", code)
     pairs = {(int(t), int(n)) for t, n in found}
-    want = {(int(mt), layout[0].size) for mt, layout in LAYOUTS.items()}
-    assert pairs == want
+    assert pairs == {(int(mt), wire_sizes(mt)[0]) for mt in LAYOUTS}
+    assert re.search(rf"l_nOut\[0\] = {PROTOCOL_VERSION[0]}\s+l_nOut\[1\] = "
+                     rf"{PROTOCOL_VERSION[1]}\b", code)
 
 
-def test_reply_sizes_match_the_codec() -> None:
-    text = "".join(p.read_text() for p in APP.glob("reply*.pgx"))
-    sizes = {int(n) for n in re.findall(r"call sendFrame\(x_nType, 3, 1, (\d+)\)", text)}
-    assert sizes == {8, 56, 68}  # replyEmpty, replyJoints, replyCorr (replyInts computes)
-    assert LAYOUTS[MsgType.READ_JOINTS][1].size == 56
-    assert LAYOUTS[MsgType.READ_CORRECTION][1].size == 68
-    assert LAYOUTS[MsgType.STOP][1].size == 8
+def test_reply_sizes_are_the_codecs_and_buffers_fit_exactly() -> None:
+    """sioSet sends the whole array: each reply buffer is exactly its frame."""
+    sizes = set()
+    for name, p in PROGRAMS.items():
+        for buf, n in re.findall(r"call sendFrame\((\w+), \w+, (\d+)\)", p.code):
+            assert p.locals[buf] == 16 + int(n), (name, buf)
+            sizes.add(int(n))
+    assert sizes == {wire_sizes(mt)[1] for mt in LAYOUTS}
+    # the state frames, each with one sioSet whose count is checked against its size
+    st = PROGRAMS["streamState"]
+    for buf, n in re.findall(r"sioSet\(siState, (\w+)\) == (\d+)", st.code):
+        assert st.locals[buf] == int(n)
+    assert st.locals["l_nTx3"] == 16 + UscaldState.FORMAT.size + 4
+    assert "l_nHdr[1] = 65112" in st.code and int(MsgType.USCALD_STATE) == 65112
+
+
+def test_every_io_result_is_checked() -> None:
+    """sioGet / sioSet / fromBinary / sioCtrl / libLoad return what happened: none is a
+    bare statement whose result is dropped."""
+    for name, p in PROGRAMS.items():
+        for line in p.lines:
+            for fn in ("sioGet(", "sioSet(", "fromBinary(", "sioCtrl(", "libLoad("):
+                if fn in line:
+                    assert not line.startswith(fn) and not re.match(r"\w+:" + re.escape(fn),
+                                                                    line), (name, line)
+
+
+def test_loads_on_a_cs8_cs9() -> None:
+    """No floor() (VAL3 has roundDown); libLoad takes the library's folder; socket
+    timeouts set by the application, checked, and not 0 (a blocking sioGet)."""
+    assert not any("floor(" in line for p in PROGRAMS.values() for line in p.lines)
+    assert "roundDown(" in ALL_CODE
+    for path in re.findall(r'libLoad\("([^"]+)"\)', ALL_CODE):
+        folder = DRIVER / path
+        assert folder.is_dir() and (folder / f"{folder.name}.pjx").is_file(), path
+    start = PROGRAMS["start"].code
+    for sio in ("siMotion", "siState"):
+        assert re.search(rf'if .*sioCtrl\({sio}, "timeout", -1\) != 0', start), sio
+    assert "timeout 0" not in (DRIVER / "README.md").read_text()
+    # streamState sends only with a client connected and checks every sioSet
+    st = PROGRAMS["streamState"].lines
+    assert "if sioGet(siState, l_nByte) >= 0" in st
+    assert st.count("clearBuffer(siState)") == 1
+
+
+def test_nan_cannot_pass_a_range_check() -> None:
+    """NaN fails every comparison: a check written `x <= 0 or x > 100` lets it through,
+    `!(x > 0 and x <= 100)` does not. Every range check of a motion, a tool and a
+    correction is in the second form, and the limits are the emulator's."""
+    mt = PROGRAMS["motionTask"].code
+    assert "if !(nMoveArgs[0] > 0 and nMoveArgs[0] <= nSpeedCap)" in mt
+    assert "if !(abs(nMoveArgs[l_i]) <= 100000)" in mt
+    assert "for l_i = 1 to nMoveArgsLen - 1" in mt
+    assert "if !(abs(x_nValues[l_i]) <= nMaxCorr)" in PROGRAMS["usCorr:write"].code
+    assert "if !(abs(l_nVals[l_i]) <= 100000)" in PROGRAMS["dispatch"].code
+    bad = re.compile(r"if [^!].*(nMoveArgs|x_nValues|l_nVals)\[[^\]]+\]\)? *(<|>|<=|>=) ")
+    for name in ("motionTask", "dispatch", "usCorr:write"):
+        for line in PROGRAMS[name].lines:
+            assert not bad.search(line), (name, line)
+    assert _value(APP / "uscald.dtx", "nSpeedCap") == emu.SPEED_CAP_PCT
+    assert _value(APP / "usCorr" / "usCorr.dtx", "nMaxCorr") == emu.MAX_CORRECTION_DEG
+    mdesc = _data(APP / "uscald.dtx")["mDesc"].getElementsByTagName("Value")[0]
+    assert float(mdesc.getAttribute("tmax")) <= 2000 and float(mdesc.getAttribute("rmax")) <= 720
+
+
+def test_stop_is_latched_and_busy_covers_an_accepted_motion() -> None:
+    """STOP sets a latch before resetMotion; only accepting the next motion clears it;
+    the motion task resets again after movej (a STOP between its check and movej) and
+    reports STOPPED from the latch. Busy (BUSY for motions, READ_JOINTS, SET_TOOL and
+    correction changes) includes a motion accepted but not yet started."""
+    d = PROGRAMS["dispatch"]
+    lines = d.lines
+    i = lines.index("elseIf l_nType == 65104 and l_nBody == 8")
+    assert lines[i + 1 : i + 3] == ["bStopReq = true", "resetMotion()"]
+    clears = [n for n, p in PROGRAMS.items() if "bStopReq = false" in p.code]
+    assert clears == ["dispatch", "start"]  # start: before any task runs
+    j = lines.index("bStopReq = false")
+    assert lines[j + 1] == "bMoveReq = true"
+    m = PROGRAMS["motionTask"].lines
+    k = m.index("movej(l_jArm, tTool, mDesc)")
+    assert m[k - 1] == "if !bStopReq" and m[k + 2 : k + 4] == ["if bStopReq", "resetMotion()"]
+    assert "if bStopReq or !bConnected" in m
+    assert "l_bBusy = bMoveReq or !isSettled()" in lines
+    for t in (65101, 65102, 65107, 65108, 65110):
+        branch = d.code.split(f"l_nType == {t} and", 1)[1].split("elseIf l_nType ==", 1)[0]
+        assert "l_bBusy" in branch, t
+    # STOP is replied after the motion's own reply (the receiver sends both, in order)
+    rx = PROGRAMS["receiver"].lines
+    assert rx.index("if bMoveDone") < rx.index("if bStopPending and !bMoveReq and isSettled()")
+
+
+def test_watchdog_stops_a_motion_whose_client_is_silent() -> None:
+    rx = PROGRAMS["receiver"].lines
+    w = rx.index("if bMoveReq and !bMoveDone and clock() - nLastRx > nWatchdog")
+    assert rx[w + 1 : w + 3] == ["bStopReq = true", "resetMotion()"]
+    d = PROGRAMS["dispatch"].lines
+    # only a frame whose CRC matched feeds the watchdog
+    assert d.index("nLastRx = clock()") > d.index("if l_nGot != l_nCrc")
+    assert _value(APP / "uscald.dtx", "nWatchdog") == emu.WATCHDOG_S
+
+
+def test_rotate_tool_and_joint_replies_follow_the_spec() -> None:
+    """ROTATE_TOOL: pose and inverse at the corrected joints (as the emulator), with the
+    90 deg branch-flip rule; a joint reply always carries the reading (no zeros)."""
+    m = PROGRAMS["motionTask"].code
+    assert "call usCorr:fromArm(herej(), l_jHere)" in m
+    assert "jointToPoint(tTool, world, l_jHere)" in m
+    assert "pointToJoint(tTool, l_jHere, l_pGoal, l_jTrue)" in m
+    assert "here(" not in m
+    steps = re.findall(r"abs\(l_jTrue\.j(\d) - l_jHere\.j\1\) <= (\d+)", m)
+    assert sorted(int(j) for j, _ in steps) == [1, 2, 3, 4, 5, 6]
+    assert {float(v) for _, v in steps} == {emu.MAX_ROTATE_JOINT_STEP_DEG}
+    rj = PROGRAMS["replyJoints"].code
+    assert not re.search(r"l_nJ\[\w+\] = 0", rj)
+
+
+def test_correction_history_matches_the_emulator() -> None:
+    nv = PROGRAMS["usCorr:newVersion"].code
+    ring = re.findall(r"nVersion - (\d+) \* roundDown\(nVersion / (\d+)\)", nv)
+    assert ring and {int(a) for a, b in ring} == {int(b) for a, b in ring} == {emu.HISTORY_DEPTH}
+    data = _data(APP / "usCorr" / "usCorr.dtx")
+    assert int(data["nHistVer"].getAttribute("size")) == emu.HISTORY_DEPTH
+    assert int(data["nHistCorr"].getAttribute("size")) == 6 * emu.HISTORY_DEPTH
+    rb = PROGRAMS["usCorr:rollback"].code
+    assert "sel(x_nTo == -1, nVersion - 1, x_nTo)" in rb
+    assert "!(l_nTarget >= 0 and l_nTarget < nVersion)" in rb
+    # the CRC is zlib's: reflected polynomial 0xEDB88320
+    assert str(0xEDB88320) in PROGRAMS["usCorr:crcInit"].code

@@ -46,3 +46,16 @@ class MotionLimitError(RobotError, ValueError):
 
 class CorrectionVerifyError(RobotError):
     """The read-back of a joint-correction write does not match what was written."""
+
+
+class RobotProtocolError(RobotError):
+    """The controller speaks another protocol version (or another arm) than the daemon."""
+
+
+class CorrectionNotAppliedError(RobotConnectionError):
+    """The link failed during a correction request; reading back after reconnecting
+    showed that the controller did not apply it (it still holds .version)."""
+
+    def __init__(self, message: str, version: int) -> None:
+        super().__init__(message)
+        self.version = version

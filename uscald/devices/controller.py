@@ -2,11 +2,17 @@
 
 One place decides every timeout: `_timeout_for` (a move's from its distance and speed).
 Requests carry ids and are matched to their replies, so a STOP can go out while a move
-is waiting. The state stream must stay fresh: while a motion is under way a stream
-quiet for longer than `stale_after_s` stops the arm and fails the move. A lost link
-fails whatever is pending with RobotConnectionError; the next call reconnects with
-capped back-off. Every motion is checked here against the joint ranges and the speed
-cap before anything is sent.
+is waiting. Every uscald body and the USCALD_STATE topic carry a CRC: a corrupted reply
+drops the link (its request fails with RobotConnectionError), a corrupted state message
+is counted and ignored; no corrupted value is ever used. While a motion is under way the
+client sends a HEARTBEAT every `heartbeat_s` (the controller stops the arm when they
+lapse), and a state stream quiet for longer than `stale_after_s`, or a motion link
+silent for `motion_silent_s`, stops the arm and fails the move. Being connected means
+both links up: a lost link (motion or state) fails whatever is pending with
+RobotConnectionError and the next call reconnects both with capped back-off. A
+correction request whose link fails is decided by reconnecting and reading back.
+Every motion is checked here against the joint ranges and the speed cap before
+anything is sent.
 """
 
 from __future__ import annotations
@@ -22,10 +28,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uscald.errors import (
+    CorrectionNotAppliedError,
     CorrectionVerifyError,
     MotionLimitError,
     RobotConnectionError,
     RobotError,
+    RobotProtocolError,
     RobotRejectedError,
     RobotStateStaleError,
     RobotTimeoutError,
@@ -33,25 +41,27 @@ from uscald.errors import (
 from uscald.kinematics import Array, RobotModel
 from uscald.motion_time import SETTLE_S, move_duration_s
 from uscald.protocols.simple_message import (
+    PROTOCOL_VERSION,
     CommType,
+    CrcError,
     DecodeError,
     Frame,
     FrameDecoder,
     FramingError,
-    JointPosition,
     MsgType,
     Reply,
     ReplyCode,
     Request,
     Result,
     RobotStatus,
+    UscaldState,
     checksum,
 )
-from uscald.transport.tcp import Backoff, open_stream, open_with_retry
+from uscald.transport.tcp import Backoff, open_stream
 
 log = logging.getLogger("uscald.devices.controller")
 
-CLIENT_PROTOCOL = (1, 0)
+CLIENT_PROTOCOL = PROTOCOL_VERSION
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,11 @@ class ControllerSettings:
     move_margin_s: float = 2.0
     stale_after_s: float = 0.25
     speed_cap_pct: float = 25.0
+    # HEARTBEAT period during a motion; the controller's watchdog (PROTOCOL.md, 0.5 s)
+    # stops the arm when they lapse
+    heartbeat_s: float = 0.1
+    # a motion link with no frame for this long during a motion stops the arm
+    motion_silent_s: float = 0.6
     backoff: Backoff = field(default_factory=Backoff)
 
 
@@ -100,6 +115,9 @@ class LinkCounters:
     lost: int = 0
     garbage: int = 0
     stale_stops: int = 0
+    silent_stops: int = 0
+    state_lost: int = 0
+    heartbeats: int = 0
 
 
 class StaubliController:
@@ -110,12 +128,15 @@ class StaubliController:
         self.joints_deg: Array | None = None
         self.status: RobotStatus | None = None
         self._state_at = 0.0
+        self._motion_rx_at = 0.0
         self._ids = itertools.count(1)
         self._pending: dict[int, tuple[MsgType, asyncio.Future[Reply]]] = {}
         self._writer: asyncio.StreamWriter | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._state_writer: asyncio.StreamWriter | None = None
         self._lock = asyncio.Lock()
+        # correction values per version as read or written here (version 0: factory)
+        self._known: dict[int, tuple[float, ...]] = {0: (0.0,) * 6}
 
     @property
     def where(self) -> str:
@@ -125,13 +146,35 @@ class StaubliController:
     # ------------------------------------------------------------ link
     @property
     def connected(self) -> bool:
-        return self._writer is not None and not self._writer.is_closing()
+        """Both links up: the state link is part of being connected (staleness, joints)."""
+        return all(w is not None and not w.is_closing()
+                   for w in (self._writer, self._state_writer))
 
     async def connect(self) -> None:
+        """Open both links and agree on the protocol, retrying (capped back-off) within
+        `reconnect_window_s`: a controller that still serves the previous, just closed,
+        connection refuses the new one for a moment (one client per port)."""
+        s = self.settings
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + s.reconnect_window_s
+        delays = iter(s.backoff.delays())
+        while True:
+            try:
+                await self._connect_once()
+                return
+            except RobotProtocolError:
+                raise
+            except RobotError as exc:
+                await self.close()
+                delay = next(delays, s.backoff.max_s)
+                if loop.time() + delay > deadline:
+                    raise RobotConnectionError(f"{self.where}: cannot connect: {exc}") from None
+                await asyncio.sleep(delay)
+
+    async def _connect_once(self) -> None:
         s = self.settings
         try:
-            r, w = await open_with_retry(s.host, s.motion_port, s.connect_timeout_s,
-                                         s.reconnect_window_s, s.backoff)
+            r, w = await open_stream(s.host, s.motion_port, s.connect_timeout_s)
         except (ConnectionError, TimeoutError) as exc:
             raise RobotConnectionError(f"{self.where}: cannot connect: {exc}") from None
         try:
@@ -142,14 +185,15 @@ class StaubliController:
                 f"controller {s.host}:{s.state_port} (state port): cannot connect: {exc}"
             ) from None
         self._writer, self._state_writer = w, sw
-        self.counters.connects += 1
-        self._tasks = [asyncio.create_task(self._read_motion(r)),
-                       asyncio.create_task(self._read_state(sr))]
+        self._tasks = [asyncio.create_task(self._read_motion(r, w)),
+                       asyncio.create_task(self._read_state(sr, sw))]
         major, minor, build, n = (await self._request(MsgType.VERSION, CLIENT_PROTOCOL)).fields
         if major != CLIENT_PROTOCOL[0] or n != 6:
             await self.close()
-            raise RobotError(f"{self.where}: protocol {major}.{minor} with {n} joints; "
-                             f"this daemon speaks {CLIENT_PROTOCOL[0]}.x with 6")
+            raise RobotProtocolError(
+                f"{self.where}: VERSION reply: protocol {major}.{minor} with {n} joints; "
+                f"this daemon speaks {CLIENT_PROTOCOL[0]}.x with 6")
+        self.counters.connects += 1
         log.info("%s: connected, protocol %s.%s build %s", self.where, major, minor, build)
 
     async def close(self) -> None:
@@ -176,34 +220,47 @@ class StaubliController:
                 fut.set_exception(exc)
         self._pending.clear()
 
-    def _lost(self, why: str) -> None:
-        if self._writer is not None:
+    def _lost(self, writer: asyncio.StreamWriter, why: str) -> None:
+        if self._writer is writer:
             self.counters.lost += 1
             log.warning("%s: link lost: %s", self.where, why)
-            self._writer.close()
+            writer.close()
             self._writer = None
-        self._fail_pending(RobotConnectionError(f"{self.where}: link lost: {why}"))
+            self._fail_pending(RobotConnectionError(f"{self.where}: link lost: {why}"))
 
-    async def _read_motion(self, reader: asyncio.StreamReader) -> None:
+    def _state_lost(self, writer: asyncio.StreamWriter, why: str) -> None:
+        if self._state_writer is writer:
+            self.counters.state_lost += 1
+            log.warning("%s: state link lost: %s", self.where, why)
+            writer.close()
+            self._state_writer = None
+
+    async def _read_motion(self, reader: asyncio.StreamReader,
+                           writer: asyncio.StreamWriter) -> None:
         decoder = FrameDecoder()
         try:
             while True:
                 data = await reader.read(4096)
                 if not data:
-                    self._lost("closed by the controller")
+                    self._lost(writer, "closed by the controller")
                     return
+                self._motion_rx_at = time.monotonic()
                 for frame in decoder.feed(data):
                     self._dispatch(frame)
-        except FramingError as exc:
+        except (FramingError, DecodeError) as exc:
+            # A reply that fails its CRC or its layout cannot be matched to its request
+            # with confidence: drop the link, so that its request fails now, typed.
             self.counters.garbage += 1
-            self._lost(f"garbage on the motion port: {exc}")
+            self._lost(writer, f"garbage on the motion port: {exc}")
         except (ConnectionError, OSError) as exc:
-            self._lost(str(exc))
+            self._lost(writer, str(exc))
 
     def _dispatch(self, frame: Frame) -> None:
         if frame.comm_type != CommType.SERVICE_REPLY:
-            return
+            raise DecodeError(f"comm_type {frame.comm_type} on the motion port")
         if frame.reply_code == ReplyCode.FAILURE:
+            if frame.body:
+                raise CrcError(f"FAILURE reply to msg_type {frame.msg_type} with a body")
             # Not understood: fail the oldest request of that type (spec: FAILURE).
             for rid, (mt, fut) in sorted(self._pending.items()):
                 if mt == frame.msg_type:
@@ -213,11 +270,8 @@ class StaubliController:
                         Result.UNKNOWN_REQUEST))
                     return
             return
-        try:
-            reply = Reply.parse(frame)
-        except DecodeError as exc:
-            self.counters.garbage += 1
-            log.warning("%s: bad reply ignored: %s", self.where, exc)
+        reply = Reply.parse(frame)
+        if reply.msg_type == MsgType.HEARTBEAT:
             return
         entry = self._pending.pop(reply.request_id, None)
         if entry is None or entry[0] != reply.msg_type:
@@ -227,29 +281,33 @@ class StaubliController:
         if not entry[1].done():
             entry[1].set_result(reply)
 
-    async def _read_state(self, reader: asyncio.StreamReader) -> None:
+    async def _read_state(self, reader: asyncio.StreamReader,
+                          writer: asyncio.StreamWriter) -> None:
         decoder = FrameDecoder()
         try:
             while True:
                 data = await reader.read(4096)
                 if not data:
+                    self._state_lost(writer, "closed by the controller")
                     return
                 for frame in decoder.feed(data):
+                    if frame.msg_type != MsgType.USCALD_STATE:
+                        continue  # the standard topics carry no CRC: not used here
                     try:
-                        if frame.msg_type == MsgType.JOINT_POSITION:
-                            jp = JointPosition.parse(frame.body)
-                            self.joints_deg = np.degrees(np.array(jp.joints_rad))
-                            self._state_at = time.monotonic()
-                        elif frame.msg_type == MsgType.STATUS:
-                            self.status = RobotStatus.parse(frame.body)
+                        self._accept_state(UscaldState.parse(frame))
                     except DecodeError as exc:
                         self.counters.garbage += 1
                         log.warning("%s: bad state message ignored: %s", self.where, exc)
         except FramingError as exc:
             self.counters.garbage += 1
-            log.warning("%s: garbage on the state port: %s", self.where, exc)
-        except (ConnectionError, OSError):
-            return
+            self._state_lost(writer, f"garbage on the state port: {exc}")
+        except (ConnectionError, OSError) as exc:
+            self._state_lost(writer, str(exc))
+
+    def _accept_state(self, st: UscaldState) -> None:
+        self.joints_deg = np.array(st.joints_deg, dtype=float)
+        self.status = st.status
+        self._state_at = time.monotonic()
 
     @property
     def state_age_s(self) -> float:
@@ -258,24 +316,32 @@ class StaubliController:
     # --------------------------------------------------------- requests
     async def _request(self, mt: MsgType, fields: tuple[float | int, ...] = (),
                        timeout_s: float | None = None) -> Reply:
-        if not self.connected:
+        writer = self._writer
+        if writer is None or writer.is_closing():
             raise RobotConnectionError(f"{self.where}: not connected")
         rid = next(self._ids)
         fut: asyncio.Future[Reply] = asyncio.get_running_loop().create_future()
         self._pending[rid] = (mt, fut)
-        assert self._writer is not None
         try:
-            self._writer.write(Request(mt, rid, fields).frame().encode())
-            await self._writer.drain()
+            writer.write(Request(mt, rid, fields).frame().encode())
+            await writer.drain()
         except (ConnectionError, OSError) as exc:
-            self._lost(str(exc))
+            self._lost(writer, str(exc))
         t = timeout_s if timeout_s is not None else self.settings.request_timeout_s
         try:
             return await asyncio.wait_for(fut, t)
         except TimeoutError:
-            self._pending.pop(rid, None)
             raise RobotTimeoutError(
                 f"{self.where}: no reply to {mt.name} within {t:.2f} s") from None
+        finally:
+            self._pending.pop(rid, None)
+
+    def _heartbeat(self) -> None:
+        """Keep the controller's watchdog fed; the reply only proves the link alive."""
+        w = self._writer
+        if w is not None and not w.is_closing():
+            self.counters.heartbeats += 1
+            w.write(Request(MsgType.HEARTBEAT, next(self._ids)).frame().encode())
 
     async def _call(self, mt: MsgType, fields: tuple[float | int, ...] = (),
                     timeout_s: float | None = None, ok: tuple[Result, ...] = (Result.OK,)) -> Reply:
@@ -292,6 +358,11 @@ class StaubliController:
                             np.array(self.robot.speed_max_deg_s), speed_pct)
         return t + SETTLE_S + self.settings.move_margin_s
 
+    def _check_speed(self, speed_pct: float) -> None:
+        cap = self.settings.speed_cap_pct
+        if not (0.0 < speed_pct <= cap):  # NaN fails too
+            raise MotionLimitError(f"speed {speed_pct} % refused: allowed 0 < speed <= {cap} %")
+
     def check_motion(self, target_deg: Array, speed_pct: float) -> None:
         """Refuse, before anything is sent, a target outside the ranges or a speed above the cap."""
         q = np.asarray(target_deg, dtype=float)
@@ -300,9 +371,7 @@ class StaubliController:
         bad = self.robot.limit_violations(q)
         if bad:
             raise MotionLimitError(f"joint target refused: {'; '.join(bad)}")
-        cap = self.settings.speed_cap_pct
-        if not (0.0 < speed_pct <= cap):
-            raise MotionLimitError(f"speed {speed_pct} % refused: allowed 0 < speed <= {cap} %")
+        self._check_speed(speed_pct)
 
     async def version(self) -> tuple[int, int, int, int]:
         f = (await self._call(MsgType.VERSION, CLIENT_PROTOCOL)).fields
@@ -313,7 +382,7 @@ class StaubliController:
 
     async def move_joints(self, target_deg: Array, speed_pct: float) -> Array:
         """Joint move; returns the settled reading. Stops the arm if the state stream
-        goes stale or the call is cancelled."""
+        goes stale, the motion link falls silent or the call is cancelled."""
         self.check_motion(target_deg, speed_pct)
         q = tuple(float(v) for v in target_deg)
         return await self._motion(MsgType.MOVE_JOINTS, (float(speed_pct), *q),
@@ -322,29 +391,43 @@ class StaubliController:
     async def rotate_tool(self, rx_deg: float, ry_deg: float, rz_deg: float,
                           speed_pct: float) -> Array:
         """Relative rotation of the tool frame about its origin (echo search)."""
-        cap = self.settings.speed_cap_pct
-        if not (0.0 < speed_pct <= cap):
-            raise MotionLimitError(f"speed {speed_pct} % refused: allowed 0 < speed <= {cap} %")
-        if max(abs(rx_deg), abs(ry_deg), abs(rz_deg)) > 10.0:
-            raise MotionLimitError("tool rotation refused: more than 10 deg per step")
+        self._check_speed(speed_pct)
+        r = (float(rx_deg), float(ry_deg), float(rz_deg))
+        if not all(math.isfinite(v) for v in r):
+            raise MotionLimitError(f"tool rotation {list(r)} deg refused: not finite")
+        if max(abs(v) for v in r) > 10.0:
+            raise MotionLimitError(f"tool rotation {list(r)} deg refused: more than 10 deg "
+                                   "per step")
         timeout = self.settings.move_margin_s + 2.0
-        return await self._motion(MsgType.ROTATE_TOOL, (float(speed_pct), rx_deg, ry_deg, rz_deg),
-                                  timeout)
+        return await self._motion(MsgType.ROTATE_TOOL, (float(speed_pct), *r), timeout)
 
     async def _motion(self, mt: MsgType, fields: tuple[float | int, ...],
                       timeout_s: float) -> Array:
+        s = self.settings
         await self._ensure()
+        started = time.monotonic()
         task = asyncio.ensure_future(self._request(mt, fields, timeout_s))
         try:
             while not task.done():
-                await asyncio.wait({task}, timeout=self.settings.stale_after_s / 2)
-                if not task.done() and self.state_age_s > self.settings.stale_after_s:
+                await asyncio.wait({task}, timeout=min(s.heartbeat_s, s.stale_after_s / 2))
+                if task.done():
+                    break
+                self._heartbeat()
+                if self.state_age_s > s.stale_after_s:
                     self.counters.stale_stops += 1
                     await self._stop_quietly()
                     task.cancel()
                     raise RobotStateStaleError(
                         f"{self.where}: state stream silent for {self.state_age_s:.2f} s "
                         f"during {mt.name}: motion stopped")
+                silent = time.monotonic() - max(started, self._motion_rx_at)
+                if silent > s.motion_silent_s:
+                    self.counters.silent_stops += 1
+                    task.cancel()
+                    await self._stop_quietly()
+                    raise RobotTimeoutError(
+                        f"{self.where}: motion link silent for {silent:.2f} s during "
+                        f"{mt.name}: motion stopped")
             reply = task.result()
         except asyncio.CancelledError:
             await self._stop_quietly()
@@ -368,43 +451,108 @@ class StaubliController:
         return RobotStatus(*(int(v) for v in (await self._call(MsgType.GET_STATUS)).fields))
 
     async def set_tool(self, xyz_mm: Array, rxyz_deg: Array) -> None:
-        await self._call(MsgType.SET_TOOL, tuple(float(v) for v in (*xyz_mm, *rxyz_deg)))
+        v = tuple(float(x) for x in (*xyz_mm, *rxyz_deg))
+        if len(v) != 6 or not all(math.isfinite(x) for x in v):
+            raise MotionLimitError(f"tool {list(v)}: needs six finite values (mm, deg)")
+        await self._call(MsgType.SET_TOOL, v)
 
     # ------------------------------------------------------ correction
-    @staticmethod
-    def _correction(fields: tuple[float | int, ...]) -> Correction:
-        return Correction(int(fields[0]), int(fields[1]), int(fields[2]),
-                          tuple(float(v) for v in fields[3:9]))
+    def _correction(self, fields: tuple[float | int, ...]) -> Correction:
+        c = Correction(int(fields[0]), int(fields[1]), int(fields[2]),
+                       tuple(float(v) for v in fields[3:9]))
+        self._known[c.version] = c.values_deg
+        return c
 
     async def read_correction(self) -> Correction:
         return self._correction((await self._call(MsgType.READ_CORRECTION)).fields)
 
+    async def _read_back(self, what: str, exc: Exception) -> Correction:
+        """The link failed during a correction request: its outcome is unknown until
+        the controller is asked again, over a fresh link."""
+        log.warning("%s: %s: %s; reconnecting to read back", self.where, what, exc)
+        await self.close()
+        try:
+            return await self.read_correction()
+        except RobotError as again:
+            raise RobotConnectionError(
+                f"{self.where}: {what}: {exc}; outcome unknown, read-back failed: {again}"
+            ) from None
+
     async def write_correction(self, values_deg: Array) -> CorrectionWrite:
-        """Write, then verify by read-back; the previous correction stays on the
-        controller for `rollback_correction`."""
+        """Write, then verify by read-back. Writing the values already held is a no-op
+        (no new version). A link lost on the way is decided by reconnecting and reading
+        back: applied (returned as written) or not (CorrectionNotAppliedError)."""
         v = tuple(float(x) for x in values_deg)
         if len(v) != 6 or not all(math.isfinite(x) for x in v):
             raise MotionLimitError(f"correction {list(v)}: needs six finite values (deg)")
         async with self._lock:
             before = await self.read_correction()
-            reply = await self._call(MsgType.WRITE_CORRECTION,
-                                     (before.version, checksum(v), *v))
-            written = self._correction(reply.fields)
-            back = await self.read_correction()
-            if back != written or back.values_deg != v or back.version != before.version + 1:
+            if before.values_deg == v:
+                return CorrectionWrite(before, before)
+            try:
+                reply = await self._call(MsgType.WRITE_CORRECTION,
+                                         (before.version, checksum(v), *v))
+                written = self._correction(reply.fields)
+                back = await self.read_correction()
+            except (RobotConnectionError, RobotTimeoutError) as exc:
+                back = await self._read_back("WRITE_CORRECTION", exc)
+                if back.version == before.version:
+                    raise CorrectionNotAppliedError(
+                        f"{self.where}: WRITE_CORRECTION not applied (link lost: {exc}); "
+                        f"the controller holds version {back.version} "
+                        f"{list(back.values_deg)}", back.version) from None
+                written = back
+            if (back != written or back.values_deg != v or back.version != before.version + 1
+                    or back.checksum != checksum(v)):
                 raise CorrectionVerifyError(
                     f"{self.where}: correction read back as version {back.version} "
                     f"{list(back.values_deg)}, wrote version {before.version + 1} {list(v)}")
             return CorrectionWrite(before, back)
 
-    async def rollback_correction(self) -> Correction:
+    async def rollback_correction(self, to_version: int | None = None) -> Correction:
+        """Restore the values of `to_version` (default: the version before the current
+        one) as a new version. The controller keeps the last 32 versions and version 0
+        (factory, zeros). A lost link is decided by reading back, as for a write."""
         async with self._lock:
             before = await self.read_correction()
-            return self._correction(
-                (await self._call(MsgType.ROLLBACK_CORRECTION, (before.version,))).fields)
+            target = before.version - 1 if to_version is None else int(to_version)
+            want = self._known.get(target)
+            try:
+                reply = await self._call(MsgType.ROLLBACK_CORRECTION,
+                                         (before.version, -1 if to_version is None else target))
+                after = self._correction(reply.fields)
+            except (RobotConnectionError, RobotTimeoutError) as exc:
+                after = await self._read_back("ROLLBACK_CORRECTION", exc)
+                if after.version == before.version:
+                    raise CorrectionNotAppliedError(
+                        f"{self.where}: ROLLBACK_CORRECTION to version {target} not applied "
+                        f"(link lost: {exc}); the controller holds version {after.version}",
+                        after.version) from None
+            if after.version != before.version + 1 or (want is not None
+                                                       and after.values_deg != want):
+                expected = list(want) if want is not None else "(values unknown)"
+                raise CorrectionVerifyError(
+                    f"{self.where}: rollback to version {target} read back as version "
+                    f"{after.version} {list(after.values_deg)}, expected version "
+                    f"{before.version + 1} {expected}")
+            return after
 
     async def persist_correction(self) -> Correction:
+        """Save the current correction on the controller; verified by `persisted_version`."""
         async with self._lock:
             before = await self.read_correction()
-            return self._correction(
-                (await self._call(MsgType.PERSIST_CORRECTION, (before.version,))).fields)
+            try:
+                reply = await self._call(MsgType.PERSIST_CORRECTION, (before.version,))
+                after = self._correction(reply.fields)
+            except (RobotConnectionError, RobotTimeoutError) as exc:
+                after = await self._read_back("PERSIST_CORRECTION", exc)
+                if after.persisted_version != before.version:
+                    raise CorrectionNotAppliedError(
+                        f"{self.where}: PERSIST_CORRECTION of version {before.version} not "
+                        f"applied (link lost: {exc}); persisted_version "
+                        f"{after.persisted_version}", after.version) from None
+            if after.persisted_version != before.version or after.version != before.version:
+                raise CorrectionVerifyError(
+                    f"{self.where}: persisted_version {after.persisted_version} after "
+                    f"persisting version {before.version} (now version {after.version})")
+            return after

@@ -15,7 +15,9 @@ JOINT_POSITION (10) and STATUS (13) topics stream on the state port (float32 rad
 ten joint slots) so that any simple_message client can follow the arm; uscald's own
 requests and replies, in the freely assignable range 65100-65119, carry a request id
 first and reals as float64 degrees (float32 resolves only 1.4e-5 deg near 180 deg,
-coarser than the arm's encoders).
+coarser than the arm's encoders), and end with a CRC-32 of the header and the body
+(simple_message has no checksum of its own; a corrupted reading must fail, never
+pass). uscald's own state topic (USCALD_STATE) carries the same CRC.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 MAX_FRAME = 512  # bytes after the prefix; anything longer is garbage, not a message
+PROTOCOL_VERSION = (2, 0)  # 2.0: CRC on uscald bodies, HEARTBEAT, USCALD_STATE, history
+CRC = struct.Struct("<i")
 
 
 class CommType(IntEnum):
@@ -57,6 +61,8 @@ class MsgType(IntEnum):
     ROLLBACK_CORRECTION = 65108
     PERSIST_CORRECTION = 65109
     SET_TOOL = 65110
+    HEARTBEAT = 65111
+    USCALD_STATE = 65112
 
 
 class Result(IntEnum):
@@ -83,6 +89,10 @@ class FramingError(ValueError):
 
 class DecodeError(ValueError):
     """A frame whose body does not fit its message type."""
+
+
+class CrcError(DecodeError):
+    """A uscald body whose CRC does not match its header and body: corrupted in transit."""
 
 
 @dataclass(frozen=True)
@@ -125,10 +135,37 @@ class FrameDecoder:
 
 
 # --------------------------------------------------------------- bodies
+def _signed(crc: int) -> int:
+    return crc - (1 << 32) if crc >= 1 << 31 else crc
+
+
 def checksum(values_deg: tuple[float, ...]) -> int:
     """CRC-32 of the six float64 values, little-endian, as a signed int32."""
-    crc = zlib.crc32(struct.pack("<6d", *values_deg))
-    return crc - (1 << 32) if crc >= 1 << 31 else crc
+    return _signed(zlib.crc32(struct.pack("<6d", *values_deg)))
+
+
+def frame_crc(msg_type: int, comm_type: int, reply_code: int, body: bytes) -> int:
+    """CRC-32 (zlib) of the 12 header bytes and the body before the CRC, as int32."""
+    return _signed(zlib.crc32(struct.pack("<3i", msg_type, comm_type, reply_code) + body))
+
+
+def sealed(msg_type: int, comm_type: int, reply_code: int, body: bytes) -> Frame:
+    """A frame whose body ends with its CRC."""
+    crc = frame_crc(msg_type, comm_type, reply_code, body)
+    return Frame(msg_type, comm_type, reply_code, body + CRC.pack(crc))
+
+
+def unseal(frame: Frame, what: str) -> bytes:
+    """The body without its CRC; CrcError if the CRC does not match."""
+    if len(frame.body) < CRC.size:
+        raise DecodeError(f"{what}: body of {len(frame.body)} bytes has no CRC")
+    body = frame.body[: -CRC.size]
+    (got,) = CRC.unpack(frame.body[-CRC.size :])
+    want = frame_crc(frame.msg_type, frame.comm_type, frame.reply_code, body)
+    if got != want:
+        raise CrcError(f"{what}: CRC {got & 0xFFFFFFFF:08x} does not match the frame "
+                       f"({want & 0xFFFFFFFF:08x}): corrupted")
+    return body
 
 
 @dataclass(frozen=True)
@@ -175,7 +212,30 @@ class RobotStatus:
         return cls(*(int(x) for x in _unpack(cls.FORMAT, body, "STATUS")))
 
 
-# Request and reply bodies of uscald's own messages: (request struct, reply struct).
+@dataclass(frozen=True)
+class UscaldState:
+    """uscald's state topic (USCALD_STATE): sequence, the corrected joints (float64 deg)
+    and the seven STATUS fields, sealed with the CRC. The daemon follows the arm on
+    this topic only; the standard topics stay for other simple_message clients."""
+
+    sequence: int
+    joints_deg: tuple[float, ...]
+    status: RobotStatus
+    FORMAT = struct.Struct("<i6d7i")
+
+    def frame(self) -> Frame:
+        return sealed(MsgType.USCALD_STATE, CommType.TOPIC, ReplyCode.INVALID,
+                      self.FORMAT.pack(self.sequence, *self.joints_deg, *self.status.values()))
+
+    @classmethod
+    def parse(cls, frame: Frame) -> UscaldState:
+        v = _open(cls.FORMAT, frame, "USCALD_STATE")
+        return cls(int(v[0]), tuple(float(x) for x in v[1:7]),
+                   RobotStatus(*(int(x) for x in v[7:14])))
+
+
+# Request and reply bodies of uscald's own messages: (request struct, reply struct),
+# both without the CRC that ends every body on the wire (4 bytes more each).
 # Every body starts with the int32 request id; every reply then has the int32 Result.
 LAYOUTS: dict[MsgType, tuple[struct.Struct, struct.Struct]] = {
     MsgType.VERSION: (struct.Struct("<i2i"), struct.Struct("<ii4i")),
@@ -186,10 +246,17 @@ LAYOUTS: dict[MsgType, tuple[struct.Struct, struct.Struct]] = {
     MsgType.GET_STATUS: (struct.Struct("<i"), struct.Struct("<ii7i")),
     MsgType.READ_CORRECTION: (struct.Struct("<i"), struct.Struct("<iiiii6d")),
     MsgType.WRITE_CORRECTION: (struct.Struct("<iii6d"), struct.Struct("<iiiii6d")),
-    MsgType.ROLLBACK_CORRECTION: (struct.Struct("<ii"), struct.Struct("<iiiii6d")),
+    MsgType.ROLLBACK_CORRECTION: (struct.Struct("<iii"), struct.Struct("<iiiii6d")),
     MsgType.PERSIST_CORRECTION: (struct.Struct("<ii"), struct.Struct("<iiiii6d")),
     MsgType.SET_TOOL: (struct.Struct("<i6d"), struct.Struct("<ii")),
+    MsgType.HEARTBEAT: (struct.Struct("<i"), struct.Struct("<ii")),
 }
+
+
+def wire_sizes(mt: MsgType) -> tuple[int, int]:
+    """Body bytes on the wire, request / reply, CRC included (PROTOCOL.md lists them)."""
+    req, rep = LAYOUTS[mt]
+    return req.size + CRC.size, rep.size + CRC.size
 
 
 @dataclass(frozen=True)
@@ -200,13 +267,13 @@ class Request:
 
     def frame(self) -> Frame:
         st = LAYOUTS[self.msg_type][0]
-        return Frame(self.msg_type, CommType.SERVICE_REQUEST, ReplyCode.INVALID,
-                     st.pack(self.request_id, *self.fields))
+        return sealed(self.msg_type, CommType.SERVICE_REQUEST, ReplyCode.INVALID,
+                      st.pack(self.request_id, *self.fields))
 
     @classmethod
     def parse(cls, frame: Frame) -> Request:
         mt = _known(frame.msg_type)
-        v = _unpack(LAYOUTS[mt][0], frame.body, mt.name)
+        v = _open(LAYOUTS[mt][0], frame, mt.name)
         return cls(mt, int(v[0]), tuple(v[1:]))
 
 
@@ -220,13 +287,13 @@ class Reply:
 
     def frame(self) -> Frame:
         st = LAYOUTS[self.msg_type][1]
-        return Frame(self.msg_type, CommType.SERVICE_REPLY, self.reply_code,
-                     st.pack(self.request_id, int(self.result), *self.fields))
+        return sealed(self.msg_type, CommType.SERVICE_REPLY, self.reply_code,
+                      st.pack(self.request_id, int(self.result), *self.fields))
 
     @classmethod
     def parse(cls, frame: Frame) -> Reply:
         mt = _known(frame.msg_type)
-        v = _unpack(LAYOUTS[mt][1], frame.body, mt.name)
+        v = _open(LAYOUTS[mt][1], frame, mt.name)
         try:
             result = Result(int(v[1]))
         except ValueError:
@@ -249,3 +316,11 @@ def _unpack(st: struct.Struct, body: bytes, what: str) -> tuple[float | int, ...
         raise DecodeError(f"{what}: body of {len(body)} bytes, expected {st.size}")
     out: tuple[float | int, ...] = st.unpack(body)
     return out
+
+
+def _open(st: struct.Struct, frame: Frame, what: str) -> tuple[float | int, ...]:
+    """Size (CRC included), then CRC, then fields of a sealed body."""
+    if len(frame.body) != st.size + CRC.size:
+        raise DecodeError(f"{what}: body of {len(frame.body)} bytes, expected "
+                          f"{st.size + CRC.size}")
+    return _unpack(st, unseal(frame, what), what)

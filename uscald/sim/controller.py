@@ -1,11 +1,14 @@
 """Emulated CS8/CS9 running uscald's VAL3 application: the executable twin of
 drivers/staubli_val3/uscald/, speaking drivers/staubli_val3/PROTOCOL.md on TCP.
 
-It keeps the joint correction exactly as the VAL3 application does (commanded targets
-minus the correction go to the encoders, readings plus the correction are reported),
-enforces the travel ranges, times every move with the TX90L's joint speeds
-(uscald.sim.motion) on the world's clock, stops the arm when the motion client goes
-away, and answers garbage by dropping the connection, as the spec says.
+It follows the behaviour table of PROTOCOL.md row by row (request, state, reply, side
+effect), as the VAL3 application does: one client per port; the requests of the motion
+client served one after the other (the VAL3 receiver task), motions executed one at a
+time (the VAL3 motion task) so that a STOP can overtake them; the correction applied
+exactly as the VAL3 application applies it, with its version history; the travel
+ranges and the speed cap enforced; every move timed with the TX90L's joint speeds
+(uscald.motion_time) on the world's clock; the arm stopped when the motion client goes
+away or falls silent (watchdog); garbage answered by dropping the connection.
 """
 
 from __future__ import annotations
@@ -13,8 +16,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import struct
+import time
 
 import numpy as np
 
@@ -22,6 +25,7 @@ from uscald.kinematics import Array, xyz_rotation
 from uscald.motion_time import SETTLE_S, move_duration_s, profile_fraction
 from uscald.protocols.simple_message import (
     LAYOUTS,
+    PROTOCOL_VERSION,
     CommType,
     DecodeError,
     Frame,
@@ -34,19 +38,24 @@ from uscald.protocols.simple_message import (
     Request,
     Result,
     RobotStatus,
+    UscaldState,
     checksum,
 )
 from uscald.sim.world import CellWorld
 
 log = logging.getLogger("uscald.sim.controller")
 
-PROTOCOL_VERSION = (1, 0)
 BUILD = 1
 MAX_CORRECTION_DEG = 10.0
+SPEED_CAP_PCT = 50.0  # the controller's own cap (PROTOCOL.md); the daemon caps lower
+WATCHDOG_S = 0.5  # a motion with no valid frame from the client for this long is stopped
+HISTORY_DEPTH = 32  # correction versions kept for ROLLBACK_CORRECTION (and version 0)
+MAX_ROTATE_JOINT_STEP_DEG = 90.0  # ROTATE_TOOL: a bigger joint jump is a branch flip
 STATE_PERIOD_S = 0.02
 Fields = tuple[float | int, ...]
 Outcome = tuple[Result, Fields]
 MOTION_STEP_S = 0.01
+MOTIONS = (MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL)
 
 
 class ControllerEmulator:
@@ -55,17 +64,22 @@ class ControllerEmulator:
         self.host = host
         self.correction = np.zeros(6)
         self.version = 0
-        self.previous: Array | None = None
+        self.history: dict[int, Array] = {0: np.zeros(6)}
         self.persisted_version = 0
         self.tool = np.eye(4)
         self.garbage = 0
         self.moves = 0
         self.modelled_motion_s = 0.0
+        self.watchdog_stops = 0
+        self.refused_clients = 0
         self._stop = asyncio.Event()
-        self._motion: asyncio.Task[Result] | None = None
+        self._motion: asyncio.Task[None] | None = None
+        self._last_rx = time.monotonic()
         self._servers: list[asyncio.Server] = []
-        self._clients: set[asyncio.StreamWriter] = set()
+        self._motion_writer: asyncio.StreamWriter | None = None
+        self._state_writer: asyncio.StreamWriter | None = None
         self._handlers: set[asyncio.Task[object]] = set()
+        self._seq = 0
 
     # ------------------------------------------------------------ lifecycle
     async def start(self, motion_port: int = 0, state_port: int = 0) -> tuple[int, int]:
@@ -77,8 +91,9 @@ class ControllerEmulator:
     async def close(self) -> None:
         for srv in self._servers:
             srv.close()
-        for w in list(self._clients):
-            w.close()
+        for w in (self._motion_writer, self._state_writer):
+            if w is not None:
+                w.close()
         await self._abort_motion()
         for t in list(self._handlers):
             t.cancel()
@@ -102,33 +117,46 @@ class ControllerEmulator:
 
     def status(self) -> RobotStatus:
         a = self.world.arm
-        possible = a.drives_powered and not a.e_stopped and a.mode_auto and not a.moving
+        moving = self._busy()
+        possible = a.drives_powered and not a.e_stopped and a.mode_auto and not moving
         return RobotStatus(int(a.drives_powered), int(a.e_stopped), 0, int(a.e_stopped),
-                           int(a.moving), 2 if a.mode_auto else 1, int(possible))
+                           int(moving), 2 if a.mode_auto else 1, int(possible))
 
     async def _state_client(self, reader: asyncio.StreamReader,
                             writer: asyncio.StreamWriter) -> None:
-        self._clients.add(writer)
+        if self._state_writer is not None:  # one client per port (spec: Transport)
+            self.refused_clients += 1
+            writer.close()
+            return
+        self._state_writer = writer
         self._track()
         try:
             while not writer.is_closing():
-                jp = JointPosition(tuple(np.radians(self.reported_deg())))
-                writer.write(jp.frame().encode() + self.status().frame().encode())
+                q = self.reported_deg()
+                st = self.status()
+                self._seq += 1
+                writer.write(JointPosition(tuple(np.radians(q))).frame().encode()
+                             + st.frame().encode()
+                             + UscaldState(self._seq, tuple(float(v) for v in q), st)
+                             .frame().encode())
                 await writer.drain()
                 await asyncio.sleep(STATE_PERIOD_S)
         except (ConnectionError, OSError, asyncio.CancelledError):
             pass
         finally:
-            self._clients.discard(writer)
+            self._state_writer = None
             writer.close()
 
     # ----------------------------------------------------------- motion port
     async def _motion_client(self, reader: asyncio.StreamReader,
                              writer: asyncio.StreamWriter) -> None:
-        self._clients.add(writer)
+        if self._motion_writer is not None:  # one client per port (spec: Transport)
+            self.refused_clients += 1
+            writer.close()
+            return
+        self._motion_writer = writer
         self._track()
         decoder = FrameDecoder()
-        tasks: set[asyncio.Task[None]] = set()
         try:
             while True:
                 data = await reader.read(4096)
@@ -140,19 +168,23 @@ class ControllerEmulator:
                     self.garbage += 1
                     log.warning("motion port: %s; dropping the connection", exc)
                     break
+                # One request after the other, as the VAL3 receiver task: no task per
+                # frame; only a motion runs on (in its own task, one at a time).
                 for frame in frames:
-                    t = asyncio.create_task(self._serve(frame, writer))
-                    tasks.add(t)
-                    t.add_done_callback(tasks.discard)
+                    await self._serve(frame, writer)
         except (ConnectionError, OSError, asyncio.CancelledError):
             pass
         finally:
             # No listening client, no motion (spec: Transport).
             await self._abort_motion()
-            self._clients.discard(writer)
+            self._motion_writer = None
             writer.close()
-            for t in list(tasks):
-                t.cancel()
+
+    def _send(self, writer: asyncio.StreamWriter, reply: Reply | Frame) -> None:
+        if not writer.is_closing():
+            frame = reply.frame() if isinstance(reply, Reply) else reply
+            with contextlib.suppress(ConnectionError, OSError):
+                writer.write(frame.encode())
 
     async def _serve(self, frame: Frame, writer: asyncio.StreamWriter) -> None:
         if frame.comm_type != CommType.SERVICE_REQUEST:
@@ -164,67 +196,113 @@ class ControllerEmulator:
         except DecodeError as exc:
             self.garbage += 1
             log.warning("motion port: %s", exc)
-            fail = Frame(frame.msg_type, CommType.SERVICE_REPLY, ReplyCode.FAILURE, b"")
-            writer.write(fail.encode())
+            self._send(writer, Frame(frame.msg_type, CommType.SERVICE_REPLY,
+                                     ReplyCode.FAILURE, b""))
             return
-        reply = await self._handle(req)
-        if not writer.is_closing():
-            with contextlib.suppress(ConnectionError, OSError):
-                writer.write(reply.frame().encode())
-                await writer.drain()
-
-    async def _handle(self, req: Request) -> Reply:
-        mt, f = req.msg_type, req.fields
+        self._last_rx = time.monotonic()  # the watchdog counts valid frames only
+        mt = req.msg_type
+        if mt in MOTIONS:
+            if self._busy():
+                self._send(writer, self._reply(req, Result.BUSY, ()))
+                return
+            self._stop.clear()
+            self._motion = asyncio.create_task(self._run_motion(req, writer))
+            return
+        if mt == MsgType.STOP:
+            # The motion's own reply (STOPPED) goes first, then STOP's, arm at rest.
+            await self._abort_motion()
+            self._send(writer, self._reply(req, Result.OK, ()))
+            return
         handler = {
             MsgType.VERSION: self._version,
             MsgType.READ_JOINTS: self._read_joints,
-            MsgType.MOVE_JOINTS: self._move_joints,
-            MsgType.ROTATE_TOOL: self._rotate_tool,
-            MsgType.STOP: self._stop_motion,
             MsgType.GET_STATUS: self._get_status,
             MsgType.READ_CORRECTION: self._read_correction,
             MsgType.WRITE_CORRECTION: self._write_correction,
             MsgType.ROLLBACK_CORRECTION: self._rollback,
             MsgType.PERSIST_CORRECTION: self._persist,
             MsgType.SET_TOOL: self._set_tool,
+            MsgType.HEARTBEAT: self._heartbeat,
         }[mt]
-        result, fields = await handler(f)
-        if result != Result.OK and not fields:
-            fields = _zeros(mt)
-        return Reply(mt, req.request_id, result, fields)
+        result, fields = handler(req.fields)
+        self._send(writer, self._reply(req, result, fields))
+        with contextlib.suppress(ConnectionError, OSError):
+            await writer.drain()
+
+    def _reply(self, req: Request, result: Result, fields: Fields) -> Reply:
+        if not fields:
+            fields = self._reading_fields() if _has_joints(req.msg_type) else _zeros(req.msg_type)
+        return Reply(req.msg_type, req.request_id, result, fields)
+
+    def _reading_fields(self) -> Fields:
+        """A joint reply always carries the current corrected reading (also a refusal)."""
+        return tuple(float(v) for v in self.reported_deg())
+
+    async def _run_motion(self, req: Request, writer: asyncio.StreamWriter) -> None:
+        if req.msg_type == MsgType.MOVE_JOINTS:
+            result = await self._move_joints(req.fields)
+        else:
+            result = await self._rotate_tool(req.fields)
+        self._send(writer, self._reply(req, result, ()))
+        with contextlib.suppress(ConnectionError, OSError):
+            await writer.drain()
+
+    def _busy(self) -> bool:
+        """A motion accepted and not yet replied, or the arm not settled."""
+        outstanding = self._motion is not None and not self._motion.done()
+        return outstanding or self.world.arm.moving
 
     # ------------------------------------------------------------ handlers
-    async def _version(self, f: Fields) -> Outcome:
+    def _version(self, f: Fields) -> Outcome:
         return Result.OK, (*PROTOCOL_VERSION, BUILD, 6)
 
-    async def _read_joints(self, f: Fields) -> Outcome:
-        if self.world.arm.moving:
-            return Result.BUSY, ()
-        return Result.OK, tuple(float(v) for v in self.reported_deg())
+    def _read_joints(self, f: Fields) -> Outcome:
+        return (Result.BUSY if self._busy() else Result.OK), ()
+
+    def _heartbeat(self, f: Fields) -> Outcome:
+        return Result.OK, ()
 
     def _ready(self) -> bool:
         a = self.world.arm
         return a.drives_powered and not a.e_stopped and a.mode_auto
 
-    async def _move_joints(self, f: Fields) -> Outcome:
+    @staticmethod
+    def _bad_speed(speed: float) -> bool:
+        return not (0.0 < speed <= SPEED_CAP_PCT)  # NaN fails too
+
+    async def _move_joints(self, f: Fields) -> Result:
         speed = float(f[0])
         target = np.array(f[1:7], dtype=float)
-        return await self._move_to(target, speed)
-
-    async def _move_to(self, target_reported: Array, speed: float) -> Outcome:
-        if not (0.0 < speed <= 100.0) or not np.all(np.isfinite(target_reported)):
-            return Result.BAD_REQUEST, ()
+        if self._bad_speed(speed) or not np.all(np.isfinite(target)):
+            return Result.BAD_REQUEST
         if not self._ready():
-            return Result.NOT_READY, ()
-        if self.world.arm.moving:
-            return Result.BUSY, ()
-        enc_target = target_reported - self.correction
+            return Result.NOT_READY
+        return await self._move_to(target - self.correction, speed)
+
+    async def _rotate_tool(self, f: Fields) -> Result:
+        speed = float(f[0])
+        r = np.radians(np.array(f[1:4], dtype=float))
+        if self._bad_speed(speed) or not np.all(np.isfinite(r)):
+            return Result.BAD_REQUEST
+        if not self._ready():
+            return Result.NOT_READY
+        # FK and IK at the corrected reading (the arm's true angles once calibrated):
+        # the tool turns about its real origin. VAL3: jointToPoint / pointToJoint.
+        robot = self.world.robot
+        q = np.radians(self.reported_deg())
+        rel = np.eye(4)
+        rel[:3, :3] = xyz_rotation(r)
+        target = robot.flange(q) @ self.tool @ rel @ np.linalg.inv(self.tool)
+        q_new, ok = robot.inverse(target, q)
+        step = np.degrees(np.abs(q_new - q))
+        if not ok or not np.all(step <= MAX_ROTATE_JOINT_STEP_DEG):
+            return Result.NOT_REACHABLE
+        return await self._move_to(np.degrees(q_new) - self.correction, speed)
+
+    async def _move_to(self, enc_target: Array, speed: float) -> Result:
         if not self.world.robot.within_limits(enc_target):
-            return Result.OUT_OF_LIMITS, ()
-        self._stop.clear()
-        self._motion = asyncio.create_task(self._execute(enc_target, speed))
-        result = await self._motion
-        return result, tuple(float(v) for v in self.reported_deg())
+            return Result.OUT_OF_LIMITS
+        return await self._execute(enc_target, speed)
 
     async def _execute(self, enc_target: Array, speed: float) -> Result:
         arm, clock = self.world.arm, self.world.clock
@@ -235,6 +313,8 @@ class ControllerEmulator:
         self.moves += 1
         try:
             if clock.time_scale == 0:
+                # modelled time: the move is one step, no wall time passes, so neither
+                # STOP nor the watchdog can land inside it
                 await clock.sleep(total + SETTLE_S)
                 self.modelled_motion_s += total + SETTLE_S
                 arm.encoders_deg = enc_target.copy()
@@ -244,6 +324,12 @@ class ControllerEmulator:
                 t = clock.now() - t0
                 arm.encoders_deg = start + (enc_target - start) * profile_fraction(t, total)
                 if self._stop.is_set():
+                    return Result.STOPPED
+                if time.monotonic() - self._last_rx > WATCHDOG_S:
+                    # the client fell silent (no heartbeat): stop the arm (spec: Watchdog)
+                    self.watchdog_stops += 1
+                    log.warning("motion port: no frame for %.2f s during a move: stopped",
+                                time.monotonic() - self._last_rx)
                     return Result.STOPPED
                 if not self._ready():
                     return Result.MOTION_FAILED
@@ -262,71 +348,61 @@ class ControllerEmulator:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._motion
 
-    async def _rotate_tool(self, f: Fields) -> Outcome:
-        speed = float(f[0])
-        r = np.radians(np.array(f[1:4], dtype=float))
-        if not np.all(np.isfinite(r)):
-            return Result.BAD_REQUEST, ()
-        robot = self.world.robot
-        q = np.radians(self.reported_deg())
-        F = robot.flange(q)
-        Rel = np.eye(4)
-        Rel[:3, :3] = xyz_rotation(r)
-        target = F @ self.tool @ Rel @ np.linalg.inv(self.tool)
-        q_new, ok = robot.inverse(target, q)
-        if not ok or np.max(np.abs(q_new - q)) > math.radians(90):
-            return Result.NOT_REACHABLE, ()
-        return await self._move_to(np.degrees(q_new), speed)
-
-    async def _stop_motion(self, f: Fields) -> Outcome:
-        await self._abort_motion()
-        return Result.OK, ()
-
-    async def _get_status(self, f: Fields) -> Outcome:
+    def _get_status(self, f: Fields) -> Outcome:
         return Result.OK, self.status().values()
 
+    # ------------------------------------------------------------ correction
     def _correction_fields(self) -> Fields:
         c = tuple(float(v) for v in self.correction)
         return (self.version, checksum(c), self.persisted_version, *c)
 
-    async def _read_correction(self, f: Fields) -> Outcome:
+    def _read_correction(self, f: Fields) -> Outcome:
         return Result.OK, self._correction_fields()
 
-    async def _write_correction(self, f: Fields) -> Outcome:
+    def _new_version(self, values: Array) -> None:
+        self.correction = np.array(values, dtype=float)
+        self.version += 1
+        self.history[self.version] = self.correction.copy()
+        # the VAL3 ring keeps the last HISTORY_DEPTH versions; version 0 is always zeros
+        self.history.pop(self.version - HISTORY_DEPTH, None)
+        self.history[0] = np.zeros(6)
+
+    def _write_correction(self, f: Fields) -> Outcome:
         expected, crc = int(f[0]), int(f[1])
         values = tuple(float(v) for v in f[2:8])
-        if self.world.arm.moving:
+        if self._busy():
             return Result.BUSY, self._correction_fields()
         if expected != self.version:
             return Result.VERSION_MISMATCH, self._correction_fields()
         if crc != checksum(values):
             return Result.CHECKSUM_MISMATCH, self._correction_fields()
-        if not all(math.isfinite(v) and abs(v) <= MAX_CORRECTION_DEG for v in values):
+        if not all(abs(v) <= MAX_CORRECTION_DEG for v in values):  # NaN fails too
             return Result.OUT_OF_LIMITS, self._correction_fields()
-        self.previous = self.correction.copy()
-        self.correction = np.array(values)
-        self.version += 1
+        self._new_version(np.array(values))
         return Result.OK, self._correction_fields()
 
-    async def _rollback(self, f: Fields) -> Outcome:
-        if self.world.arm.moving:
+    def _rollback(self, f: Fields) -> Outcome:
+        expected, to_version = int(f[0]), int(f[1])
+        if self._busy():
             return Result.BUSY, self._correction_fields()
-        if int(f[0]) != self.version:
+        if expected != self.version:
             return Result.VERSION_MISMATCH, self._correction_fields()
-        if self.previous is None:
+        target = self.version - 1 if to_version == -1 else to_version
+        if not (0 <= target < self.version) or target not in self.history:
             return Result.NOTHING_TO_ROLL_BACK, self._correction_fields()
-        self.correction, self.previous = self.previous, None
-        self.version += 1
+        self._new_version(self.history[target])
         return Result.OK, self._correction_fields()
 
-    async def _persist(self, f: Fields) -> Outcome:
+    def _persist(self, f: Fields) -> Outcome:
         if int(f[0]) != self.version:
             return Result.VERSION_MISMATCH, self._correction_fields()
         self.persisted_version = self.version
         return Result.OK, self._correction_fields()
 
-    async def _set_tool(self, f: Fields) -> Outcome:
+    def _set_tool(self, f: Fields) -> Outcome:
         v = np.array(f[:6], dtype=float)
+        if self._busy():
+            return Result.BUSY, ()
         if not np.all(np.isfinite(v)):
             return Result.BAD_REQUEST, ()
         r = np.radians(v[3:])
@@ -337,7 +413,14 @@ class ControllerEmulator:
         return Result.OK, ()
 
 
+def _has_joints(mt: MsgType) -> bool:
+    return mt in (MsgType.READ_JOINTS, MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL)
+
+
 def _zeros(mt: MsgType) -> Fields:
-    """The reply's fields all zero (a refused request reports nothing valid)."""
+    """All-zero fields for a reply that carries nothing (STOP, SET_TOOL, HEARTBEAT)."""
     st: struct.Struct = LAYOUTS[mt][1]
     return tuple(st.unpack(bytes(st.size))[2:])
+
+
+
