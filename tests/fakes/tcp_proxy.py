@@ -1,5 +1,6 @@
-"""A TCP proxy that spoils the link: delays, drops, splits and corrupts bytes, and cuts
-the connection on demand (mid-move, say). Seeded: the same seed spoils the same bytes."""
+"""A TCP proxy that spoils the link: delays, drops, splits and corrupts bytes, swallows
+everything (a silent link, both ways), and cuts the connection on demand (mid-move, say)
+or after exactly n bytes of the exchange. Seeded: the same seed spoils the same bytes."""
 
 from __future__ import annotations
 
@@ -15,7 +16,11 @@ class Faults:
     split: bool = False  # forward byte by byte
     drop_probability: float = 0.0  # per chunk, controller -> client
     corrupt_probability: float = 0.0  # per byte, controller -> client
-    blackhole: bool = False  # swallow everything from the controller (a silent link)
+    corrupt_upstream: bool = False  # corrupt client -> controller bytes too
+    blackhole: bool = False  # swallow everything, both ways (a silent link, no FIN)
+    # cut every connection once this many bytes (both ways together) have passed since
+    # it was set; the bytes beyond are not forwarded. One-shot: None again after the cut.
+    cut_after_bytes: int | None = None
 
 
 class FaultyTcpProxy:
@@ -27,6 +32,7 @@ class FaultyTcpProxy:
         self._server: asyncio.Server | None = None
         self._pairs: list[tuple[asyncio.StreamWriter, asyncio.StreamWriter]] = []
         self.refuse = False  # the link is "down": new connections are closed at once
+        self.forwarded = 0  # bytes forwarded, both ways (counts toward cut_after_bytes)
 
     async def start(self) -> int:
         self._server = await asyncio.start_server(self._accept, "127.0.0.1", 0)
@@ -38,6 +44,11 @@ class FaultyTcpProxy:
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
+
+    def cut_after(self, n: int) -> None:
+        """Cut once exactly n more bytes (both ways) have been forwarded."""
+        self.forwarded = 0
+        self.faults.cut_after_bytes = n
 
     def cut(self) -> None:
         """Cut every connection now, both sides."""
@@ -68,14 +79,27 @@ class FaultyTcpProxy:
                 f = self.faults
                 if f.delay_s:
                     await asyncio.sleep(f.delay_s)
-                if not upstream:
-                    if f.blackhole:
-                        continue
-                    if f.drop_probability and self.rng.random() < f.drop_probability:
-                        continue
-                    if f.corrupt_probability:
-                        data = bytes(b ^ 0xFF if self.rng.random() < f.corrupt_probability else b
-                                     for b in data)
+                if f.blackhole:
+                    continue
+                if not upstream and f.drop_probability and self.rng.random() < f.drop_probability:
+                    continue
+                if f.corrupt_probability and (not upstream or f.corrupt_upstream):
+                    data = bytes(b ^ 0xFF if self.rng.random() < f.corrupt_probability else b
+                                 for b in data)
+                cut = False
+                if f.cut_after_bytes is not None:
+                    left = f.cut_after_bytes - self.forwarded
+                    if len(data) >= left:
+                        data, cut = data[:left], True
+                self.forwarded += len(data)
+                if cut:
+                    if data:
+                        w.write(data)
+                        with contextlib.suppress(ConnectionError, OSError):
+                            await w.drain()
+                    f.cut_after_bytes = None
+                    self.cut()
+                    break
                 if f.split:
                     for i in range(len(data)):
                         w.write(data[i : i + 1])

@@ -464,7 +464,15 @@ class StaubliController:
         return c
 
     async def read_correction(self) -> Correction:
-        return self._correction((await self._call(MsgType.READ_CORRECTION)).fields)
+        """The controller's correction. A read changes nothing: a link lost on the way
+        is retried once over a fresh link."""
+        try:
+            reply = await self._call(MsgType.READ_CORRECTION)
+        except RobotConnectionError as exc:
+            log.warning("%s: READ_CORRECTION: %s; reconnecting once", self.where, exc)
+            await self.close()
+            reply = await self._call(MsgType.READ_CORRECTION)
+        return self._correction(reply.fields)
 
     async def _read_back(self, what: str, exc: Exception) -> Correction:
         """The link failed during a correction request: its outcome is unknown until

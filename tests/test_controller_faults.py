@@ -1,0 +1,313 @@
+"""Faults on the controller link, each swept over seeds or over every byte: corruption
+never yields a wrong value, a lost state link is recovered, a silent link stops the arm,
+a correction request cut anywhere is decided by read-back."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections import Counter
+
+import numpy as np
+import pytest
+from fakes.tcp_proxy import FaultyTcpProxy
+
+from uscald.devices.controller import ControllerSettings, StaubliController
+from uscald.errors import (
+    CorrectionNotAppliedError,
+    RobotConnectionError,
+    RobotError,
+    RobotRejectedError,
+    RobotTimeoutError,
+)
+from uscald.protocols.simple_message import checksum
+from uscald.sim.controller import ControllerEmulator
+from uscald.sim.world import CellWorld
+
+TYPED = (RobotConnectionError, RobotTimeoutError, RobotRejectedError)
+
+
+async def rig(robot, cell, seed: int = 1, time_scale: float = 0.0,  # type: ignore[no-untyped-def]
+              proxy_motion: bool = True, proxy_state: bool = False, connect: bool = True,
+              **settings):
+    world = CellWorld.build(robot, cell, seed=seed, time_scale=time_scale)
+    emu = ControllerEmulator(world)
+    mport, sport = await emu.start()
+    pm = ps = None
+    if proxy_motion:
+        pm = FaultyTcpProxy("127.0.0.1", mport, seed=seed)
+        mport = await pm.start()
+    if proxy_state:
+        ps = FaultyTcpProxy("127.0.0.1", sport, seed=seed + 1000)
+        sport = await ps.start()
+    s = ControllerSettings(motion_port=mport, state_port=sport, speed_cap_pct=50.0,
+                           reconnect_window_s=1.0, **settings)
+    client = StaubliController(robot, s)
+    if connect:
+        await client.connect()
+        await asyncio.sleep(0.05)
+    return world, emu, client, pm, ps
+
+
+async def teardown(emu, client, *proxies) -> None:  # type: ignore[no-untyped-def]
+    await client.close()
+    for p in proxies:
+        if p is not None:
+            await p.close()
+    await emu.close()
+
+
+async def test_corruption_on_the_motion_link_never_gives_a_wrong_value(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """1 % of the bytes flipped, both ways, 20 seeds: every joint reading and every
+    correction the client accepts is the controller's; every failure is typed."""
+    tally: Counter[str] = Counter()
+    for seed in range(20):
+        world, emu, client, pm, _ = await rig(robot, cell, seed=seed, connect=False,
+                                              request_timeout_s=0.1)
+        assert pm is not None
+        pm.faults.corrupt_probability = 0.01
+        pm.faults.corrupt_upstream = True
+        try:
+            for i in range(12):
+                try:
+                    if i % 2 == 0:
+                        q = await client.read_joints()
+                        ok = np.array_equal(q, emu.reported_deg())
+                        tally["joints accepted" if ok else "joints WRONG"] += 1
+                    else:
+                        c = await client.read_correction()
+                        ok = (c.version, c.values_deg, c.checksum) == (
+                            emu.version, tuple(emu.correction), checksum(tuple(emu.correction)))
+                        tally["corrections accepted" if ok else "corrections WRONG"] += 1
+                except TYPED as exc:
+                    tally[type(exc).__name__] += 1
+                except RobotError as exc:  # untyped: counted, then failed below
+                    tally[f"untyped {type(exc).__name__}"] += 1
+        finally:
+            await teardown(emu, client, pm)
+    print("\n1 % per-byte corruption, 20 seeds x 12 requests:", dict(sorted(tally.items())))
+    assert tally["joints WRONG"] == 0 and tally["corrections WRONG"] == 0
+    assert not [k for k in tally if k.startswith("untyped")]
+    assert tally["joints accepted"] > 0 and tally["corrections accepted"] > 0
+    assert tally["RobotConnectionError"] + tally["RobotTimeoutError"] > 0
+
+
+async def test_dropped_replies_fail_typed_never_a_wrong_value(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The proxy's chunk drops (controller -> client), 20 seeds: a lost reply is a
+    RobotTimeoutError, the next request is answered correctly."""
+    tally: Counter[str] = Counter()
+    for seed in range(20):
+        world, emu, client, pm, _ = await rig(robot, cell, seed=seed, request_timeout_s=0.1)
+        assert pm is not None
+        pm.faults.drop_probability = 0.2
+        try:
+            for _ in range(10):
+                try:
+                    q = await client.read_joints()
+                    tally["ok" if np.array_equal(q, emu.reported_deg()) else "WRONG"] += 1
+                except TYPED as exc:
+                    tally[type(exc).__name__] += 1
+        finally:
+            await teardown(emu, client, pm)
+    print("\n20 % chunk drops, 20 seeds x 10 reads:", dict(sorted(tally.items())))
+    assert tally["WRONG"] == 0 and tally["ok"] > 0 and tally["RobotTimeoutError"] > 0
+    assert set(tally) <= {"ok", "RobotTimeoutError", "RobotConnectionError"}
+
+
+async def test_corrupted_state_stream_never_gives_a_wrong_reading(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """1 % corruption on the state port, 20 seeds: `joints_deg` only ever holds the
+    controller's reading; corrupted messages are counted, a garbled stream is dropped
+    and the next call reconnects it."""
+    wrong = seen = 0
+    garbage = 0
+    for seed in range(20):
+        world, emu, client, _, ps = await rig(robot, cell, seed=seed, proxy_motion=False,
+                                              proxy_state=True)
+        assert ps is not None
+        ps.faults.corrupt_probability = 0.01
+        truth = emu.reported_deg().copy()
+        try:
+            for i in range(150):
+                await asyncio.sleep(0.002)
+                q = client.joints_deg
+                if q is not None:
+                    seen += 1
+                    wrong += int(not np.allclose(q, truth, atol=1e-4, rtol=0))
+                if i % 50 == 49:
+                    with contextlib.suppress(*TYPED):
+                        await client.get_status()  # reconnects a dropped state link
+            garbage += client.counters.garbage
+        finally:
+            await teardown(emu, client, ps)
+    print(f"\nstate port, 1 % corruption, 20 seeds: {seen} samples of joints_deg, "
+          f"{wrong} wrong, {garbage} corrupted messages refused")
+    assert wrong == 0 and seen > 0 and garbage > 0
+
+
+async def test_a_lost_state_link_is_recovered(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Cut the state link (only it) again and again: each time `connected` goes false
+    and the next move reconnects both links and succeeds, for the life of the client."""
+    world, emu, client, _, ps = await rig(robot, cell, time_scale=1.0, proxy_motion=False,
+                                          proxy_state=True)
+    assert ps is not None
+    try:
+        for _ in range(3):
+            ps.cut()
+            await asyncio.sleep(0.05)
+            assert not client.connected
+            target = world.arm.encoders_deg + np.array([0.5, 0, 0, 0, 0, 0])
+            reached = await client.move_joints(target, 20.0)
+            assert np.allclose(reached, target, atol=1e-9)
+            assert client.connected and client.state_age_s < 0.1
+        assert client.counters.state_lost == 3 and client.counters.connects == 4
+    finally:
+        await teardown(emu, client, ps)
+
+
+@pytest.mark.parametrize("after_s", [0.1, 0.5, 1.0])
+async def test_a_silent_link_mid_move_stops_the_arm(robot, cell, after_s) -> None:  # type: ignore[no-untyped-def]
+    """Blackhole both ways, no FIN, during a 40 deg move (about 2.3 s at 5 %): the
+    controller's watchdog stops the arm within 0.5 s, the client fails the move typed."""
+    world, emu, client, pm, _ = await rig(robot, cell, time_scale=1.0)
+    assert pm is not None
+    try:
+        start = world.arm.encoders_deg.copy()
+        target = start + np.array([40.0, 0, 0, 0, 0, 0])
+        move = asyncio.create_task(client.move_joints(target, 5.0))
+        await asyncio.sleep(after_s)
+        pm.faults.blackhole = True
+        with pytest.raises(RobotTimeoutError, match="motion link silent"):
+            await move
+        await asyncio.sleep(0.6)  # the watchdog's 0.5 s from the last frame, and then some
+        assert emu.watchdog_stops == 1
+        assert not world.arm.moving
+        stopped = world.arm.encoders_deg.copy()
+        assert 0.0 < stopped[0] - start[0] < 40.0 - 1.0  # stopped well short of the target
+        await asyncio.sleep(0.2)
+        assert np.array_equal(world.arm.encoders_deg, stopped)
+    finally:
+        await teardown(emu, client, pm)
+
+
+async def test_watchdog_stops_a_move_without_heartbeats_in_real_time(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """A raw MOVE_JOINTS and then silence (a client that sends no heartbeat): the
+    controller stops the arm after 0.5 s and replies STOPPED. With heartbeats (the
+    real client) the same move completes."""
+    from uscald.protocols.simple_message import MsgType, Result
+
+    world, emu, client, _, _ = await rig(robot, cell, time_scale=1.0, proxy_motion=False)
+    try:
+        start = world.arm.encoders_deg.copy()
+        target = start + np.array([30.0, 0, 0, 0, 0, 0])
+        reply = await client._request(MsgType.MOVE_JOINTS, (10.0, *target), 5.0)
+        assert reply.result == Result.STOPPED and emu.watchdog_stops == 1
+        assert 0.0 < world.arm.encoders_deg[0] - start[0] < 30.0
+        reached = await client.move_joints(target, 10.0)  # ~1.1 s, heartbeats every 0.1 s
+        assert np.allclose(reached, target, atol=1e-9) and emu.watchdog_stops == 1
+        assert client.counters.heartbeats >= 5
+    finally:
+        await teardown(emu, client)
+
+
+async def test_no_spurious_watchdog_in_modelled_time_over_a_long_calibration(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Modelled clock: 100 moves and 1000 rotate_tool steps of 0.01 deg, as a
+    calibration does: all complete, the watchdog never fires, no stop of any kind."""
+    world, emu, client, _, _ = await rig(robot, cell, proxy_motion=False)
+    try:
+        home = world.arm.encoders_deg.copy()
+        rng = np.random.default_rng(0)
+        for _ in range(100):
+            await client.move_joints(home + rng.uniform(-2.0, 2.0, 6), 20.0)
+        for k in range(1000):
+            axis = [0.0, 0.0, 0.0]
+            axis[k % 2] = 0.01 if (k // 2) % 2 == 0 else -0.01
+            await client.rotate_tool(*axis, 10.0)
+        assert emu.moves == 1100 and emu.watchdog_stops == 0
+        c = client.counters
+        assert (c.stale_stops, c.silent_stops, c.lost) == (0, 0, 0)
+    finally:
+        await teardown(emu, client)
+
+
+async def _write_exchange_bytes(robot, cell, new) -> int:  # type: ignore[no-untyped-def]
+    world, emu, client, pm, _ = await rig(robot, cell)
+    assert pm is not None
+    try:
+        pm.cut_after(10**9)
+        await client.write_correction(np.array(new))
+        return pm.forwarded
+    finally:
+        await teardown(emu, client, pm)
+
+
+async def test_a_correction_write_cut_at_any_byte_is_decided_and_rolls_back(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Cut the link at every byte of write_correction's exchange (read, write, read
+    back): afterwards the client has said exactly what the controller holds (returned:
+    the new version; CorrectionNotAppliedError: the old one), a retry then lands it,
+    and rollback to version 0 restores the factory values."""
+    first = (0.1, 0.2, -0.3, 0.0, 0.05, -0.1)
+    new = (0.7, -0.3, 0.2, 0.1, -0.4, 0.9)
+    total = await _write_exchange_bytes(robot, cell, new)
+    assert total > 300
+    outcomes: Counter[str] = Counter()
+    for n in range(total + 1):
+        world, emu, client, pm, _ = await rig(robot, cell)
+        assert pm is not None
+        try:
+            await client.write_correction(np.array(first))
+            pm.cut_after(n)
+            try:
+                w = await client.write_correction(np.array(new))
+                outcomes["applied"] += 1
+                assert (emu.version, tuple(emu.correction)) == (2, new) == (
+                    w.written.version, w.written.values_deg)
+            except CorrectionNotAppliedError as exc:
+                outcomes["not applied"] += 1
+                assert (emu.version, tuple(emu.correction)) == (1, first) and exc.version == 1
+                w = await client.write_correction(np.array(new))  # the retry
+                assert w.written.version == 2 and tuple(emu.correction) == new
+            pm.faults.cut_after_bytes = None
+            assert emu.version == 2  # never applied twice
+            back = await client.rollback_correction(to_version=0)
+            assert back.values_deg == (0.0,) * 6 and tuple(emu.correction) == (0.0,) * 6
+        finally:
+            await teardown(emu, client, pm)
+    print(f"\ncorrection write cut at each of {total + 1} byte positions:", dict(outcomes))
+    assert outcomes["applied"] > 0 and outcomes["not applied"] > 0
+    assert sum(outcomes.values()) == total + 1
+
+
+async def test_writing_the_current_values_is_a_no_op(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, _, _ = await rig(robot, cell, proxy_motion=False)
+    try:
+        v = np.array([0.5, -0.25, 1.0, -2.0, 0.125, 3.0])
+        w1 = await client.write_correction(v)
+        w2 = await client.write_correction(v)
+        assert w1.written.version == 1 and w2.written == w2.previous == w1.written
+        assert emu.version == 1
+    finally:
+        await teardown(emu, client)
+
+
+async def test_persist_is_verified_by_persisted_version(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """A controller that answers PERSIST_CORRECTION OK without saving (a failed libSave
+    reported as success) is caught: persisted_version must equal the version."""
+    from uscald.errors import CorrectionVerifyError
+    from uscald.protocols.simple_message import Result
+
+    class SilentlyFailingSave(ControllerEmulator):
+        def _persist(self, f):  # type: ignore[no-untyped-def]
+            return Result.OK, self._correction_fields()
+
+    world = CellWorld.build(robot, cell, seed=1)
+    emu = SilentlyFailingSave(world)
+    mport, sport = await emu.start()
+    client = StaubliController(robot, ControllerSettings(motion_port=mport, state_port=sport))
+    await client.connect()
+    try:
+        await client.write_correction(np.array([0.1] * 6))
+        with pytest.raises(CorrectionVerifyError, match="persisted_version 0 after persisting "
+                                                        "version 1"):
+            await client.persist_correction()
+    finally:
+        await teardown(emu, client)
