@@ -4,7 +4,6 @@ the fault-injecting proxy."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import struct
 from collections.abc import AsyncIterator
 
@@ -173,34 +172,26 @@ async def test_cut_mid_move_stops_arm_and_reconnects(robot, cell) -> None:  # ty
         await emu.close()
 
 
-async def test_silent_link_times_out_and_stops(robot, cell) -> None:  # type: ignore[no-untyped-def]
+async def test_silent_link_times_out_a_request_and_the_next_call_reconnects(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """A silent link (no FIN) fails a request typed; the arm stopping on a silent link
+    mid-move is test_controller_faults.test_a_silent_link_mid_move_stops_the_arm."""
     world, emu, client, px = await make(robot, cell, proxy=True, request_timeout_s=0.2)
     try:
         px.faults.blackhole = True
         with pytest.raises(RobotTimeoutError, match=r"no reply to READ_JOINTS within 0.20 s"):
             await client.read_joints()
+        px.faults.blackhole = False
+        px.cut()  # the caller's remedy: the next call reconnects
+        await asyncio.sleep(0.05)
+        assert np.array_equal(await client.read_joints(), emu.reported_deg())
     finally:
         await client.close()
         await px.close()
         await emu.close()
 
 
-async def test_corrupt_bytes_drop_the_link_never_a_wrong_value(robot, cell) -> None:  # type: ignore[no-untyped-def]
-    world, emu, client, px = await make(robot, cell, proxy=True)
-    try:
-        px.faults.corrupt_probability = 0.05
-        results = []
-        for _ in range(20):
-            with contextlib.suppress(RobotConnectionError, RobotTimeoutError, RobotRejectedError):
-                results.append(await client.read_joints())
-        # whatever came through intact is the true reading; garbage was counted
-        for r in results:
-            assert np.allclose(r, world.arm.encoders_deg, atol=1e-9)
-        assert client.counters.garbage + client.counters.lost > 0
-    finally:
-        await client.close()
-        await px.close()
-        await emu.close()
+# Corruption and a cut during a correction write: swept over seeds and over every byte
+# in test_controller_faults.py.
 
 
 async def test_split_frames_are_reassembled(robot, cell) -> None:  # type: ignore[no-untyped-def]
@@ -214,32 +205,6 @@ async def test_split_frames_are_reassembled(robot, cell) -> None:  # type: ignor
         await client.close()
         await px.close()
         await emu.close()
-
-
-async def test_correction_write_cut_is_never_half_done(robot, cell) -> None:  # type: ignore[no-untyped-def]
-    """Cut the link at every point of a write: afterwards the controller holds one
-    complete version, old or new, and its checksum matches."""
-    from uscald.protocols.simple_message import checksum
-
-    new = (0.7, -0.3, 0.2, 0.1, -0.4, 0.9)
-    for delay in (0.0, 0.001, 0.003, 0.006, 0.01):
-        world, emu, client, px = await make(robot, cell, proxy=True)
-        try:
-            px.faults.delay_s = 0.002
-            write = asyncio.create_task(client.write_correction(np.array(new)))
-            await asyncio.sleep(delay)
-            px.cut()
-            # a cut after the write's last reply leaves it done; any earlier, it fails
-            with contextlib.suppress(RobotConnectionError, RobotTimeoutError):
-                await write
-        finally:
-            px.faults.delay_s = 0.0
-            c = await client.read_correction()
-            assert (c.version, c.values_deg) in ((0, (0.0,) * 6), (1, new))
-            assert c.checksum == checksum(c.values_deg)
-            await client.close()
-            await px.close()
-            await emu.close()
 
 
 async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ignore[no-untyped-def]

@@ -72,6 +72,7 @@ class ControllerEmulator:
         self.modelled_motion_s = 0.0
         self.watchdog_stops = 0
         self.refused_clients = 0
+        self.disk_full = False  # fault knob: libSave fails (PERSIST_CORRECTION)
         self._stop = asyncio.Event()
         self._motion: asyncio.Task[None] | None = None
         self._last_rx = time.monotonic()
@@ -396,6 +397,8 @@ class ControllerEmulator:
     def _persist(self, f: Fields) -> Outcome:
         if int(f[0]) != self.version:
             return Result.VERSION_MISMATCH, self._correction_fields()
+        if self.disk_full:
+            return Result.MOTION_FAILED, self._correction_fields()
         self.persisted_version = self.version
         return Result.OK, self._correction_fields()
 

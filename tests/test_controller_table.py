@@ -1,0 +1,463 @@
+"""Walk PROTOCOL.md's behaviour table against the emulator with raw frames: every row
+(request, state) has a scenario here that sets the state up, sends the request and
+checks the reply and the side effect; a row without a scenario, or a scenario without
+a row, fails. The VAL3 application follows the same table (tests/test_val3_app.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uscald.protocols.simple_message import (
+    CommType,
+    Frame,
+    FrameDecoder,
+    MsgType,
+    Reply,
+    ReplyCode,
+    Request,
+    Result,
+    checksum,
+    sealed,
+)
+from uscald.sim.controller import ControllerEmulator
+from uscald.sim.world import CellWorld
+
+SPEC = Path(__file__).resolve().parents[1] / "drivers" / "staubli_val3" / "PROTOCOL.md"
+ZEROS = (0.0,) * 6
+
+
+def table_rows() -> list[tuple[str, str, str]]:
+    text = SPEC.read_text().split("## Behaviour", 1)[1].split("`result`:", 1)[0]
+    rows = []
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 4 and cells[0] not in ("request",) and not cells[0].startswith("-"):
+            rows.append((cells[0], cells[1], cells[2]))
+    return rows
+
+
+class Raw:
+    """A motion-port client that speaks frames and nothing else."""
+
+    def __init__(self, emu: ControllerEmulator, world: CellWorld, port: int) -> None:
+        self.emu, self.world, self.port = emu, world, port
+        self.ids = iter(range(1, 10**6))
+        self.decoder = FrameDecoder()
+        self.frames: list[Frame] = []
+
+    async def open(self) -> None:
+        self.r, self.w = await asyncio.open_connection("127.0.0.1", self.port)
+
+    def send(self, mt: MsgType, fields: tuple[float | int, ...] = ()) -> int:
+        rid = next(self.ids)
+        self.w.write(Request(mt, rid, fields).frame().encode())
+        return rid
+
+    def send_raw(self, data: bytes) -> None:
+        self.w.write(data)
+
+    async def frame(self, timeout_s: float = 3.0) -> Frame | None:
+        """The next frame, or None at EOF."""
+        while not self.frames:
+            data = await asyncio.wait_for(self.r.read(4096), timeout_s)
+            if not data:
+                return None
+            self.frames += list(self.decoder.feed(data))
+        return self.frames.pop(0)
+
+    async def reply(self, timeout_s: float = 3.0) -> Reply:
+        f = await self.frame(timeout_s)
+        assert f is not None
+        return Reply.parse(f)
+
+    async def ask(self, mt: MsgType, fields: tuple[float | int, ...] = ()) -> Reply:
+        rid = self.send(mt, fields)
+        rep = await self.reply()
+        assert (rep.msg_type, rep.request_id) == (mt, rid)
+        return rep
+
+    def reading(self) -> tuple[float, ...]:
+        return tuple(float(v) for v in self.emu.reported_deg())
+
+    def close(self) -> None:
+        self.w.close()
+
+
+async def make_raw(robot, cell, time_scale: float = 0.0) -> Raw:  # type: ignore[no-untyped-def]
+    world = CellWorld.build(robot, cell, seed=2, time_scale=time_scale)
+    emu = ControllerEmulator(world)
+    port, _ = await emu.start()
+    raw = Raw(emu, world, port)
+    await raw.open()
+    return raw
+
+
+def corr(raw: Raw) -> tuple[float | int, ...]:
+    c = tuple(float(v) for v in raw.emu.correction)
+    return (raw.emu.version, checksum(c), raw.emu.persisted_version, *c)
+
+
+Scenario = Callable[[Raw], Awaitable[None]]
+SCENARIOS: dict[tuple[str, str], tuple[Scenario, float]] = {}
+
+
+def row(request: str, state: str, time_scale: float = 0.0) -> Callable[[Scenario], Scenario]:
+    def deco(f: Scenario) -> Scenario:
+        SCENARIOS[(request, state)] = (f, time_scale)
+        return f
+    return deco
+
+
+# ------------------------------------------------------------------ framing
+@row("any", "`crc` wrong, unknown msg_type or body size")
+async def _failure(raw: Raw) -> None:
+    good = Request(MsgType.READ_JOINTS, 7).frame()
+    bad_crc = Frame(good.msg_type, good.comm_type, good.reply_code,
+                    good.body[:-1] + bytes([good.body[-1] ^ 1]))
+    unknown = sealed(65119, CommType.SERVICE_REQUEST, 0, b"\x01\x00\x00\x00")
+    short = sealed(MsgType.MOVE_JOINTS, CommType.SERVICE_REQUEST, 0, bytes(12))
+    for n, f in enumerate((bad_crc, unknown, short), start=1):
+        raw.send_raw(f.encode())
+        got = await raw.frame()
+        assert got is not None and got.reply_code == ReplyCode.FAILURE and got.body == b""
+        assert got.msg_type == f.msg_type and raw.emu.garbage == n
+    assert (await raw.ask(MsgType.READ_JOINTS)).result == Result.OK  # link still fine
+
+
+@row("any", "prefix `length` < 12 or > 512")
+async def _garbage(raw: Raw) -> None:
+    raw.send_raw(b"\x58\x02\x00\x00" + bytes(40))  # 600
+    assert await raw.frame() is None and raw.emu.garbage == 1
+
+
+# ------------------------------------------------------------- at once
+@row("VERSION", "-")
+async def _version(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.VERSION, (2, 0))
+    assert (rep.result, rep.fields) == (Result.OK, (2, 0, 1, 6))
+
+
+@row("HEARTBEAT", "-")
+async def _heartbeat(raw: Raw) -> None:
+    raw.world.arm.moving = True  # in any state
+    assert (await raw.ask(MsgType.HEARTBEAT)).result == Result.OK
+
+
+@row("GET_STATUS", "-")
+async def _status(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.GET_STATUS)
+    assert rep.result == Result.OK and rep.fields == (1, 0, 0, 0, 0, 2, 1)
+    raw.world.arm.moving = True
+    assert (await raw.ask(MsgType.GET_STATUS)).fields == (1, 0, 0, 0, 1, 2, 0)
+
+
+@row("READ_CORRECTION", "-")
+async def _read_corr(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.READ_CORRECTION)
+    assert (rep.result, rep.fields) == (Result.OK, (0, checksum(ZEROS), 0, *ZEROS))
+
+
+@row("READ_JOINTS", "busy")
+async def _read_joints_busy(raw: Raw) -> None:
+    raw.world.arm.moving = True
+    rep = await raw.ask(MsgType.READ_JOINTS)
+    assert (rep.result, rep.fields) == (Result.BUSY, raw.reading())
+
+
+@row("READ_JOINTS", "settled")
+async def _read_joints(raw: Raw) -> None:
+    raw.emu.correction = np.array([0.5, 0, 0, 0, 0, -0.5])
+    rep = await raw.ask(MsgType.READ_JOINTS)
+    assert (rep.result, rep.fields) == (Result.OK, raw.reading())
+    assert rep.fields[0] == raw.world.arm.encoders_deg[0] + 0.5
+
+
+# ------------------------------------------------------------- motions
+def move(raw: Raw, delta: float = 1.0, speed: float = 20.0) -> tuple[float, ...]:
+    return (speed, *(np.array(raw.reading()) + delta))
+
+
+@row("MOVE_JOINTS, ROTATE_TOOL", "busy")
+async def _motion_busy(raw: Raw) -> None:
+    raw.world.arm.moving = True
+    for mt, f in ((MsgType.MOVE_JOINTS, move(raw)), (MsgType.ROTATE_TOOL, (20.0, 1.0, 0, 0))):
+        rep = await raw.ask(mt, f)
+        assert (rep.result, rep.fields) == (Result.BUSY, raw.reading())
+    assert raw.emu.moves == 0
+
+
+@row("MOVE_JOINTS, ROTATE_TOOL", "speed not 0 < speed <= 50, or a field NaN or infinite")
+async def _motion_bad(raw: Raw) -> None:
+    nan, inf = float("nan"), float("inf")
+    cases = [(MsgType.MOVE_JOINTS, move(raw, speed=s)) for s in (0.0, -1.0, 50.5, 100.0, nan)]
+    q = list(move(raw))
+    q[3] = nan
+    cases.append((MsgType.MOVE_JOINTS, tuple(q)))
+    q[3] = inf
+    cases.append((MsgType.MOVE_JOINTS, tuple(q)))
+    cases += [(MsgType.ROTATE_TOOL, f) for f in ((51.0, 1.0, 0, 0), (nan, 1.0, 0, 0),
+                                                 (20.0, nan, 0, 0), (20.0, 0, inf, 0))]
+    for mt, f in cases:
+        rep = await raw.ask(mt, f)
+        assert (rep.result, rep.fields) == (Result.BAD_REQUEST, raw.reading()), f
+    raw.world.arm.drives_powered = False  # BAD_REQUEST is checked before NOT_READY
+    assert (await raw.ask(MsgType.MOVE_JOINTS, move(raw, speed=60.0))).result == \
+        Result.BAD_REQUEST
+    assert raw.emu.moves == 0
+    assert (await raw.ask(MsgType.MOVE_JOINTS, move(raw, speed=50.0))).result == \
+        Result.NOT_READY
+
+
+@row("MOVE_JOINTS, ROTATE_TOOL", "not ready")
+async def _motion_not_ready(raw: Raw) -> None:
+    arm = raw.world.arm
+    for attr, value in (("drives_powered", False), ("e_stopped", True), ("mode_auto", False)):
+        setattr(arm, attr, value)
+        for mt, f in ((MsgType.MOVE_JOINTS, move(raw)), (MsgType.ROTATE_TOOL, (20.0, 1, 0, 0))):
+            rep = await raw.ask(mt, f)
+            assert (rep.result, rep.fields) == (Result.NOT_READY, raw.reading())
+        setattr(arm, attr, not value)
+    assert raw.emu.moves == 0
+
+
+@row("ROTATE_TOOL", "no inverse solution next to the reading, or a joint would turn more "
+     "than 90 deg")
+async def _not_reachable(raw: Raw) -> None:
+    raw.world.arm.encoders_deg = np.array([0.0, 45.0, 20.0, 0.0, 30.0, 0.0])
+    assert (await raw.ask(MsgType.SET_TOOL, (0, 0, 6000.0, 0, 0, 0))).result == Result.OK
+    # about x: no solution; about y: one, but J2 would turn 151 deg (a branch flip)
+    for f in ((20.0, 10.0, 0, 0), (20.0, 0, 10.0, 0)):
+        rep = await raw.ask(MsgType.ROTATE_TOOL, f)
+        assert (rep.result, rep.fields) == (Result.NOT_REACHABLE, raw.reading()), f
+    assert raw.emu.moves == 0
+
+
+@row("MOVE_JOINTS, ROTATE_TOOL", "encoder target (target - correction) outside a travel range")
+async def _out_of_limits(raw: Raw) -> None:
+    hi = raw.world.robot.joint_max_deg[4]
+    raw.emu.correction = np.array([0, 0, 0, 0, -1.0, 0])
+    q = list(raw.reading())
+    q[4] = hi - 0.5  # inside as commanded, outside once the correction is taken off
+    rep = await raw.ask(MsgType.MOVE_JOINTS, (20.0, *q))
+    assert (rep.result, rep.fields) == (Result.OUT_OF_LIMITS, raw.reading())
+    raw.world.arm.encoders_deg = np.array([0.0, 45.0, 20.0, 0.0, hi - 0.01, 0.0])
+    rep = await raw.ask(MsgType.ROTATE_TOOL, (20.0, 0, 5.0, 0))  # tilts J5 past its range
+    assert rep.result == Result.OUT_OF_LIMITS
+    assert raw.emu.moves == 0
+
+
+@row("MOVE_JOINTS, ROTATE_TOOL", "accepted")
+async def _accepted(raw: Raw) -> None:
+    raw.emu.correction = np.array([0.25, 0, 0, 0, 0, 0])
+    f = move(raw)
+    rep = await raw.ask(MsgType.MOVE_JOINTS, f)
+    assert (rep.result, rep.fields) == (Result.OK, raw.reading()) and rep.fields == f[1:]
+    assert np.allclose(raw.world.arm.encoders_deg, np.array(f[1:]) - raw.emu.correction)
+    rep = await raw.ask(MsgType.ROTATE_TOOL, (20.0, 0.5, 0, 0))
+    assert (rep.result, rep.fields) == (Result.OK, raw.reading()) and raw.emu.moves == 2
+
+
+@row("(motion in progress)", "STOP, motion client gone, or watchdog lapsed", 1.0)
+async def _stopped(raw: Raw) -> None:
+    arm = raw.world.arm
+    # STOP
+    rid = raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
+    await asyncio.sleep(0.2)
+    sid = raw.send(MsgType.STOP)
+    rep = await raw.reply()
+    assert (rep.request_id, rep.result, rep.fields) == (rid, Result.STOPPED, raw.reading())
+    assert (await raw.reply()).request_id == sid
+    # the watchdog: no frame for 0.5 s
+    raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
+    rep = await raw.reply()
+    assert rep.result == Result.STOPPED and raw.emu.watchdog_stops == 1
+    # the client goes away
+    start = arm.encoders_deg.copy()
+    raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
+    await asyncio.sleep(0.2)
+    raw.close()
+    await asyncio.sleep(0.1)
+    assert not arm.moving and 0 < arm.encoders_deg[0] - start[0] < 20.0
+
+
+@row("(motion in progress)", "drives off, e-stop or manual mode", 1.0)
+async def _motion_failed(raw: Raw) -> None:
+    rid = raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
+    await asyncio.sleep(0.2)
+    raw.world.arm.e_stopped = True
+    rep = await raw.reply()
+    assert (rep.request_id, rep.result, rep.fields) == (rid, Result.MOTION_FAILED, raw.reading())
+
+
+@row("STOP", "-", 1.0)
+async def _stop(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.STOP)  # nothing moving: at once
+    assert rep.result == Result.OK
+    raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
+    await asyncio.sleep(0.2)
+    sid = raw.send(MsgType.STOP)
+    first, second = await raw.reply(), await raw.reply()
+    assert first.msg_type == MsgType.MOVE_JOINTS and first.result == Result.STOPPED
+    assert (second.request_id, second.result) == (sid, Result.OK)
+    assert not raw.world.arm.moving
+
+
+# ------------------------------------------------------------- SET_TOOL
+@row("SET_TOOL", "busy")
+async def _tool_busy(raw: Raw) -> None:
+    raw.world.arm.moving = True
+    assert (await raw.ask(MsgType.SET_TOOL, (0, 0, 100.0, 0, 0, 0))).result == Result.BUSY
+    assert np.array_equal(raw.emu.tool, np.eye(4))
+
+
+@row("SET_TOOL", "a field NaN or infinite")
+async def _tool_nan(raw: Raw) -> None:
+    for bad in (float("nan"), float("inf")):
+        rep = await raw.ask(MsgType.SET_TOOL, (0, 0, bad, 0, 0, 0))
+        assert rep.result == Result.BAD_REQUEST
+    assert np.array_equal(raw.emu.tool, np.eye(4))
+
+
+@row("SET_TOOL", "-")
+async def _tool(raw: Raw) -> None:
+    assert (await raw.ask(MsgType.SET_TOOL, (1.0, 2.0, 3.0, 0, 0, 0))).result == Result.OK
+    assert np.array_equal(raw.emu.tool[:3, 3], [1.0, 2.0, 3.0])
+
+
+# ------------------------------------------------------------- correction
+V = (0.5, -0.25, 1.0, -2.0, 0.125, 3.0)
+
+
+def write_fields(expected: int, values: tuple[float, ...] = V) -> tuple[float | int, ...]:
+    return (expected, checksum(values), *values)
+
+
+@row("WRITE_CORRECTION", "busy")
+async def _w_busy(raw: Raw) -> None:
+    raw.world.arm.moving = True
+    rep = await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0))
+    assert (rep.result, rep.fields) == (Result.BUSY, corr(raw)) and raw.emu.version == 0
+
+
+@row("WRITE_CORRECTION", "expected_version != version")
+async def _w_version(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.WRITE_CORRECTION, write_fields(3))
+    assert (rep.result, rep.fields) == (Result.VERSION_MISMATCH, corr(raw))
+
+
+@row("WRITE_CORRECTION", "checksum does not match the values")
+async def _w_crc(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.WRITE_CORRECTION, (0, checksum(V) ^ 1, *V))
+    assert (rep.result, rep.fields) == (Result.CHECKSUM_MISMATCH, corr(raw))
+
+
+@row("WRITE_CORRECTION", "a value not within -10 <= c <= 10 deg (NaN too)")
+async def _w_limits(raw: Raw) -> None:
+    for bad in (10.5, -11.0, float("nan"), float("inf")):
+        values = (bad, 0.0, 0.0, 0.0, 0.0, 0.0)
+        rep = await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0, values))
+        assert (rep.result, rep.fields) == (Result.OUT_OF_LIMITS, corr(raw)), bad
+    assert raw.emu.version == 0
+
+
+@row("WRITE_CORRECTION", "-")
+async def _w_ok(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0, (10.0, -10.0, 0, 0, 0, 0)))
+    assert rep.result == Result.OK and rep.fields == corr(raw) and raw.emu.version == 1
+    assert tuple(raw.emu.history[1]) == (10.0, -10.0, 0, 0, 0, 0)
+
+
+@row("ROLLBACK_CORRECTION", "busy")
+async def _r_busy(raw: Raw) -> None:
+    await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0))
+    raw.world.arm.moving = True
+    rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (1, -1))
+    assert (rep.result, rep.fields) == (Result.BUSY, corr(raw)) and raw.emu.version == 1
+
+
+@row("ROLLBACK_CORRECTION", "expected_version != version")
+async def _r_version(raw: Raw) -> None:
+    await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0))
+    rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (0, -1))
+    assert (rep.result, rep.fields) == (Result.VERSION_MISMATCH, corr(raw))
+
+
+@row("ROLLBACK_CORRECTION", "target (to_version, or version - 1 for -1) not in the history "
+     "or not below version")
+async def _r_nothing(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (0, -1))  # version 0: nothing below
+    assert (rep.result, rep.fields) == (Result.NOTHING_TO_ROLL_BACK, corr(raw))
+    values = V
+    for k in range(40):  # past the 32-version ring
+        values = (k / 10, *V[1:])
+        await raw.ask(MsgType.WRITE_CORRECTION, write_fields(k, values))
+    for to in (40, 41, -5, 8):  # the current one, the future, nonsense, evicted
+        rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (40, to))
+        assert (rep.result, rep.fields) == (Result.NOTHING_TO_ROLL_BACK, corr(raw)), to
+    assert (await raw.ask(MsgType.ROLLBACK_CORRECTION, (40, 9))).result == Result.OK
+    assert raw.emu.correction[0] == 0.8  # version 9 held k = 8
+
+
+@row("ROLLBACK_CORRECTION", "-")
+async def _r_ok(raw: Raw) -> None:
+    await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0))
+    w2 = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    await raw.ask(MsgType.WRITE_CORRECTION, write_fields(1, w2))
+    rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (2, -1))
+    assert rep.result == Result.OK and rep.fields == corr(raw) and rep.fields[3:] == V
+    rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (3, 0))
+    assert rep.fields[0] == 4 and rep.fields[3:] == ZEROS
+    rep = await raw.ask(MsgType.ROLLBACK_CORRECTION, (4, 2))
+    assert rep.fields[0] == 5 and rep.fields[3:] == w2
+
+
+@row("PERSIST_CORRECTION", "expected_version != version")
+async def _p_version(raw: Raw) -> None:
+    rep = await raw.ask(MsgType.PERSIST_CORRECTION, (1,))
+    assert (rep.result, rep.fields) == (Result.VERSION_MISMATCH, corr(raw))
+
+
+@row("PERSIST_CORRECTION", "saving fails")
+async def _p_fails(raw: Raw) -> None:
+    await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0))
+    raw.emu.disk_full = True
+    rep = await raw.ask(MsgType.PERSIST_CORRECTION, (1,))
+    assert (rep.result, rep.fields) == (Result.MOTION_FAILED, corr(raw))
+    assert raw.emu.persisted_version == 0
+
+
+@row("PERSIST_CORRECTION", "-")
+async def _p_ok(raw: Raw) -> None:
+    await raw.ask(MsgType.WRITE_CORRECTION, write_fields(0))
+    raw.world.arm.moving = True  # persisting does not change what the arm does
+    rep = await raw.ask(MsgType.PERSIST_CORRECTION, (1,))
+    assert rep.result == Result.OK and rep.fields == corr(raw) and rep.fields[2] == 1
+
+
+def test_every_row_has_a_scenario_and_every_scenario_a_row() -> None:
+    rows = {(r, s) for r, s, _ in table_rows()}
+    assert rows == set(SCENARIOS)
+    assert len(rows) == len(table_rows())  # no duplicate rows
+
+
+@pytest.mark.parametrize("key", sorted(SCENARIOS), ids=lambda k: f"{k[0]} | {k[1]}"[:60])
+async def test_row(robot, cell, key) -> None:  # type: ignore[no-untyped-def]
+    scenario, time_scale = SCENARIOS[key]
+    raw = await make_raw(robot, cell, time_scale)
+    try:
+        await scenario(raw)
+    finally:
+        raw.close()
+        await raw.emu.close()
+
+
+def test_the_results_named_in_the_table_exist() -> None:
+    for _, _, result in table_rows():
+        name = re.split(r"[ ,]", result)[0]
+        assert name in Result.__members__ or name in ("FAILURE", "(none)"), result
