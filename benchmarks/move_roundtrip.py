@@ -2,8 +2,10 @@
 
 The emulator runs as fast as possible (modelled time is accounted, not slept), so the
 wall time of `StaubliController.move_joints` is all overhead: framing, TCP on 127.0.0.1,
-the emulator's handling, the reply, the client's checks. Printed: the median over
-repeated moves, with quartiles, and the modelled time those moves stand for.
+the emulator's handling, the reply, the client's checks (CRCs included). Printed: the
+median over repeated moves, with quartiles, and the modelled time those moves stand for;
+then the same for 0.01 deg rotate_tool steps (the echo-peak search), which also pay the
+emulator's inverse kinematics.
 
 Usage: python benchmarks/move_roundtrip.py [--moves N]
 """
@@ -39,14 +41,24 @@ async def run(n: int) -> None:
         t0 = time.perf_counter()
         await client.move_joints(target, 20.0)
         wall.append(time.perf_counter() - t0)
+    modelled_s = emu.modelled_motion_s
+    steps = []
+    for k in range(n):
+        t0 = time.perf_counter()
+        await client.rotate_tool(0.01 if k % 2 == 0 else -0.01, 0.0, 0.0, 10.0)
+        steps.append(time.perf_counter() - t0)
     await client.close()
     await emu.close()
     q1, med, q3 = np.percentile(np.array(wall) * 1e3, [25, 50, 75])
-    print(f"moves: {n} (exact count on the emulator: {emu.moves})")
-    print(f"modelled motion time of those moves: {emu.modelled_motion_s:.2f} s "
-          f"({emu.modelled_motion_s / n * 1e3:.0f} ms per move)")
+    print(f"moves: {n} joint moves + {n} rotate_tool steps (exact count on the emulator: "
+          f"{emu.moves})")
+    print(f"modelled motion time of the joint moves: {modelled_s:.2f} s "
+          f"({modelled_s / n * 1e3:.0f} ms per move)")
     print(f"round-trip overhead per move, median: {med:.2f} ms (quartiles {q1:.2f} / "
           f"{q3:.2f} ms; requirement < 5 ms)")
+    s1, smed, s3 = np.percentile(np.array(steps) * 1e3, [25, 50, 75])
+    print(f"rotate_tool 0.01 deg step, wall time per step, median: {smed:.2f} ms (quartiles "
+          f"{s1:.2f} / {s3:.2f} ms; emulator IK included)")
 
 
 def main() -> None:
