@@ -31,6 +31,7 @@ class Program:
     code: str
     locals: dict[str, int]  # name -> size
     params: set[str]
+    signature: list[tuple[str, str, str]]  # (name, xsi:type, use), in order
 
     @property
     def lines(self) -> list[str]:
@@ -57,10 +58,10 @@ def _programs() -> dict[str, Program]:
                 assert code is not None, f
                 locs = {e.getAttribute("name"): int(e.getAttribute("size"))
                         for e in p.getElementsByTagName("Local")}
-                params = {e.getAttribute("name")
-                          for e in p.getElementsByTagNameNS(NS_PARAM, "Parameter")}
+                sig = [(e.getAttribute("name"), e.getAttribute("xsi:type"), e.getAttribute("use"))
+                       for e in p.getElementsByTagNameNS(NS_PARAM, "Parameter")]
                 name = (f"{lib}:" if lib else "") + p.getAttribute("name")
-                out[name] = Program(name, lib, code.data, locs, params)
+                out[name] = Program(name, lib, code.data, locs, {n for n, _, _ in sig}, sig)
     return out
 
 
@@ -282,3 +283,29 @@ def test_correction_history_matches_the_emulator() -> None:
     assert "!(l_nTarget >= 0 and l_nTarget < nVersion)" in rb
     # the CRC is zlib's: reflected polynomial 0xEDB88320
     assert str(0xEDB88320) in PROGRAMS["usCorr:crcInit"].code
+
+
+def _split_args(args: str) -> list[str]:
+    out, depth, cur = [], 0, ""
+    for ch in args:
+        if ch == "," and depth == 0:
+            out.append(cur.strip())
+            cur = ""
+            continue
+        depth += (ch in "({") - (ch in ")}")
+        cur += ch
+    return [*out, cur.strip()] if cur.strip() else out
+
+
+def test_calls_match_signatures_and_references_get_variables() -> None:
+    """A reference parameter needs a variable (a literal or an expression cannot be
+    written back); the argument count is the signature's."""
+    variable = re.compile(r"[A-Za-z_][\w:.]*(\[[^\]]+\])?")
+    for p in PROGRAMS.values():
+        for lib, name, args in re.findall(r"\bcall (usCorr:)?(\w+)\((.*)\)", p.code):
+            callee = PROGRAMS[("usCorr:" if lib or p.lib else "") + name]
+            got = _split_args(args)
+            assert len(got) == len(callee.signature), (p.name, name, got)
+            for arg, (pname, _, use) in zip(got, callee.signature, strict=True):
+                if use == "reference":
+                    assert variable.fullmatch(arg), (p.name, name, pname, arg)
