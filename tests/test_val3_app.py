@@ -248,7 +248,7 @@ def test_stop_is_latched_and_busy_covers_an_accepted_motion() -> None:
 
 def test_watchdog_stops_a_motion_whose_client_is_silent() -> None:
     rx = PROGRAMS["receiver"].lines
-    w = rx.index("if bMoveReq and !bMoveDone and clock() - nLastRx > nWatchdog")
+    w = rx.index("if bMoveReq and !bMoveDone and !bStopReq and clock() - nLastRx > nWatchdog")
     assert rx[w + 1 : w + 3] == ["bStopReq = true", "resetMotion()"]
     d = PROGRAMS["dispatch"].lines
     # only a frame whose CRC matched feeds the watchdog
