@@ -37,23 +37,30 @@ async def test_a_burst_of_requests_is_served_in_order_without_a_task_per_frame(r
     emu = ControllerEmulator(world)
     mport, _ = await emu.start()
     r, w = await asyncio.open_connection("127.0.0.1", mport)
+    loop = asyncio.get_running_loop()
+    created = 0
+
+    def counting_factory(loop, coro, **kw):  # type: ignore[no-untyped-def]
+        nonlocal created
+        created += getattr(coro, "__qualname__", "").startswith("ControllerEmulator.")
+        return asyncio.Task(coro, loop=loop, **kw)
+
     try:
         await asyncio.sleep(0.01)
-        baseline = len(asyncio.all_tasks())
+        loop.set_task_factory(counting_factory)
         n = 300
         w.write(b"".join(Request(MsgType.READ_JOINTS, i).frame().encode() for i in range(n)))
         dec = FrameDecoder()
         ids: list[int] = []
-        most = 0
         while len(ids) < n:
             data = await asyncio.wait_for(r.read(65536), 2.0)
-            most = max(most, len(asyncio.all_tasks()) - baseline)
             for f in dec.feed(data):
                 rep = Reply.parse(f)
                 assert rep.result == Result.OK
                 ids.append(rep.request_id)
         assert ids == list(range(n))
-        assert most <= 1, f"{most} extra tasks while serving {n} frames"
+        assert created == 0, f"the emulator created {created} tasks to serve {n} frames"
     finally:
+        loop.set_task_factory(None)
         w.close()
         await emu.close()
