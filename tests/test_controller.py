@@ -4,7 +4,6 @@ the fault-injecting proxy."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import struct
 from collections.abc import AsyncIterator
 
@@ -51,7 +50,7 @@ async def link(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-
 
 async def test_version_and_state_stream(link) -> None:  # type: ignore[no-untyped-def]
     world, emu, client = link
-    assert await client.version() == (1, 0, 1, 6)
+    assert await client.version() == (2, 0, 1, 6)
     assert client.state_age_s < 0.1
     assert np.allclose(client.joints_deg, world.arm.encoders_deg, atol=1e-4)  # float32 radians
     assert np.allclose(await client.read_joints(), world.arm.encoders_deg, atol=1e-12)
@@ -106,8 +105,12 @@ async def test_correction_write_readback_rollback(link) -> None:  # type: ignore
     assert (await client.persist_correction()).persisted_version == 1
     back = await client.rollback_correction()
     assert back.version == 2 and back.values_deg == (0.0,) * 6
+    # the history keeps every version: back to version 1's values, then to the factory
+    again = await client.rollback_correction(to_version=1)
+    assert again.version == 3 and again.values_deg == tuple(new)
+    assert (await client.rollback_correction(to_version=0)).values_deg == (0.0,) * 6
     with pytest.raises(RobotRejectedError, match="NOTHING_TO_ROLL_BACK"):
-        await client.rollback_correction()
+        await client.rollback_correction(to_version=4)  # not below the current version
 
 
 async def test_correction_guards(link) -> None:  # type: ignore[no-untyped-def]
@@ -169,34 +172,26 @@ async def test_cut_mid_move_stops_arm_and_reconnects(robot, cell) -> None:  # ty
         await emu.close()
 
 
-async def test_silent_link_times_out_and_stops(robot, cell) -> None:  # type: ignore[no-untyped-def]
+async def test_silent_link_times_out_a_request_and_the_next_call_reconnects(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """A silent link (no FIN) fails a request typed; the arm stopping on a silent link
+    mid-move is test_controller_faults.test_a_silent_link_mid_move_stops_the_arm."""
     world, emu, client, px = await make(robot, cell, proxy=True, request_timeout_s=0.2)
     try:
         px.faults.blackhole = True
         with pytest.raises(RobotTimeoutError, match=r"no reply to READ_JOINTS within 0.20 s"):
             await client.read_joints()
+        px.faults.blackhole = False
+        px.cut()  # the caller's remedy: the next call reconnects
+        await asyncio.sleep(0.05)
+        assert np.array_equal(await client.read_joints(), emu.reported_deg())
     finally:
         await client.close()
         await px.close()
         await emu.close()
 
 
-async def test_corrupt_bytes_drop_the_link_never_a_wrong_value(robot, cell) -> None:  # type: ignore[no-untyped-def]
-    world, emu, client, px = await make(robot, cell, proxy=True)
-    try:
-        px.faults.corrupt_probability = 0.05
-        results = []
-        for _ in range(20):
-            with contextlib.suppress(RobotConnectionError, RobotTimeoutError, RobotRejectedError):
-                results.append(await client.read_joints())
-        # whatever came through intact is the true reading; garbage was counted
-        for r in results:
-            assert np.allclose(r, world.arm.encoders_deg, atol=1e-9)
-        assert client.counters.garbage + client.counters.lost > 0
-    finally:
-        await client.close()
-        await px.close()
-        await emu.close()
+# Corruption and a cut during a correction write: swept over seeds and over every byte
+# in test_controller_faults.py.
 
 
 async def test_split_frames_are_reassembled(robot, cell) -> None:  # type: ignore[no-untyped-def]
@@ -210,32 +205,6 @@ async def test_split_frames_are_reassembled(robot, cell) -> None:  # type: ignor
         await client.close()
         await px.close()
         await emu.close()
-
-
-async def test_correction_write_cut_is_never_half_done(robot, cell) -> None:  # type: ignore[no-untyped-def]
-    """Cut the link at every point of a write: afterwards the controller holds one
-    complete version, old or new, and its checksum matches."""
-    from uscald.protocols.simple_message import checksum
-
-    new = (0.7, -0.3, 0.2, 0.1, -0.4, 0.9)
-    for delay in (0.0, 0.001, 0.003, 0.006, 0.01):
-        world, emu, client, px = await make(robot, cell, proxy=True)
-        try:
-            px.faults.delay_s = 0.002
-            write = asyncio.create_task(client.write_correction(np.array(new)))
-            await asyncio.sleep(delay)
-            px.cut()
-            # a cut after the write's last reply leaves it done; any earlier, it fails
-            with contextlib.suppress(RobotConnectionError, RobotTimeoutError):
-                await write
-        finally:
-            px.faults.delay_s = 0.0
-            c = await client.read_correction()
-            assert (c.version, c.values_deg) in ((0, (0.0,) * 6), (1, new))
-            assert c.checksum == checksum(c.values_deg)
-            await client.close()
-            await px.close()
-            await emu.close()
 
 
 async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ignore[no-untyped-def]
@@ -255,16 +224,23 @@ async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ig
 
 
 def test_reply_layouts_match_the_spec_sizes() -> None:
-    """PROTOCOL.md lists the body sizes; the codec must agree."""
-    from uscald.protocols.simple_message import LAYOUTS
+    """PROTOCOL.md lists the body sizes on the wire (CRC included); the codec must agree,
+    for every request the spec lists and no other."""
+    import re
+    from pathlib import Path
 
-    spec = {"VERSION": (12, 24), "READ_JOINTS": (4, 56), "MOVE_JOINTS": (60, 56),
-            "ROTATE_TOOL": (36, 56), "STOP": (4, 8), "GET_STATUS": (4, 36),
-            "READ_CORRECTION": (4, 68), "WRITE_CORRECTION": (60, 68),
-            "ROLLBACK_CORRECTION": (8, 68), "PERSIST_CORRECTION": (8, 68), "SET_TOOL": (52, 8)}
-    for mt, (req, rep) in LAYOUTS.items():
-        assert (req.size, rep.size) == spec[mt.name], mt.name
+    from uscald.protocols.simple_message import LAYOUTS, UscaldState, wire_sizes
+
+    text = (Path(__file__).resolve().parents[1] / "drivers" / "staubli_val3"
+            / "PROTOCOL.md").read_text()
+    spec = {m[0]: (int(m[1]), int(m[2]))
+            for m in re.findall(r"^\| ([A-Z_]+) \| (\d+) \| (\d+) \|$", text, re.M)}
+    assert set(spec) == {mt.name for mt in LAYOUTS}
+    for mt in LAYOUTS:
+        assert wire_sizes(mt) == spec[mt.name], mt.name
     assert struct.calcsize("<i10f") == 44
+    assert UscaldState.FORMAT.size + 4 == int(re.findall(r"`crc` i \(below\): (\d+) bytes",
+                                                         text)[0])
 
 
 async def test_rotate_tool_turns_about_the_tool_origin(link, robot) -> None:  # type: ignore[no-untyped-def]
