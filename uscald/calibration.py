@@ -254,8 +254,10 @@ class _Run:
                                 [p.observation() for p in self.peaks],
                                 self.opt.identification, self.prior)
 
-    async def measure(self, q_deg: Array, face: int, *, required: bool) -> EchoPeak | None:
-        """One observation: predicted from the provisional zero, found by the search."""
+    async def measure(self, q_deg: Array, face: int, *, required: bool,
+                      taught: bool = False) -> EchoPeak | None:
+        """One observation: predicted from the provisional zero, found by the search. At a
+        taught pose the search first looks where the echo was taught."""
         assert self.search is not None
         z = self.zero()
         pred = predict_normal_incidence(self.robot, self.mount, self.block, z, q_deg, face)
@@ -275,7 +277,8 @@ class _Run:
             if why is not None:
                 raise NoEchoError(why)
             assert pred is not None
-            peak = await self.search.find_peak(face, pred, z.offsets_deg)
+            peak = await self.search.find_peak(face, pred, z.offsets_deg,
+                                               first_look=q_deg if taught else None)
         except NoEchoError as exc:
             if required:
                 raise CalibrationFailedError(self.phase, str(exc)) from None
@@ -291,7 +294,8 @@ class _Run:
             self.phase = Phase.PREFLIGHT if i == 0 else Phase.TEACH
             self.progress(f"finding the echo of face {self.block.face_name(t.face)} "
                           f"({i + 1} of {len(self.cell.teach)} taught poses)")
-            peak = await self.measure(np.array(t.joints_deg), t.face, required=True)
+            peak = await self.measure(np.array(t.joints_deg), t.face, required=True,
+                                      taught=True)
             assert peak is not None
             taught.append(peak.observation())
         return taught

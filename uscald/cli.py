@@ -99,6 +99,9 @@ def _build_parser() -> _Parser:
     demo.add_argument("--noise", choices=("none", "realistic"), default="realistic")
     demo.add_argument("--method", choices=("exact", "first-order"), default="exact")
     demo.add_argument("--cell", default="demo_cell", help="cell config name or file")
+    demo.add_argument("--reteach", action="store_true",
+                      help="the operator re-taught the poses by jogging the real arm after the "
+                      "zero was lost (default: the cell config's poses, taught before)")
     demo.add_argument("--json", action="store_true", help="one JSON line on standard output")
     demo.add_argument("--save-observations", metavar="FILE", default=None,
                       help="write the measured observations to FILE (JSON) for `uscald solve`")
@@ -171,7 +174,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from uscald.calibration import ProgressEvent
     from uscald.demo import DemoRequest, run_demo
 
-    req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell)
+    req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell,
+                      reteach=args.reteach)
     # Progress on standard error: a bar where it is a terminal, a line per phase elsewhere.
     bar = tqdm(total=1000, file=sys.stderr, unit="", leave=False, disable=None,
                bar_format="{desc:<34.34}|{bar}| {percentage:3.0f}% [{elapsed}]")

@@ -53,6 +53,12 @@ class DemoRequest:
     method: str = "exact"
     cell: str = "demo_cell"
     robot: str | None = None
+    reteach: bool = False  # the operator re-taught the poses on the real arm (jogging)
+
+
+# How close the emulated operator's jog gets to normal incidence and to the face's centre.
+JOG_TILT_DEG = 0.5
+JOG_POSITION_MM = 5.0
 
 
 def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
@@ -170,6 +176,8 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
                            events: ProgressSink | None) -> _DeviceRun:
     emu = EmulatedCell(robot, cell, req.seed, offsets_deg=offsets, noise=req.noise)
     ends = await emu.start()
+    if req.reteach:
+        cell = _reteach(robot, cell, emu, req.seed)
     try:
         devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
         try:
@@ -184,6 +192,23 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
                           emu.controller.modelled_motion_s + pulses / prf)
     finally:
         await emu.close()
+
+
+def _reteach(robot: RobotModel, cell: CellConfig, emu: EmulatedCell, seed: int) -> CellConfig:
+    """The operator's jog after the zero was lost: on the real arm, the beam brought to
+    each face's centre at 60 mm (GeometricTwin.teach, which knows the truth as the
+    operator's eyes on the A-scan do), stopped within JOG_TILT_DEG and JOG_POSITION_MM.
+    The run is given only the joint readings, as it would be the operator's."""
+    twin = GeometricTwin(robot, emu.world.truth, noise_profile("none"), seed)
+    rng = np.random.default_rng([seed, 7])
+    teach = []
+    for t in cell.teach:
+        q = twin.teach(np.array(t.joints_deg), t.face)
+        q[3:] += rng.uniform(-1.0, 1.0, 3) * JOG_TILT_DEG / np.sqrt(3.0)
+        q[:3] += rng.uniform(-1.0, 1.0, 3) * np.degrees(JOG_POSITION_MM / 800.0) / np.sqrt(3.0)
+        teach.append(t.model_copy(update={"joints_deg": [float(v) for v in q]}))
+    emu.world.arm.encoders_deg = np.array(teach[0].joints_deg)
+    return cell.model_copy(update={"teach": teach})
 
 
 def _incidence_errors_deg(robot: RobotModel, truth: HiddenTruth,

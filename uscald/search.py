@@ -318,8 +318,17 @@ class EchoSearch:
         return q_enc, ok
 
     # ----------------------------------------------------------- the search
-    async def find_peak(self, face: int, centre: Prediction, zero_deg: Array) -> EchoPeak:
-        """Normal incidence on `face` near the predicted pose `centre`."""
+    def prediction_at(self, q_deg: Array, zero_deg: Array, like: Prediction) -> Prediction:
+        """The model's beam and face centre at reading `q_deg` (the uncertainty of `like`)."""
+        F = self.robot.flange(np.radians(np.asarray(q_deg, dtype=float) + zero_deg))
+        u = F[:3, :3] @ self.mount.beam
+        return replace(like, joints_deg=np.asarray(q_deg, dtype=float), beam=u,
+                       face_point_mm=F[:3, 3] + F[:3, :3] @ self.mount.face_mm)
+
+    async def find_peak(self, face: int, centre: Prediction, zero_deg: Array, *,
+                        first_look: Array | None = None) -> EchoPeak:
+        """Normal incidence on `face` near the predicted pose `centre`. `first_look`: a
+        reading to try before the prediction (a taught pose: where an echo was found)."""
         s = self.settings
         moves0, pulses0 = self.budget.moves, self.budget.pulses
         name = self.block.face_name(face)
@@ -332,7 +341,16 @@ class EchoSearch:
         found: tuple[Prediction, Tilt, float] | None = None
         acquired = False
         tried: list[str] = []
-        for back in self.standoffs(centre):
+        if first_look is not None:
+            self.robot.check_limits(first_look)
+            await self.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
+            await self.move(first_look, travel=True)
+            shot = await self.shoot(s.refine_pulses)
+            if shot.has_echo:
+                L = shot.water_path_mm(self.temperature_c)
+                found = (replace(self.prediction_at(first_look, zero_deg, centre),
+                                 water_path_mm=L), (0.0, 0.0), L)
+        for back in ([] if found is not None else self.standoffs(centre)):
             at_pose = self.standoff(centre, zero_deg, back)
             if at_pose is None:
                 tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
