@@ -3,12 +3,18 @@
 A classic CAN frame with 8 data bytes and an 11-bit id is about 125 bits on the wire
 with stuffing, so a saturated 1 Mbit/s bus carries about 8,000 frames per second. A
 sender thread puts GateResult frames with consecutive pulse counters on a python-can
-virtual bus at that rate for `--seconds`; the real `Digitizer` client reads them
-(Notifier thread, hand-off to the event loop, decode, gap counting). Printed: frames
-sent and received, counter gaps, and the reader's CPU use (process CPU time less the
-sender thread's own, over wall time). Repeated `--runs` times; medians printed.
+virtual bus at that rate for `--seconds`; the real `Digitizer` client reads them as one
+burst of `acquire` (Notifier thread, AsyncBufferedReader into the event loop, decode,
+the burst's window). Printed: frames sent and received, frames missing, and the
+reader's CPU use (process CPU time less the sender thread's own, over wall time).
+Repeated `--runs` times; medians printed.
+
+`--reader both` runs, alternately, the client as it is (python-can's AsyncBufferedReader)
+and the same client with the hand-off uscald had before (a listener batching frames into
+the loop every 2 ms, one call_soon_threadsafe per batch), for a side-by-side figure.
 
 Usage: python benchmarks/can_reader.py [--rate 8000] [--seconds 5] [--runs 3]
+                                       [--reader async|batched|both]
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import argparse
 import asyncio
 import threading
 import time
+from collections import deque
 
 import can
 import numpy as np
@@ -45,25 +52,63 @@ def sender(channel: str, rate: float, seconds: float, out: dict[str, float]) -> 
     bus.shutdown()
 
 
-async def one_run(rate: float, seconds: float, run: int) -> dict[str, float]:
-    channel = f"bench-{run}"
-    client = Digitizer(DigitizerSettings(channel=channel))
+class _Batched(can.Listener):
+    """The former hand-off, for comparison only: frames into a deque in the Notifier's
+    thread, drained on the loop 2 ms after the first of a batch."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, client: Digitizer) -> None:
+        self.loop, self.client = loop, client
+        self.pending: deque[can.Message] = deque()
+        self.scheduled = False
+        self.lock = threading.Lock()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self.lock:
+            self.pending.append(msg)
+            if self.scheduled:
+                return
+            self.scheduled = True
+        self.loop.call_soon_threadsafe(self.loop.call_later, 0.002, self.drain)
+
+    def drain(self) -> None:
+        with self.lock:
+            items = list(self.pending)
+            self.pending.clear()
+            self.scheduled = False
+        for m in items:
+            self.client.handle(m)
+
+
+class BatchedDigitizer(Digitizer):
+    def _start_reader(self) -> None:
+        super()._start_reader()
+        assert self._notifier is not None and self._reader is not None
+        self._notifier.remove_listener(self._reader)
+        self._notifier.add_listener(_Batched(asyncio.get_running_loop(), self))
+
+
+async def one_run(rate: float, seconds: float, run: int, batched: bool) -> dict[str, float]:
+    channel = f"bench-{run}-{batched}"
+    # the sender first encodes 65536 frames: a watchdog long enough to cover that
+    cls = BatchedDigitizer if batched else Digitizer
+    client = cls(DigitizerSettings(channel=channel, watchdog_s=5.0))
     await client.start()
     out: dict[str, float] = {}
+    n_total = int(rate * seconds)
+    if n_total > 65535:
+        raise SystemExit(f"{n_total} frames: one burst holds at most 65535")
     th = threading.Thread(target=sender, args=(channel, rate, seconds, out))
     cpu0, wall0 = time.process_time(), time.perf_counter()
+    burst = asyncio.create_task(client.acquire(n_total))
+    await asyncio.sleep(0)  # the ACQUIRE is out: the burst is waiting for frames
     th.start()
-    while th.is_alive():
-        await asyncio.sleep(0.05)
-        while not client._results.empty():  # a consumer, as acquire() would be
-            client._results.get_nowait()
-    await asyncio.sleep(0.2)  # the last frames
+    b = await burst
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    th.join()
     await client.close()
     reader_cpu = cpu - out["sender_cpu_s"]
-    return {"sent": out["sent"], "received": client.counters.gate_results,
-            "missing": client.counters.missing, "rate": out["sent"] / out["send_wall_s"],
-            "reader_core": reader_cpu / wall}
+    return {"sent": out["sent"], "received": len(b.results), "missing": b.missing,
+            "rate": out["sent"] / out["send_wall_s"], "reader_core": reader_cpu / wall}
 
 
 def main() -> None:
@@ -71,15 +116,23 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=8000.0)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--reader", choices=["async", "batched", "both"], default="async")
     a = ap.parse_args()
-    runs = [asyncio.run(one_run(a.rate, a.seconds, i)) for i in range(a.runs)]
-    for i, r in enumerate(runs):
-        print(f"run {i}: sent {r['sent']:.0f} at {r['rate']:.0f} frames/s, received "
-              f"{r['received']}, counter gaps {r['missing']}, reader {r['reader_core']:.2f} core")
-    med = float(np.median([r["reader_core"] for r in runs]))
-    lost = sum(r["sent"] - r["received"] for r in runs)
-    print(f"median reader CPU: {med:.2f} core (requirement < 0.5); frames lost over all "
-          f"runs: {lost:.0f} (requirement 0)")
+    kinds = {"async": [False], "batched": [True], "both": [False, True]}[a.reader]
+    runs: dict[bool, list[dict[str, float]]] = {k: [] for k in kinds}
+    for i in range(a.runs):
+        for k in kinds:  # alternately, so that both see the same load
+            runs[k].append(asyncio.run(one_run(a.rate, a.seconds, i, k)))
+    for k in kinds:
+        name = "batched hand-off" if k else "AsyncBufferedReader"
+        for i, r in enumerate(runs[k]):
+            print(f"{name} run {i}: sent {r['sent']:.0f} at {r['rate']:.0f} frames/s, "
+                  f"received {r['received']}, missing {r['missing']}, "
+                  f"reader {r['reader_core']:.2f} core")
+        med = float(np.median([r["reader_core"] for r in runs[k]]))
+        lost = sum(r["sent"] - r["received"] for r in runs[k])
+        print(f"{name}: median reader CPU {med:.2f} core (requirement < 0.5); frames lost "
+              f"over all runs: {lost:.0f} (requirement 0)")
 
 
 if __name__ == "__main__":

@@ -72,8 +72,12 @@ async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-d
     other_host = can.Bus(interface="virtual", channel=client.settings.channel)
     other_host.send(can.Message(arbitration_id=m.frame_id, data=raw, is_extended_id=False))
     other_host.shutdown()
-    ack = await asyncio.wait_for(client._acks.get(), 1.0)
-    assert ack.status.name == "BAD_VALUE" and emu.config == cfg
+    for _ in range(100):  # an ack nobody waits for is kept as the last one, not queued
+        if client.last_ack is not None and client.last_ack.status.name == "BAD_VALUE":
+            break
+        await asyncio.sleep(0.01)
+    assert client.last_ack is not None and client.last_ack.status.name == "BAD_VALUE"
+    assert emu.config == cfg
 
 
 async def test_burst_measures_the_water_path(rig) -> None:  # type: ignore[no-untyped-def]
@@ -158,12 +162,11 @@ async def test_bus_off_goes_quiet_and_the_watchdog_says_so(rig) -> None:  # type
 
 
 async def test_no_frame_lost_in_a_long_burst(rig) -> None:  # type: ignore[no-untyped-def]
-    """The hand-off from the Notifier's thread is a plain callback batching into the
-    loop (no coroutine listener whose task could be collected): every frame arrives."""
-    from uscald.devices.digitizer import _Handoff
-
+    """Frames reach the loop through python-can's own Notifier(loop=) and
+    AsyncBufferedReader (no coroutine listener whose task could be collected)."""
     world, emu, client, relay = rig
-    assert not asyncio.iscoroutinefunction(_Handoff.on_message_received)
+    assert client._notifier is not None
+    assert [type(x).__mro__[1] for x in client._notifier.listeners] == [can.AsyncBufferedReader]
     burst = await client.acquire(3000)
     assert len(burst.results) == 3000 and burst.missing == 0
 

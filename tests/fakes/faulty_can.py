@@ -1,12 +1,19 @@
 """A CAN relay between two python-can virtual channels that drops frames, repeats them
-(repeated pulse counters), raises error frames and goes bus-off. Seeded."""
+(repeated pulse counters), raises error frames and goes bus-off; and a virtual bus whose
+controller fails as a real one does (CanOperationError on send or receive). Seeded."""
 
 from __future__ import annotations
 
 import random
 import threading
+from typing import Any
 
 import can
+from can.interfaces.virtual import VirtualBus
+
+from uscald.protocols.digitizer_can import frame_id
+
+_GATE_ID = frame_id("GateResult")
 
 
 class FaultyCanRelay:
@@ -16,9 +23,14 @@ class FaultyCanRelay:
         self.rng = random.Random(seed)
         self.drop_probability = 0.0
         self.repeat_probability = 0.0
+        self.error_probability = 0.0  # an error frame before a forwarded frame
         self.bus_off = False
         self.dropped = 0
         self.repeated = 0
+        self.error_frames_sent = 0
+        # pulse counters of the GateResults passed to the host, and of those dropped
+        self.forwarded: list[int] = []
+        self.lost: list[int] = []
         self._lock = threading.Lock()
         self._notifiers = [
             can.Notifier(self.device_side, [self._to_host], timeout=0.05),
@@ -29,10 +41,18 @@ class FaultyCanRelay:
         with self._lock:
             if self.bus_off:
                 return
+            gate = msg.arbitration_id == _GATE_ID and len(msg.data) >= 2
+            counter = int.from_bytes(msg.data[:2], "little") if gate else -1
             if self.rng.random() < self.drop_probability:
                 self.dropped += 1
+                if gate:
+                    self.lost.append(counter)
                 return
+            if self.rng.random() < self.error_probability:
+                self._error_frame()
             self.host_side.send(msg)
+            if gate:
+                self.forwarded.append(counter)
             if self.rng.random() < self.repeat_probability:
                 self.repeated += 1
                 self.host_side.send(msg)
@@ -41,9 +61,14 @@ class FaultyCanRelay:
         if not self.bus_off:
             self.device_side.send(msg)
 
+    def _error_frame(self) -> None:
+        self.error_frames_sent += 1
+        self.host_side.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
+
     def error_frames(self, n: int) -> None:
-        for _ in range(n):
-            self.host_side.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
+        with self._lock:
+            for _ in range(n):
+                self._error_frame()
 
     def go_bus_off(self) -> None:
         """Nothing passes any more, after one last error frame, as a controller going
@@ -56,3 +81,34 @@ class FaultyCanRelay:
             n.stop(timeout=0.2)
         self.device_side.shutdown()
         self.host_side.shutdown()
+
+
+class FailingVirtualBus(VirtualBus):
+    """A virtual bus whose controller fails as socketcan's does: with `send_error` set,
+    send raises it (bus-off is ENETDOWN, a full queue ENOBUFS: CanOperationError); with
+    `fail_recv`, the receive after the next `after` frames raises (the interface went
+    down), which ends the Notifier's thread."""
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        super().__init__(channel=channel, **kwargs)
+        self.send_error: can.CanError | None = None
+        self.recv_error: can.CanError | None = None
+        self._frames_before_error = 0
+
+    def fail_recv(self, exc: can.CanError, after: int = 0) -> None:
+        self._frames_before_error = after
+        self.recv_error = exc
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.send_error is not None:
+            raise self.send_error
+        super().send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.recv_error is not None and self._frames_before_error <= 0:
+            exc, self.recv_error = self.recv_error, None
+            raise exc
+        msg, filtered = super()._recv_internal(timeout)
+        if msg is not None:
+            self._frames_before_error -= 1
+        return msg, filtered

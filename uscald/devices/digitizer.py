@@ -1,13 +1,15 @@
 """Typed async client of the digitizer over CAN (drivers/pulser/digitizer.dbc).
 
-Any python-can interface (`socketcan` on the cell PC, `virtual` in tests and the demo).
-Frames arrive through python-can's Notifier; the listener is a plain callback that
-hands each frame to the event loop (call_soon_threadsafe), because python-can 4.6.1
-does not keep references to the tasks of coroutine listeners, which may then be
-collected before they run. Missing pulse counters are counted and reported, never
-filled in. python-can raises nothing when frames simply stop, so a watchdog of our own
-fails a burst that goes quiet. A-scans come over ISO-TP on can-isotp's
-NotifierBasedCanStack, the stack that shares the bus with the Notifier.
+Any python-can interface by name (`socketcan` on the cell PC, `virtual` in tests and the
+demo, `udp_multicast` between processes). Frames come through python-can's own
+`can.Notifier(bus, [reader], loop=loop)` into a `can.AsyncBufferedReader` (bounded, see
+`_Reader`), and one task dispatches them. Each burst is a window of `count` consecutive
+pulse counters: a frame is taken by the burst it belongs to, lost frames are counted,
+never filled in, and nothing is carried from one burst to the next but where the
+device's counter stands. python-can raises nothing when frames simply stop, so a
+watchdog of our own ends a burst that goes quiet. Sends run on one worker thread, so a
+full transmit queue never blocks the loop. A-scans come over ISO-TP on can-isotp's
+NotifierBasedCanStack, the stack that shares the Notifier.
 """
 
 from __future__ import annotations
@@ -16,10 +18,9 @@ import asyncio
 import contextlib
 import logging
 import struct
-import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import can
@@ -57,7 +58,7 @@ class DigitizerQuietError(DigitizerTimeoutError):
 
 
 class DigitizerBusError(DigitizerError):
-    """Error frames or bus-off on the CAN bus."""
+    """Error frames, a failed send, or the receive thread stopped."""
 
 
 @dataclass(frozen=True)
@@ -67,14 +68,16 @@ class DigitizerSettings:
     bitrate: int = 1_000_000
     watchdog_s: float = 0.25
     request_timeout_s: float = 0.5
-    error_frames_tolerated: int = 8
+    error_frames_tolerated: int = 8  # per burst
+    send_timeout_s: float = 0.1  # bus.send's own timeout, on the send thread
+    reader_queue_frames: int = 8192  # about 1 s of a saturated 1 Mbit/s bus
 
 
 @dataclass
 class Burst:
     results: list[GateResult]
     missing: int  # pulses fired whose GateResult never arrived
-    repeated: int  # counters seen again or out of order
+    repeated: int  # counters seen again, out of the burst's window, or of the burst before
     quiet_tail: bool = False  # the burst ended in silence: its last frames were lost
 
 
@@ -86,48 +89,50 @@ class BusCounters:
     repeated: int = 0
     bad_frames: int = 0
     error_frames: int = 0
+    overflow: int = 0  # frames dropped because the reader's queue was full
+    reader_restarts: int = 0
     last_frame_at: float = 0.0
-    bus_errors: list[str] = field(default_factory=list)
+    bus_errors: deque[str] = field(default_factory=lambda: deque(maxlen=16))
 
 
-class _Handoff(can.Listener):
-    """Runs in the Notifier's thread: hand frames to the loop, do nothing else.
+class _Reader(can.AsyncBufferedReader):
+    """python-can's AsyncBufferedReader with a bounded buffer (a full one drops the frame
+    and counts it: a dropped GateResult then shows as a counter gap), and an `on_error`
+    that is passed on: the stock one does nothing, so a Notifier thread that dies would
+    leave its reader waiting for ever (python-can issue #1865)."""
 
-    Frames go into a deque; the loop is woken only when it is not already due to drain
-    it, and drains BATCH_S after the first frame of a batch, so a saturated bus costs a
-    wake-up every BATCH_S (about 16 frames at 8,000 frames/s), not one per frame.
-    """
-
-    BATCH_S = 0.002
-
-    def __init__(self, loop: asyncio.AbstractEventLoop,
-                 drain: Callable[[list[can.Message | Exception]], None]) -> None:
-        self.loop = loop
-        self.drain = drain
-        self.pending: deque[can.Message | Exception] = deque()
-        self._scheduled = False
-        self._lock = threading.Lock()
-
-    def _push(self, item: can.Message | Exception) -> None:
-        with self._lock:
-            self.pending.append(item)
-            if self._scheduled:
-                return
-            self._scheduled = True
-        self.loop.call_soon_threadsafe(self.loop.call_later, self.BATCH_S, self._run)
-
-    def _run(self) -> None:
-        with self._lock:
-            items = list(self.pending)
-            self.pending.clear()
-            self._scheduled = False
-        self.drain(items)
+    def __init__(self, maxsize: int, counters: BusCounters,
+                 failed: asyncio.Future[Exception]) -> None:
+        super().__init__()
+        self.buffer = asyncio.Queue(maxsize)
+        self._counters = counters
+        self.failed = failed
 
     def on_message_received(self, msg: can.Message) -> None:
-        self._push(msg)
+        try:
+            super().on_message_received(msg)
+        except asyncio.QueueFull:
+            self._counters.overflow += 1
 
     def on_error(self, exc: Exception) -> None:
-        self._push(exc)
+        # With a loop, the Notifier calls this on the loop, then its thread ends.
+        if not self.failed.done():
+            self.failed.set_result(exc)
+
+
+@dataclass
+class _Window:
+    """One burst being collected: pulse counters anchor .. anchor + count - 1."""
+
+    count: int
+    done: asyncio.Future[None]
+    anchor: int | None = None
+    exact: bool = False  # the anchor is the device's first pulse, not our first frame
+    high: int = -1  # highest offset received
+    seen: set[int] = field(default_factory=set)
+    results: list[GateResult] = field(default_factory=list)
+    repeated: int = 0
+    last_at: float = 0.0
 
 
 class Digitizer:
@@ -137,10 +142,16 @@ class Digitizer:
         self._own_bus = bus is None
         self.bus = bus
         self.counters = BusCounters()
+        self.last_ack: GateConfigAck | None = None
         self._notifier: can.Notifier | None = None
-        self._results: asyncio.Queue[GateResult] = asyncio.Queue()
-        self._acks: asyncio.Queue[GateConfigAck] = asyncio.Queue()
-        self._last_counter: int | None = None
+        self._reader: _Reader | None = None
+        self._pump: asyncio.Task[None] | None = None
+        self._sender: ThreadPoolExecutor | None = None
+        self._window: _Window | None = None
+        self._ack: asyncio.Future[GateConfigAck] | None = None
+        self._next: int | None = None  # the counter of the device's next pulse, when known
+        self._prev: tuple[int, int] | None = None  # last burst: (anchor, highest offset)
+        self._errors = 0  # error frames since the last burst ended
         self._gate_id = frame_id("GateResult")
         self._ack_id = frame_id("GateConfigAck")
 
@@ -153,28 +164,72 @@ class Digitizer:
         if self.bus is None:
             try:
                 self.bus = can.Bus(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
-            except (can.CanError, OSError, ValueError) as exc:
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
                 raise DigitizerError(f"{self.where}: cannot open the bus: {exc}") from None
+        # One thread, so frames go out in the order they were sent.
+        self._sender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="digitizer-send")
+        self._start_reader()
+
+    def _start_reader(self) -> None:
+        assert self.bus is not None
         loop = asyncio.get_running_loop()
-        self._notifier = can.Notifier(self.bus, [_Handoff(loop, self._drain)], timeout=0.1,
-                                      loop=loop)
+        self._reader = _Reader(self.settings.reader_queue_frames, self.counters,
+                               loop.create_future())
+        self._reader.failed.add_done_callback(self._reader_failed)
+        # timeout: how long the Notifier's thread blocks in recv, hence how long stop() takes
+        self._notifier = can.Notifier(self.bus, [self._reader], timeout=0.1, loop=loop)
+        self._pump = asyncio.create_task(self._dispatch_frames(self._reader))
+
+    async def _stop_reader(self) -> None:
+        if self._pump is not None:
+            self._pump.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._pump
+            self._pump = None
+        if self._notifier is not None:
+            # Notifier.stop() joins its thread for up to its timeout: off the loop.
+            await asyncio.to_thread(self._notifier.stop)
+            self._notifier = None
+
+    async def _ready(self) -> None:
+        """Before each call: started, and a reader that stopped is started again."""
+        if self.bus is None or self._reader is None or self._sender is None:
+            raise DigitizerError(f"{self.where}: not started")
+        if self._reader.failed.done():
+            await self._stop_reader()
+            self._start_reader()
+            self.counters.reader_restarts += 1
+            log.warning("%s: receive thread started again", self.where)
 
     async def close(self) -> None:
-        if self._notifier is not None:
-            # Notifier.stop() joins its thread for up to its timeout (1 s): off the loop.
-            await asyncio.to_thread(self._notifier.stop)
+        await self._stop_reader()
+        if self._sender is not None:
+            # waits for a send in progress (at most its timeout): off the loop
+            await asyncio.to_thread(self._sender.shutdown, True)
+            self._sender = None
         if self._own_bus and self.bus is not None:
             self.bus.shutdown()
 
     # ------------------------------------------------------------ frames
-    def _drain(self, items: list[can.Message | Exception]) -> None:
-        for item in items:
-            if isinstance(item, Exception):
-                self.counters.bus_errors.append(str(item))
-                log.warning("%s: bus error: %s", self.where, item)
-                continue
+    def _reader_failed(self, fut: asyncio.Future[Exception]) -> None:
+        if fut.cancelled():
+            return
+        exc = fut.result()
+        self.counters.bus_errors.append(f"{type(exc).__name__}: {exc}")
+        log.error("%s: receive thread stopped: %s", self.where, exc)
+        self._fail(DigitizerBusError(
+            f"{self.where}: receive thread stopped: {type(exc).__name__}: {exc}"))
+
+    def _fail(self, exc: DigitizerError) -> None:
+        """Fail the call waiting for frames, if any."""
+        for fut in (self._window.done if self._window else None, self._ack):
+            if fut is not None and not fut.done():
+                fut.set_exception(exc)
+
+    async def _dispatch_frames(self, reader: _Reader) -> None:
+        async for msg in reader:
             try:
-                self.handle(item)
+                self.handle(msg)
             except Exception:  # the reader must outlive any frame: log it, keep reading
                 self.counters.bad_frames += 1
                 log.exception("%s: frame handling failed", self.where)
@@ -185,12 +240,18 @@ class Digitizer:
         c.last_frame_at = time.monotonic()
         if msg.is_error_frame:
             c.error_frames += 1
+            self._errors += 1
+            if self._window is not None and self._errors > self.settings.error_frames_tolerated:
+                self._fail(self._bus_error())
             return
         try:
             if msg.arbitration_id == self._gate_id:
                 self._gate_result(GateResult.decode(bytes(msg.data)))
             elif msg.arbitration_id == self._ack_id:
-                self._acks.put_nowait(GateConfigAck.decode(bytes(msg.data)))
+                ack = GateConfigAck.decode(bytes(msg.data))
+                self.last_ack = ack
+                if self._ack is not None and not self._ack.done():
+                    self._ack.set_result(ack)
         except (ValueError, KeyError, struct.error, cantools.database.DecodeError) as exc:
             c.bad_frames += 1
             log.warning("%s: bad frame 0x%x %s: %s", self.where, msg.arbitration_id,
@@ -199,48 +260,74 @@ class Digitizer:
     def _gate_result(self, r: GateResult) -> None:
         c = self.counters
         c.gate_results += 1
-        if self._last_counter is not None:
-            gap = (r.pulse_counter - self._last_counter - 1) & 0xFFFF
-            if gap >= 0x8000:  # behind the last one: repeated or out of order
+        w = self._window
+        if w is None:  # between bursts: a late repeat of the last burst's frames
+            c.repeated += 1
+            return
+        w.last_at = c.last_frame_at
+        pc = r.pulse_counter
+        if w.anchor is None:
+            if self._next is not None and (pc - self._next) & 0xFFFF < w.count:
+                w.anchor, w.exact = self._next, True  # frames before it were lost
+            elif self._prev is not None and (pc - self._prev[0]) & 0xFFFF <= self._prev[1]:
+                w.repeated += 1  # a repeat of the burst before, arriving late
                 c.repeated += 1
                 return
-            c.missing += gap
-        self._last_counter = r.pulse_counter
-        self._results.put_nowait(r)
+            else:
+                if self._next is not None:
+                    log.warning("%s: pulse counter %d, expected %d..%d: the device's counter "
+                                "moved; burst anchored at %d", self.where, pc, self._next,
+                                (self._next + w.count - 1) & 0xFFFF, pc)
+                w.anchor = pc  # losses before it can only show as a quiet tail
+        off = (pc - w.anchor) & 0xFFFF
+        if off >= w.count or off in w.seen:
+            w.repeated += 1
+            c.repeated += 1
+            return
+        w.seen.add(off)
+        w.results.append(r)
+        w.high = max(w.high, off)
+        if off == w.count - 1 and not w.done.done():
+            w.done.set_result(None)
 
-    def _send(self, name: str, data: bytes) -> None:
-        assert self.bus is not None
+    def _bus_error(self) -> DigitizerBusError:
+        return DigitizerBusError(
+            f"{self.where}: {self._errors} error frames since the last burst (tolerated "
+            f"{self.settings.error_frames_tolerated}): bus not healthy")
+
+    async def _send(self, name: str, data: bytes, what: str = "") -> None:
+        assert self.bus is not None and self._sender is not None
+        msg = can.Message(arbitration_id=frame_id(name), data=data, is_extended_id=False)
+        loop = asyncio.get_running_loop()
         try:
-            self.bus.send(can.Message(arbitration_id=frame_id(name), data=data,
-                                      is_extended_id=False), timeout=0.1)
+            await loop.run_in_executor(self._sender, self.bus.send, msg,
+                                       self.settings.send_timeout_s)
         except can.CanError as exc:
-            raise DigitizerBusError(f"{self.where}: cannot send {name}: {exc}") from None
-
-    def _check_bus(self) -> None:
-        c = self.counters
-        if c.error_frames > self.settings.error_frames_tolerated or c.bus_errors:
-            raise DigitizerBusError(
-                f"{self.where}: {c.error_frames} error frames"
-                + (f", {c.bus_errors[-1]}" if c.bus_errors else "") + ": bus not healthy")
+            label = f"{name} ({what})" if what else name
+            raise DigitizerBusError(f"{self.where}: cannot send {label}: {exc}") from None
 
     # ---------------------------------------------------------- requests
     async def configure_gate(self, cfg: GateConfig) -> GateConfig:
         """Send the gate set-up and check that the digitizer applied exactly that."""
+        await self._ready()
         try:
             raw = cfg.encode()
         except cantools.database.EncodeError as exc:
             raise DigitizerError(f"{self.where}: gate configuration: {exc}") from None
-        while not self._acks.empty():
-            self._acks.get_nowait()
-        self._send("GateConfig", raw)
+        self._ack = asyncio.get_running_loop().create_future()
         try:
-            ack = await asyncio.wait_for(self._acks.get(), self.settings.request_timeout_s)
-        except TimeoutError:
-            raise DigitizerTimeoutError(
-                f"{self.where}: no GateConfigAck within {self.settings.request_timeout_s} s"
-            ) from None
+            await self._send("GateConfig", raw)
+            try:
+                ack = await asyncio.wait_for(self._ack, self.settings.request_timeout_s)
+            except TimeoutError:
+                raise DigitizerTimeoutError(
+                    f"{self.where}: no GateConfigAck within {self.settings.request_timeout_s} s"
+                ) from None
+        finally:
+            self._ack = None
         if ack.status != AckStatus.OK:
-            raise DigitizerError(f"{self.where}: gate configuration refused: {ack.status.name}")
+            raise DigitizerError(f"{self.where}: gate configuration {cfg} refused: "
+                                 f"{ack.status.name}")
         want = GateConfig.decode(raw)  # the values as the DBC's scaling carries them
         if ack.applied != want:
             raise DigitizerError(f"{self.where}: gate applied as {ack.applied}, sent {want}")
@@ -249,39 +336,81 @@ class Digitizer:
     async def acquire(self, count: int) -> Burst:
         """Fire `count` pulses and collect their gate results.
 
-        Lost frames are counted, never filled in: inside the burst by the gaps of the
-        pulse counter, at its end by the count asked for (a burst whose last frames are
-        lost ends in silence: `quiet_tail`, and `missing` includes them). A burst in
-        which no frame at all arrives within the watchdog time fails.
+        The burst's pulses carry `count` consecutive counters from where the device's
+        counter stands (known after a burst whose last frame arrived). Lost frames are
+        counted, never filled in: `missing` = count - received, always. A burst whose
+        last frames are lost ends after the watchdog time in silence (`quiet_tail`). A
+        burst in which no frame at all arrives fails (DigitizerQuietError); so does one
+        with more error frames since the last burst than tolerated (DigitizerBusError),
+        and the count then starts again.
         """
         if not 0 < count <= 65535:
-            raise DigitizerError(f"pulse count {count}: must be 1..65535")
-        self._check_bus()
-        while not self._results.empty():
-            self._results.get_nowait()
-        missing0, repeated0 = self.counters.missing, self.counters.repeated
-        self._send("Control", Control(Command.ACQUIRE, count).encode())
-        got: list[GateResult] = []
-        while len(got) + (self.counters.missing - missing0) < count:
-            try:
-                got.append(await asyncio.wait_for(self._results.get(), self.settings.watchdog_s))
-            except TimeoutError:
-                with contextlib.suppress(DigitizerError):
-                    self._send("Control", Control(Command.STOP).encode())
-                if not got:
-                    raise DigitizerQuietError(
-                        f"{self.where}: bus quiet for {self.settings.watchdog_s} s after "
-                        f"0 of {count} gate results") from None
-                tail = count - len(got) - (self.counters.missing - missing0)
-                self.counters.missing += tail
-                log.warning("%s: burst ended quiet, last %d of %d gate results lost",
-                            self.where, tail, count)
-                return Burst(got, count - len(got), self.counters.repeated - repeated0, True)
-            self._check_bus()
-        return Burst(got, self.counters.missing - missing0, self.counters.repeated - repeated0)
+            raise DigitizerError(f"{self.where}: pulse count {count}: must be 1..65535")
+        await self._ready()
+        if self._errors > self.settings.error_frames_tolerated:
+            exc = self._bus_error()
+            self._errors = 0
+            raise exc
+        loop = asyncio.get_running_loop()
+        w = _Window(count, loop.create_future(), last_at=time.monotonic())
+        self._window = w
+        ended = "failed"  # or "complete" (the last pulse's frame arrived), or "quiet"
+        try:
+            await self._send("Control", Control(Command.ACQUIRE, count).encode(),
+                             f"ACQUIRE {count}")
+            w.last_at = time.monotonic()
+            wait = self.settings.watchdog_s
+            # Only the watchdog's end wakes this loop, never a frame: it sleeps again for
+            # what is left of the watchdog time after the last frame.
+            while True:
+                done, _ = await asyncio.wait([w.done], timeout=wait)
+                if done:
+                    try:
+                        w.done.result()  # raises the error the dispatch set
+                    except DigitizerError:
+                        await self._stop_burst()
+                        raise
+                    ended = "complete"
+                    break
+                wait = w.last_at + self.settings.watchdog_s - time.monotonic()
+                if wait <= 0:
+                    ended = "quiet"
+                    break
+        finally:
+            self._window = None
+            self._errors = 0
+            if not w.done.done():
+                w.done.cancel()
+            self._prev = (w.anchor, w.high) if w.anchor is not None else None
+            # The device's next pulse is known after a burst whose last frame arrived, or
+            # whose first pulse was known and which went quiet (the device fires them
+            # all); not after a failure, when a STOP may have cut the burst short.
+            known = ended == "complete" or (ended == "quiet" and w.exact)
+            self._next = (w.anchor + count) & 0xFFFF if known and w.anchor is not None else None
+        missing = count - len(w.results)
+        self.counters.missing += missing
+        if ended == "complete":
+            return Burst(w.results, missing, w.repeated)
+        await self._stop_burst()
+        if not w.results:
+            raise DigitizerQuietError(
+                f"{self.where}: bus quiet for {self.settings.watchdog_s} s after "
+                f"0 of {count} gate results")
+        log.warning("%s: burst ended quiet, %d of %d gate results lost", self.where, missing,
+                    count)
+        return Burst(w.results, missing, w.repeated, True)
+
+    async def _stop_burst(self) -> None:
+        """STOP, in case the device is still firing; a failure to send it is logged only,
+        the burst's own error is the one to report."""
+        try:
+            await self._send("Control", Control(Command.STOP).encode(), "STOP")
+        except DigitizerError as exc:
+            log.warning("%s", exc)
 
     async def read_ascan(self, timeout_s: float = 2.0) -> tuple[int, float, Array]:
         """The last A-scan: (pulse counter, time of its first sample in ns, samples)."""
+        await self._ready()
         assert self.bus is not None and self._notifier is not None
         # The ISO-TP stack listens only while an A-scan is read: its threads see every
         # frame on the bus, which would cost the gate-result reader a tenth of a core.
@@ -293,7 +422,7 @@ class Digitizer:
         )
         stack.start()
         try:
-            self._send("Control", Control(Command.SEND_ASCAN).encode())
+            await self._send("Control", Control(Command.SEND_ASCAN).encode(), "SEND_ASCAN")
             payload = await asyncio.to_thread(stack.recv, True, timeout_s)
         finally:
             await asyncio.to_thread(stack.stop)

@@ -1,0 +1,166 @@
+"""The digitizer client under bus faults, swept over seeds: the real client against the
+emulator through the faulty relay (drops, repeats, error frames), and on a virtual bus
+whose controller fails (CanOperationError on send, on receive)."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import random
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+
+import can
+import pytest
+from fakes.faulty_can import FailingVirtualBus, FaultyCanRelay
+from test_digitizer import at_normal
+
+from uscald.devices.digitizer import (
+    Digitizer,
+    DigitizerBusError,
+    DigitizerSettings,
+)
+from uscald.sim.digitizer import DigitizerEmulator
+from uscald.sim.world import CellWorld
+
+_ids = itertools.count()
+SEEDS = range(200, 220)
+
+
+@dataclass
+class Rig:
+    world: CellWorld
+    emu: DigitizerEmulator
+    client: Digitizer
+    relay: FaultyCanRelay
+    host_bus: FailingVirtualBus
+
+
+@asynccontextmanager
+async def rig(robot, cell, seed: int) -> AsyncIterator[Rig]:  # type: ignore[no-untyped-def]
+    n = next(_ids)
+    dev, host = f"digf-dev-{n}", f"digf-host-{n}"
+    relay = FaultyCanRelay(dev, host, seed=seed)
+    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    at_normal(world)
+    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=dev))
+    await emu.start()
+    host_bus = FailingVirtualBus(host)
+    client = Digitizer(DigitizerSettings(channel=host, watchdog_s=0.25), bus=host_bus)
+    await client.start()
+    try:
+        yield Rig(world, emu, client, relay, host_bus)
+    finally:
+        await client.close()
+        await emu.close()
+        emu.bus.shutdown()
+        host_bus.shutdown()
+        relay.close()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+async def test_every_burst_accounts_for_every_pulse_and_keeps_every_frame_it_got(
+        robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """Drops, repeats and error frames at once. Each burst: received + missing = fired;
+    its results are exactly the frames of its own pulses that the bus delivered (none
+    lost on the host, none of another burst); repeats and error frames all counted."""
+    rng = random.Random(seed)
+    async with rig(robot, cell, seed) as r:
+        r.relay.drop_probability = 0.1
+        r.relay.repeat_probability = 0.1
+        r.relay.error_probability = 0.05
+        repeated = 0
+        for i in range(9):
+            if i == 8:  # the last burst repeats nothing: every repeat is seen before it ends
+                r.relay.repeat_probability = 0.0
+            count = rng.choice([4, 8, 12, 16, 30])
+            first = r.emu.counter + 1
+            fired = {(first + k) & 0xFFFF for k in range(count)}
+            burst = await r.client.acquire(count)
+            got = [x.pulse_counter for x in burst.results]
+            assert r.emu.counter == (first + count - 1) & 0xFFFF
+            assert len(got) + burst.missing == count
+            assert len(set(got)) == len(got) and set(got) <= fired
+            assert set(got) == fired & set(r.relay.forwarded)
+            assert burst.missing == len(fired & set(r.relay.lost))
+            repeated += burst.repeated
+        c = r.client.counters
+        assert c.repeated == r.relay.repeated  # in a burst, or between two
+        assert repeated <= c.repeated
+        assert c.error_frames == r.relay.error_frames_sent
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+async def test_a_lost_tail_is_counted_once_and_the_next_burst_keeps_all_its_frames(
+        robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """Drops only, small bursts as the procedure fires them: the tail a burst loses is
+    missing in that burst alone, never again in the next."""
+    async with rig(robot, cell, seed) as r:
+        r.relay.drop_probability = 0.15
+        for _ in range(12):
+            dropped0, first = r.relay.dropped, r.emu.counter + 1
+            burst = await r.client.acquire(8)
+            assert len(burst.results) + burst.missing == 8
+            assert burst.missing == r.relay.dropped - dropped0
+            assert all((x.pulse_counter - first) & 0xFFFF < 8 for x in burst.results)
+
+
+async def error_frames(r: Rig, n: int) -> None:
+    """n error frames on the bus, and seen by the client (its reader is asynchronous)."""
+    seen = r.client.counters.error_frames + n
+    r.relay.error_frames(n)
+    while r.client.counters.error_frames < seen:
+        await asyncio.sleep(0.005)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+async def test_error_frames_fail_only_the_burst_they_fall_in(
+        robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """More error frames than tolerated fail one burst; the count starts again with the
+    next one, which works."""
+    rng = random.Random(seed)
+    async with rig(robot, cell, seed) as r:
+        tolerated = r.client.settings.error_frames_tolerated
+        for _ in range(3):
+            n = rng.randint(tolerated + 1, 3 * tolerated)
+            await error_frames(r, n)
+            with pytest.raises(DigitizerBusError, match=f"{n} error frames"):
+                await r.client.acquire(rng.randint(4, 16))
+            await error_frames(r, rng.randint(0, tolerated))  # within the tolerance
+            count = rng.randint(4, 16)
+            burst = await r.client.acquire(count)
+            assert len(burst.results) == count and burst.missing == 0
+
+
+async def test_bus_off_on_send_fails_the_burst_naming_it_then_recovers(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The host's controller goes bus-off: send raises CanOperationError (socketcan:
+    ENETDOWN). The burst fails at once with a DigitizerBusError naming the digitizer,
+    the frame and the error; when the controller is back, the next burst works."""
+    async with rig(robot, cell, 0) as r:
+        r.host_bus.send_error = can.CanOperationError("Transmit failed: bus-off", 100)
+        with pytest.raises(DigitizerBusError,
+                           match=r"digitizer on virtual:digf-host-\d+: cannot send Control "
+                                 r"\(ACQUIRE 8\): Transmit failed: bus-off"):
+            await r.client.acquire(8)
+        r.host_bus.send_error = None
+        assert len((await r.client.acquire(8)).results) == 8
+
+
+# python-can's Notifier re-raises the error in its thread after passing it on: expected.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+async def test_a_dead_receive_thread_fails_the_burst_and_the_next_call_restarts_it(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """bus.recv raises in the Notifier's thread (the interface went down): the thread
+    ends. The burst in progress fails with the cause, not a silent watchdog, and the next
+    call starts a new reader."""
+    async with rig(robot, cell, 0) as r:
+        assert len((await r.client.acquire(4)).results) == 4
+        r.host_bus.fail_recv(can.CanOperationError("Error receiving: Network is down", 100),
+                             after=5)
+        with pytest.raises(DigitizerBusError, match=r"receive thread stopped: .*Network is down"):
+            await r.client.acquire(16)
+        assert r.client.counters.reader_restarts == 0
+        assert len((await r.client.acquire(16)).results) == 16
+        assert r.client.counters.reader_restarts == 1
