@@ -148,6 +148,33 @@ async def test_bus_off_on_send_fails_the_burst_naming_it_then_recovers(
         assert len((await r.client.acquire(8)).results) == 8
 
 
+async def test_a_send_waiting_for_room_does_not_block_the_loop(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The transmit queue is full: bus.send waits its timeout, then fails. The loop keeps
+    running meanwhile (other tasks tick), and the failure names the frame."""
+    async with rig(robot, cell, 0) as r:
+        r.host_bus.queue_full = True
+        ticks = 0
+
+        async def tick() -> None:
+            nonlocal ticks
+            while True:
+                ticks += 1
+                await asyncio.sleep(0.005)
+
+        t = asyncio.create_task(tick())
+        await asyncio.sleep(0)
+        ticks = 0
+        with pytest.raises(DigitizerBusError, match=r"cannot send Control \(ACQUIRE 4\): "
+                                                    r"Transmit buffer full"):
+            await r.client.acquire(4)
+        during = ticks
+        t.cancel()
+        assert during >= 2  # the loop ran while the send waited
+        r.host_bus.queue_full = False
+        assert len((await r.client.acquire(4)).results) == 4
+
+
 # python-can's Notifier re-raises the error in its thread after passing it on: expected.
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 async def test_a_dead_receive_thread_fails_the_burst_and_the_next_call_restarts_it(

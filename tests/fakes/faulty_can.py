@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import random
 import threading
+import time
 from typing import Any
 
 import can
@@ -86,12 +87,14 @@ class FaultyCanRelay:
 class FailingVirtualBus(VirtualBus):
     """A virtual bus whose controller fails as socketcan's does: with `send_error` set,
     send raises it (bus-off is ENETDOWN, a full queue ENOBUFS: CanOperationError); with
+    `queue_full`, send waits its whole timeout for room, then fails (ENOBUFS); with
     `fail_recv`, the receive after the next `after` frames raises (the interface went
     down), which ends the Notifier's thread."""
 
     def __init__(self, channel: str, **kwargs: Any) -> None:
         super().__init__(channel=channel, **kwargs)
         self.send_error: can.CanError | None = None
+        self.queue_full = False
         self.recv_error: can.CanError | None = None
         self._frames_before_error = 0
 
@@ -102,6 +105,9 @@ class FailingVirtualBus(VirtualBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.send_error is not None:
             raise self.send_error
+        if self.queue_full:
+            time.sleep(timeout or 0.0)  # socketcan: select() for room, up to the timeout
+            raise can.CanOperationError("Transmit buffer full", 105)
         super().send(msg, timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
