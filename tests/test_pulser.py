@@ -48,7 +48,8 @@ async def test_refusals_name_the_setting(rig) -> None:  # type: ignore[no-untype
     await client.open()
     with pytest.raises(PulserError, match=r"GN 32.3: not in -20.0..60.0 in steps of 0.5"):
         await client.set("GN", 32.3)
-    with pytest.raises(PulserError, match="setting 'XX'"):
+    with pytest.raises(PulserError,
+                       match=r"pulser-receiver socket://127.0.0.1:\d+: setting 'XX': not one of"):
         await client.set("XX", 1)
     assert emu.answer(b"GN 32.3") == "ER 2"  # the device refuses too, not rounds
     assert emu.answer(b"ZZ 1") == "ER 1"
@@ -145,3 +146,31 @@ async def test_link_cut_then_reopened(rig) -> None:  # type: ignore[no-untyped-d
             await client.query("GN")
     assert await client.set("GN", 21.5) == "21.5"
     assert client.reopens == 1
+
+
+def _port_threads() -> list[str]:
+    import threading
+
+    return [t.name for t in threading.enumerate() if t.name.startswith("pulser")]
+
+
+async def test_close_returns_after_the_port_thread_has_ended(rig) -> None:  # type: ignore[no-untyped-def]
+    """close() waits for the worker thread (a call in progress included), so nothing of
+    the client outlives it. (pyserial's socket:// close sleeps 0.3 s: 10 rounds.)"""
+    world, emu, flaky, client = rig
+    assert _port_threads() == []
+    for _ in range(10):
+        c = PulserReceiver(PulserSettings(emu.url, timeout_s=0.3))
+        await c.open()
+        assert await c.query("PR")
+        assert _port_threads() != []
+        await c.close()
+        assert _port_threads() == []
+
+
+async def test_a_closed_client_opens_again(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, flaky, client = rig
+    await client.open()
+    await client.close()
+    assert (await client.open()).startswith("uscald,PR-SIM")
+    assert await client.set("GN", 24) == "24.0"

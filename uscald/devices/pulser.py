@@ -5,7 +5,8 @@ asyncio wrappers drive the port through its file descriptor, which the URL handl
 (socket://, rfc2217://, loop://) do not all offer. The traffic is a few short
 request/reply lines per calibration, so one worker thread per port, blocking in
 pyserial with pyserial's own read timeout, costs nothing and keeps every URL working.
-All access to the port goes through that one thread, in order.
+All access to the port goes through that one thread, in order; the thread lives from
+open() to close(), which waits for it.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ class PulserReceiver:
     def __init__(self, settings: PulserSettings) -> None:
         self.settings = settings
         self._port: serial.Serial | None = None
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pulser")
+        self._pool: ThreadPoolExecutor | None = None
         self.bad_replies = 0
         self.reopens = 0
         self._opened = False
@@ -75,6 +76,8 @@ class PulserReceiver:
 
     async def open(self) -> str:
         """Open the port and return the identity line."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pulser")
         await self._run(self._open_blocking)
         self._opened = True
         ident = await self.transact("ID?", _identity)
@@ -82,8 +85,13 @@ class PulserReceiver:
 
     async def close(self) -> None:
         self._opened = False
-        await self._run(self._close_blocking)
-        self._pool.shutdown(wait=False)
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        # Queued behind a call in progress (at most its timeout), then the thread ends:
+        # both waited for, off the loop.
+        await asyncio.get_running_loop().run_in_executor(pool, self._close_blocking)
+        await asyncio.to_thread(pool.shutdown, True)
 
     def _open_blocking(self) -> None:
         try:
@@ -100,6 +108,8 @@ class PulserReceiver:
             self._port = None
 
     async def _run(self, fn: Callable[..., T], *args: object) -> T:
+        if self._pool is None:
+            raise PulserError(f"{self.where}: not open")
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
     def _transact_blocking(self, line: str) -> str:
@@ -172,9 +182,9 @@ class PulserReceiver:
     async def configure(self, values: dict[str, str | float | int]) -> dict[str, str]:
         return {mn: await self.set(mn, v) for mn, v in values.items()}
 
-    @staticmethod
-    def _known(mnemonic: str) -> Setting:
+    def _known(self, mnemonic: str) -> Setting:
         s = SETTINGS.get(mnemonic)
         if s is None:
-            raise PulserError(f"setting {mnemonic!r}: not one of {', '.join(SETTINGS)}")
+            raise PulserError(f"{self.where}: setting {mnemonic!r}: not one of "
+                              f"{', '.join(SETTINGS)}")
         return s
