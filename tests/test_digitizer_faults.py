@@ -133,6 +133,26 @@ async def test_error_frames_fail_only_the_burst_they_fall_in(
             assert len(burst.results) == count and burst.missing == 0
 
 
+@pytest.mark.parametrize("seed", SEEDS)
+async def test_a_burst_failed_midway_leaves_none_of_its_frames_to_the_next(
+        robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """Error frames pile up in the middle of a burst: it fails and is stopped; its frames
+    still on the way are not taken by the next burst, which gets exactly its own."""
+    rng = random.Random(seed)
+    async with rig(robot, cell, seed) as r:
+        r.relay.error_probability = 0.8
+        with pytest.raises(DigitizerBusError, match="error frames since the last burst"):
+            await r.client.acquire(200)
+        r.relay.error_probability = 0.0
+        for _ in range(3):
+            count = rng.randint(4, 16)
+            burst = await r.client.acquire(count)
+            last = r.emu.counter
+            fired = {(last - k) & 0xFFFF for k in range(count)}
+            assert {x.pulse_counter for x in burst.results} == fired
+            assert burst.missing == 0 and not burst.quiet_tail
+
+
 async def test_bus_off_on_send_fails_the_burst_naming_it_then_recovers(
         robot, cell) -> None:  # type: ignore[no-untyped-def]
     """The host's controller goes bus-off: send raises CanOperationError (socketcan:

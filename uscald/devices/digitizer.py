@@ -136,6 +136,8 @@ class _Window:
 
 
 class Digitizer:
+    SETTLE_S = 0.02  # a frame sent before the device saw our STOP is here well within it
+
     def __init__(self, settings: DigitizerSettings | None = None,
                  bus: can.BusABC | None = None) -> None:
         self.settings = settings or DigitizerSettings()
@@ -369,6 +371,7 @@ class Digitizer:
                         w.done.result()  # raises the error the dispatch set
                     except DigitizerError:
                         await self._stop_burst()
+                        await self._settle(w)
                         raise
                     ended = "complete"
                     break
@@ -399,6 +402,17 @@ class Digitizer:
         log.warning("%s: burst ended quiet, %d of %d gate results lost", self.where, missing,
                     count)
         return Burst(w.results, missing, w.repeated, True)
+
+    async def _settle(self, w: _Window) -> None:
+        """After a STOP in mid-burst: the burst keeps the frames still on their way (until
+        none came for SETTLE_S, at most the watchdog time), so that none is taken by the
+        next burst."""
+        end = time.monotonic() + self.settings.watchdog_s
+        while (now := time.monotonic()) < end:
+            quiet = now - w.last_at
+            if quiet >= self.SETTLE_S:
+                break
+            await asyncio.sleep(self.SETTLE_S - quiet)
 
     async def _stop_burst(self) -> None:
         """STOP, in case the device is still firing; a failure to send it is logged only,
