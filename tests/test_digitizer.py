@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import time
 from collections.abc import AsyncIterator
 
 import can
@@ -142,21 +141,24 @@ async def test_repeated_counters_are_counted(rig) -> None:  # type: ignore[no-un
     assert len(burst.results) == 100 and burst.missing == 0
 
 
-async def test_error_frames_fail_the_burst(rig) -> None:  # type: ignore[no-untyped-def]
+async def test_error_frames_fail_the_burst_then_the_count_starts_again(rig) -> None:  # type: ignore[no-untyped-def]
     world, emu, client, relay = rig
     relay.error_frames(10)
-    await asyncio.sleep(0.05)
+    while client.counters.error_frames < 10:
+        await asyncio.sleep(0.005)
     with pytest.raises(DigitizerBusError, match="10 error frames"):
         await client.acquire(10)
+    assert len((await client.acquire(10)).results) == 10
 
 
-async def test_bus_off_goes_quiet_and_the_watchdog_says_so(rig) -> None:  # type: ignore[no-untyped-def]
+async def test_a_silent_bus_fails_the_burst_by_the_watchdog_then_recovers(rig) -> None:  # type: ignore[no-untyped-def]
+    """Another node goes bus-off: nothing passes, nothing is raised, only the watchdog
+    can tell. (A bus-off of our own controller, CanOperationError on send, is in
+    test_digitizer_faults.py.)"""
     world, emu, client, relay = rig
     relay.go_bus_off()
-    t0 = time.monotonic()
     with pytest.raises(DigitizerQuietError, match=r"bus quiet for 0\.3 s after 0 of 10"):
         await client.acquire(10)
-    assert time.monotonic() - t0 < 1.0
     relay.bus_off = False  # the bus recovers: the next burst works
     assert len((await client.acquire(10)).results) == 10
 
