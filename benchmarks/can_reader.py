@@ -13,8 +13,14 @@ Repeated `--runs` times; medians printed.
 and the same client with the hand-off uscald had before (a listener batching frames into
 the loop every 2 ms, one call_soon_threadsafe per batch), for a side-by-side figure.
 
+`--bursts N` measures instead what the calibration procedure does: N bursts of
+`--count` (8) pulses, each answered at once by a minimal responder thread (ACQUIRE ->
+`count` GateResults): the median and 95th percentile of a burst's wall time, and the
+process CPU time per burst.
+
 Usage: python benchmarks/can_reader.py [--rate 8000] [--seconds 5] [--runs 3]
                                        [--reader async|batched|both]
+       python benchmarks/can_reader.py --bursts 1000 [--count 8] [--reader both]
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import can
 import numpy as np
 
 from uscald.devices.digitizer import Digitizer, DigitizerSettings
-from uscald.protocols.digitizer_can import GateResult, GateStatus, frame_id
+from uscald.protocols.digitizer_can import Command, Control, GateResult, GateStatus, frame_id
 
 
 def sender(channel: str, rate: float, seconds: float, out: dict[str, float]) -> None:
@@ -111,14 +117,68 @@ async def one_run(rate: float, seconds: float, run: int, batched: bool) -> dict[
             "rate": out["sent"] / out["send_wall_s"], "reader_core": reader_cpu / wall}
 
 
+def responder(channel: str, stop: threading.Event) -> None:
+    """Answers ACQUIRE n with n GateResults, consecutive counters, as fast as it can."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    gid, cid = frame_id("GateResult"), frame_id("Control")
+    counter = 0
+    while not stop.is_set():
+        msg = bus.recv(0.05)
+        if msg is None or msg.arbitration_id != cid:
+            continue
+        ctl = Control.decode(bytes(msg.data))
+        if ctl.command != Command.ACQUIRE:
+            continue
+        for _ in range(ctl.count):
+            counter = (counter + 1) & 0xFFFF
+            bus.send(can.Message(arbitration_id=gid, is_extended_id=False, data=GateResult(
+                counter, 55.0, 81_000.0, GateStatus.ECHO).encode()))
+    bus.shutdown()
+
+
+async def burst_run(n: int, count: int, batched: bool) -> dict[str, float]:
+    channel = f"bench-bursts-{batched}"
+    cls = BatchedDigitizer if batched else Digitizer
+    client = cls(DigitizerSettings(channel=channel))
+    await client.start()
+    stop = threading.Event()
+    th = threading.Thread(target=responder, args=(channel, stop))
+    th.start()
+    await client.acquire(count)  # the responder is up
+    walls, missing = [], 0
+    cpu0 = time.process_time()
+    for _ in range(n):
+        t0 = time.perf_counter()
+        b = await client.acquire(count)
+        walls.append(time.perf_counter() - t0)
+        missing += b.missing
+    cpu = time.process_time() - cpu0
+    stop.set()
+    th.join()
+    await client.close()
+    return {"median_ms": float(np.median(walls)) * 1e3,
+            "p95_ms": float(np.percentile(walls, 95)) * 1e3,
+            "cpu_ms": cpu / n * 1e3, "missing": missing}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=8000.0)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--reader", choices=["async", "batched", "both"], default="async")
+    ap.add_argument("--bursts", type=int, default=0)
+    ap.add_argument("--count", type=int, default=8)
     a = ap.parse_args()
     kinds = {"async": [False], "batched": [True], "both": [False, True]}[a.reader]
+    if a.bursts:
+        for k in kinds:
+            name = "batched hand-off" if k else "AsyncBufferedReader"
+            r = asyncio.run(burst_run(a.bursts, a.count, k))
+            print(f"{name}: {a.bursts} bursts of {a.count}: burst {r['median_ms']:.2f} ms "
+                  f"median, {r['p95_ms']:.2f} ms 95th percentile, {r['cpu_ms']:.2f} ms CPU "
+                  f"per burst (the responder's included), missing {r['missing']:.0f}")
+        return
     runs: dict[bool, list[dict[str, float]]] = {k: [] for k in kinds}
     for i in range(a.runs):
         for k in kinds:  # alternately, so that both see the same load
