@@ -4,14 +4,15 @@ A classic CAN frame with 8 data bytes and an 11-bit id is about 125 bits on the 
 with stuffing, so a saturated 1 Mbit/s bus carries about 8,000 frames per second. A
 sender thread puts GateResult frames with consecutive pulse counters on a python-can
 virtual bus at that rate for `--seconds`; the real `Digitizer` client reads them as one
-burst of `acquire` (Notifier thread, AsyncBufferedReader into the event loop, decode,
-the burst's window). Printed: frames sent and received, frames missing, and the
+burst of `acquire` (Notifier thread, its listener called on the event loop, decode, the
+burst's window). Printed: frames sent and received, frames missing, and the
 reader's CPU use (process CPU time less the sender thread's own, over wall time).
 Repeated `--runs` times; medians printed.
 
-`--reader both` runs, alternately, the client as it is (python-can's AsyncBufferedReader)
+`--reader all` runs, alternately, the client as it is (a listener the Notifier calls on
+the loop), the same client reading through python-can's AsyncBufferedReader and a task,
 and the same client with the hand-off uscald had before (a listener batching frames into
-the loop every 2 ms, one call_soon_threadsafe per batch), for a side-by-side figure.
+the loop every 2 ms, one call_soon_threadsafe per batch), for side-by-side figures.
 
 `--bursts N` measures instead what the calibration procedure does: N bursts of
 `--count` (8) pulses, each answered at once by a minimal responder thread (ACQUIRE ->
@@ -19,8 +20,8 @@ the loop every 2 ms, one call_soon_threadsafe per batch), for a side-by-side fig
 process CPU time per burst.
 
 Usage: python benchmarks/can_reader.py [--rate 8000] [--seconds 5] [--runs 3]
-                                       [--reader async|batched|both]
-       python benchmarks/can_reader.py --bursts 1000 [--count 8] [--reader both]
+                                       [--reader client|async|batched|all]
+       python benchmarks/can_reader.py --bursts 1000 [--count 8] [--reader all]
 """
 
 from __future__ import annotations
@@ -88,16 +89,41 @@ class _Batched(can.Listener):
 class BatchedDigitizer(Digitizer):
     def _start_reader(self) -> None:
         super()._start_reader()
-        assert self._notifier is not None and self._reader is not None
-        self._notifier.remove_listener(self._reader)
+        assert self._notifier is not None and self._listener is not None
+        self._notifier.remove_listener(self._listener)
         self._notifier.add_listener(_Batched(asyncio.get_running_loop(), self))
 
 
-async def one_run(rate: float, seconds: float, run: int, batched: bool) -> dict[str, float]:
-    channel = f"bench-{run}-{batched}"
+class AsyncReaderDigitizer(Digitizer):
+    """For comparison only: python-can's AsyncBufferedReader and a task reading it."""
+
+    def _start_reader(self) -> None:
+        super()._start_reader()
+        assert self._notifier is not None and self._listener is not None
+        self._notifier.remove_listener(self._listener)
+        reader = can.AsyncBufferedReader()
+        self._notifier.add_listener(reader)
+        self._pump = asyncio.create_task(self._read(reader))
+
+    async def _read(self, reader: can.AsyncBufferedReader) -> None:
+        async for msg in reader:
+            self._handle_safely(msg)
+
+    async def _stop_reader(self) -> None:
+        self._pump.cancel()
+        await super()._stop_reader()
+
+
+KINDS: dict[str, type[Digitizer]] = {"client": Digitizer, "async": AsyncReaderDigitizer,
+                                     "batched": BatchedDigitizer}
+NAMES = {"client": "listener on the loop (the client)", "async": "AsyncBufferedReader + task",
+         "batched": "batched hand-off (former)"}
+
+
+async def one_run(rate: float, seconds: float, run: int, kind: str) -> dict[str, float]:
+    channel = f"bench-{run}-{kind}"
     # the sender first encodes 65536 frames: a watchdog long enough to cover that
-    cls = BatchedDigitizer if batched else Digitizer
-    client = cls(DigitizerSettings(channel=channel, watchdog_s=5.0))
+    client = KINDS[kind](DigitizerSettings(channel=channel, watchdog_s=5.0))
     await client.start()
     out: dict[str, float] = {}
     n_total = int(rate * seconds)
@@ -136,10 +162,9 @@ def responder(channel: str, stop: threading.Event) -> None:
     bus.shutdown()
 
 
-async def burst_run(n: int, count: int, batched: bool) -> dict[str, float]:
-    channel = f"bench-bursts-{batched}"
-    cls = BatchedDigitizer if batched else Digitizer
-    client = cls(DigitizerSettings(channel=channel))
+async def burst_run(n: int, count: int, kind: str) -> dict[str, float]:
+    channel = f"bench-bursts-{kind}"
+    client = KINDS[kind](DigitizerSettings(channel=channel))
     await client.start()
     stop = threading.Event()
     th = threading.Thread(target=responder, args=(channel, stop))
@@ -166,25 +191,24 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=8000.0)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--reader", choices=["async", "batched", "both"], default="async")
+    ap.add_argument("--reader", choices=[*KINDS, "all"], default="client")
     ap.add_argument("--bursts", type=int, default=0)
     ap.add_argument("--count", type=int, default=8)
     a = ap.parse_args()
-    kinds = {"async": [False], "batched": [True], "both": [False, True]}[a.reader]
+    kinds = list(KINDS) if a.reader == "all" else [a.reader]
     if a.bursts:
         for k in kinds:
-            name = "batched hand-off" if k else "AsyncBufferedReader"
             r = asyncio.run(burst_run(a.bursts, a.count, k))
-            print(f"{name}: {a.bursts} bursts of {a.count}: burst {r['median_ms']:.2f} ms "
+            print(f"{NAMES[k]}: {a.bursts} bursts of {a.count}: burst {r['median_ms']:.2f} ms "
                   f"median, {r['p95_ms']:.2f} ms 95th percentile, {r['cpu_ms']:.2f} ms CPU "
                   f"per burst (the responder's included), missing {r['missing']:.0f}")
         return
-    runs: dict[bool, list[dict[str, float]]] = {k: [] for k in kinds}
+    runs: dict[str, list[dict[str, float]]] = {k: [] for k in kinds}
     for i in range(a.runs):
         for k in kinds:  # alternately, so that both see the same load
             runs[k].append(asyncio.run(one_run(a.rate, a.seconds, i, k)))
     for k in kinds:
-        name = "batched hand-off" if k else "AsyncBufferedReader"
+        name = NAMES[k]
         for i, r in enumerate(runs[k]):
             print(f"{name} run {i}: sent {r['sent']:.0f} at {r['rate']:.0f} frames/s, "
                   f"received {r['received']}, missing {r['missing']}, "

@@ -164,11 +164,13 @@ async def test_a_silent_bus_fails_the_burst_by_the_watchdog_then_recovers(rig) -
 
 
 async def test_no_frame_lost_in_a_long_burst(rig) -> None:  # type: ignore[no-untyped-def]
-    """Frames reach the loop through python-can's own Notifier(loop=) and
-    AsyncBufferedReader (no coroutine listener whose task could be collected)."""
+    """Frames reach the loop through python-can's own Notifier(loop=), which calls a
+    plain listener there (no coroutine listener whose task could be collected)."""
     world, emu, client, relay = rig
-    assert client._notifier is not None
-    assert [type(x).__mro__[1] for x in client._notifier.listeners] == [can.AsyncBufferedReader]
+    assert client._notifier is not None and client._notifier._loop is not None
+    (listener,) = client._notifier.listeners
+    assert isinstance(listener, can.Listener)
+    assert not asyncio.iscoroutinefunction(listener.on_message_received)
     burst = await client.acquire(3000)
     assert len(burst.results) == 3000 and burst.missing == 0
 

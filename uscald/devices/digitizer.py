@@ -2,8 +2,8 @@
 
 Any python-can interface by name (`socketcan` on the cell PC, `virtual` in tests and the
 demo, `udp_multicast` between processes). Frames come through python-can's own
-`can.Notifier(bus, [reader], loop=loop)` into a `can.AsyncBufferedReader` (bounded, see
-`_Reader`), and one task dispatches them. Each burst is a window of `count` consecutive
+`can.Notifier(bus, [listener], loop=loop)`, which calls the listener on the loop (see
+`_Listener` for why not an AsyncBufferedReader). Each burst is a window of `count` consecutive
 pulse counters: a frame is taken by the burst it belongs to, lost frames are counted,
 never filled in, and nothing is carried from one burst to the next but where the
 device's counter stands. python-can raises nothing when frames simply stop, so a
@@ -15,11 +15,11 @@ NotifierBasedCanStack, the stack that shares the Notifier.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import struct
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -70,7 +70,6 @@ class DigitizerSettings:
     request_timeout_s: float = 0.5
     error_frames_tolerated: int = 8  # per burst
     send_timeout_s: float = 0.1  # bus.send's own timeout, on the send thread
-    reader_queue_frames: int = 8192  # about 1 s of a saturated 1 Mbit/s bus
 
 
 @dataclass
@@ -89,33 +88,30 @@ class BusCounters:
     repeated: int = 0
     bad_frames: int = 0
     error_frames: int = 0
-    overflow: int = 0  # frames dropped because the reader's queue was full
     reader_restarts: int = 0
     last_frame_at: float = 0.0
     bus_errors: deque[str] = field(default_factory=lambda: deque(maxlen=16))
 
 
-class _Reader(can.AsyncBufferedReader):
-    """python-can's AsyncBufferedReader with a bounded buffer (a full one drops the frame
-    and counts it: a dropped GateResult then shows as a counter gap), and an `on_error`
-    that is passed on: the stock one does nothing, so a Notifier thread that dies would
-    leave its reader waiting for ever (python-can issue #1865)."""
+class _Listener(can.Listener):
+    """Called by python-can's Notifier on the loop (it was given loop=), frame by frame.
 
-    def __init__(self, maxsize: int, counters: BusCounters,
+    Not an AsyncBufferedReader and a task reading it: that adds a queue and a task
+    wake-up per frame, and measured 0.50-0.54 core against 0.39 for this at 8,000
+    frames/s (benchmarks/can_reader.py), over the 0.5 allowed. A frame is handled the
+    moment the Notifier delivers it: no batching delay on a burst. `on_error` is passed
+    on: the Notifier calls it, then its thread ends (python-can issue #1865).
+    """
+
+    def __init__(self, handle: Callable[[can.Message], None],
                  failed: asyncio.Future[Exception]) -> None:
-        super().__init__()
-        self.buffer = asyncio.Queue(maxsize)
-        self._counters = counters
+        self._handle = handle
         self.failed = failed
 
     def on_message_received(self, msg: can.Message) -> None:
-        try:
-            super().on_message_received(msg)
-        except asyncio.QueueFull:
-            self._counters.overflow += 1
+        self._handle(msg)
 
     def on_error(self, exc: Exception) -> None:
-        # With a loop, the Notifier calls this on the loop, then its thread ends.
         if not self.failed.done():
             self.failed.set_result(exc)
 
@@ -146,8 +142,7 @@ class Digitizer:
         self.counters = BusCounters()
         self.last_ack: GateConfigAck | None = None
         self._notifier: can.Notifier | None = None
-        self._reader: _Reader | None = None
-        self._pump: asyncio.Task[None] | None = None
+        self._listener: _Listener | None = None
         self._sender: ThreadPoolExecutor | None = None
         self._window: _Window | None = None
         self._ack: asyncio.Future[GateConfigAck] | None = None
@@ -175,19 +170,12 @@ class Digitizer:
     def _start_reader(self) -> None:
         assert self.bus is not None
         loop = asyncio.get_running_loop()
-        self._reader = _Reader(self.settings.reader_queue_frames, self.counters,
-                               loop.create_future())
-        self._reader.failed.add_done_callback(self._reader_failed)
+        self._listener = _Listener(self._handle_safely, loop.create_future())
+        self._listener.failed.add_done_callback(self._reader_failed)
         # timeout: how long the Notifier's thread blocks in recv, hence how long stop() takes
-        self._notifier = can.Notifier(self.bus, [self._reader], timeout=0.1, loop=loop)
-        self._pump = asyncio.create_task(self._dispatch_frames(self._reader))
+        self._notifier = can.Notifier(self.bus, [self._listener], timeout=0.1, loop=loop)
 
     async def _stop_reader(self) -> None:
-        if self._pump is not None:
-            self._pump.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._pump
-            self._pump = None
         if self._notifier is not None:
             # Notifier.stop() joins its thread for up to its timeout: off the loop.
             await asyncio.to_thread(self._notifier.stop)
@@ -195,9 +183,9 @@ class Digitizer:
 
     async def _ready(self) -> None:
         """Before each call: started, and a reader that stopped is started again."""
-        if self.bus is None or self._reader is None or self._sender is None:
+        if self.bus is None or self._listener is None or self._sender is None:
             raise DigitizerError(f"{self.where}: not started")
-        if self._reader.failed.done():
+        if self._listener.failed.done():
             await self._stop_reader()
             self._start_reader()
             self.counters.reader_restarts += 1
@@ -228,13 +216,12 @@ class Digitizer:
             if fut is not None and not fut.done():
                 fut.set_exception(exc)
 
-    async def _dispatch_frames(self, reader: _Reader) -> None:
-        async for msg in reader:
-            try:
-                self.handle(msg)
-            except Exception:  # the reader must outlive any frame: log it, keep reading
-                self.counters.bad_frames += 1
-                log.exception("%s: frame handling failed", self.where)
+    def _handle_safely(self, msg: can.Message) -> None:
+        try:
+            self.handle(msg)
+        except Exception:  # the reader (and the ISO-TP listener after it) must outlive
+            self.counters.bad_frames += 1  # any frame: log it, keep reading
+            log.exception("%s: frame handling failed", self.where)
 
     def handle(self, msg: can.Message) -> None:
         c = self.counters
