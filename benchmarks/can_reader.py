@@ -143,9 +143,8 @@ async def one_run(rate: float, seconds: float, run: int, kind: str) -> dict[str,
             "rate": out["sent"] / out["send_wall_s"], "reader_core": reader_cpu / wall}
 
 
-def responder(channel: str, stop: threading.Event) -> None:
+def responder(bus: can.BusABC, stop: threading.Event) -> None:
     """Answers ACQUIRE n with n GateResults, consecutive counters, as fast as it can."""
-    bus = can.Bus(interface="virtual", channel=channel)
     gid, cid = frame_id("GateResult"), frame_id("Control")
     counter = 0
     while not stop.is_set():
@@ -159,7 +158,6 @@ def responder(channel: str, stop: threading.Event) -> None:
             counter = (counter + 1) & 0xFFFF
             bus.send(can.Message(arbitration_id=gid, is_extended_id=False, data=GateResult(
                 counter, 55.0, 81_000.0, GateStatus.ECHO).encode()))
-    bus.shutdown()
 
 
 async def burst_run(n: int, count: int, kind: str) -> dict[str, float]:
@@ -167,20 +165,24 @@ async def burst_run(n: int, count: int, kind: str) -> dict[str, float]:
     client = KINDS[kind](DigitizerSettings(channel=channel))
     await client.start()
     stop = threading.Event()
-    th = threading.Thread(target=responder, args=(channel, stop))
+    bus = can.Bus(interface="virtual", channel=channel)  # on the channel before any ACQUIRE
+    th = threading.Thread(target=responder, args=(bus, stop), daemon=True)
     th.start()
-    await client.acquire(count)  # the responder is up
-    walls, missing = [], 0
-    cpu0 = time.process_time()
-    for _ in range(n):
-        t0 = time.perf_counter()
-        b = await client.acquire(count)
-        walls.append(time.perf_counter() - t0)
-        missing += b.missing
-    cpu = time.process_time() - cpu0
-    stop.set()
-    th.join()
-    await client.close()
+    try:
+        await client.acquire(count)  # warm-up
+        walls, missing = [], 0
+        cpu0 = time.process_time()
+        for _ in range(n):
+            t0 = time.perf_counter()
+            b = await client.acquire(count)
+            walls.append(time.perf_counter() - t0)
+            missing += b.missing
+        cpu = time.process_time() - cpu0
+    finally:
+        stop.set()
+        th.join()
+        bus.shutdown()
+        await client.close()
     return {"median_ms": float(np.median(walls)) * 1e3,
             "p95_ms": float(np.percentile(walls, 95)) * 1e3,
             "cpu_ms": cpu / n * 1e3, "missing": missing}
