@@ -213,3 +213,31 @@ async def test_close_does_not_block_the_loop(robot, cell) -> None:  # type: igno
     elapsed_ticks = ticks - before
     t.cancel()
     assert elapsed_ticks >= 1
+
+
+async def test_over_udp_multicast(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The interface the procedure uses between processes, chosen by name: python-can
+    reads it in the loop (a file descriptor, no thread). Needs msgpack (python-can's
+    `multicast` extra)."""
+    pytest.importorskip("msgpack")
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    group = UdpMulticastBus.DEFAULT_GROUP_IPv4
+    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    at_normal(world)
+    emu = DigitizerEmulator(world, can.Bus(interface="udp_multicast", channel=group))
+    await emu.start()
+    client = Digitizer(DigitizerSettings(interface="udp_multicast", channel=group))
+    await client.start()
+    try:
+        for n in (4, 16, 8):
+            burst = await client.acquire(n)
+            assert len(burst.results) == n and burst.missing == 0
+        cfg = GateConfig(30_000.0, 150_000.0, 12.5, 4)
+        assert await client.configure_gate(cfg) == cfg
+        counter, t0, samples = await client.read_ascan()
+        assert counter == emu.counter and len(samples) == 2000
+    finally:
+        await client.close()
+        await emu.close()
+        emu.bus.shutdown()

@@ -97,10 +97,11 @@ class _Listener(can.Listener):
     """Called by python-can's Notifier on the loop (it was given loop=), frame by frame.
 
     Not an AsyncBufferedReader and a task reading it: that adds a queue and a task
-    wake-up per frame, and measured 0.50-0.54 core against 0.39 for this at 8,000
-    frames/s (benchmarks/can_reader.py), over the 0.5 allowed. A frame is handled the
-    moment the Notifier delivers it: no batching delay on a burst. `on_error` is passed
-    on: the Notifier calls it, then its thread ends (python-can issue #1865).
+    wake-up per frame, and measured 0.47-0.54 core (median of 3) against 0.39-0.43 for
+    this at 8,000 frames/s (benchmarks/can_reader.py --reader all), at or over the 0.5
+    allowed. A frame is handled the moment the Notifier delivers it: no batching delay
+    on a burst. `on_error` is passed on: with a loop, the Notifier calls it on the loop
+    and then its thread ends.
     """
 
     def __init__(self, handle: Callable[[can.Message], None],
@@ -302,7 +303,7 @@ class Digitizer:
         try:
             raw = cfg.encode()
         except cantools.database.EncodeError as exc:
-            raise DigitizerError(f"{self.where}: gate configuration: {exc}") from None
+            raise DigitizerError(f"{self.where}: gate configuration {cfg}: {exc}") from None
         self._ack = asyncio.get_running_loop().create_future()
         try:
             await self._send("GateConfig", raw)
