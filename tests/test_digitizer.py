@@ -186,6 +186,15 @@ async def test_garbage_frames_are_counted_and_survived(rig) -> None:  # type: ig
     assert len((await client.acquire(5)).results) == 5
 
 
+async def test_a_second_burst_while_one_runs_is_refused(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    first = asyncio.create_task(client.acquire(64))
+    await asyncio.sleep(0)
+    with pytest.raises(DigitizerError, match=r"acquire\(8\) while a burst of 64 is running"):
+        await client.acquire(8)
+    assert len((await first).results) == 64
+
+
 def test_cantools_choices_are_not_strings() -> None:
     """The trap our decoder avoids: cantools' choice values are NamedSignalValue."""
     raw = GateResult(1, 50.0, 1000.0, GateStatus.ECHO).encode()

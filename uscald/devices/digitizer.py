@@ -337,6 +337,9 @@ class Digitizer:
         if not 0 < count <= 65535:
             raise DigitizerError(f"{self.where}: pulse count {count}: must be 1..65535")
         await self._ready()
+        if self._window is not None:  # one window at a time: frames could not be told apart
+            raise DigitizerError(f"{self.where}: acquire({count}) while a burst of "
+                                 f"{self._window.count} is running")
         if self._errors > self.settings.error_frames_tolerated:
             exc = self._bus_error()
             self._errors = 0
