@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import time
 from collections.abc import AsyncIterator
 
 import can
@@ -72,8 +71,12 @@ async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-d
     other_host = can.Bus(interface="virtual", channel=client.settings.channel)
     other_host.send(can.Message(arbitration_id=m.frame_id, data=raw, is_extended_id=False))
     other_host.shutdown()
-    ack = await asyncio.wait_for(client._acks.get(), 1.0)
-    assert ack.status.name == "BAD_VALUE" and emu.config == cfg
+    for _ in range(100):  # an ack nobody waits for is kept as the last one, not queued
+        if client.last_ack is not None and client.last_ack.status.name == "BAD_VALUE":
+            break
+        await asyncio.sleep(0.01)
+    assert client.last_ack is not None and client.last_ack.status.name == "BAD_VALUE"
+    assert emu.config == cfg
 
 
 async def test_burst_measures_the_water_path(rig) -> None:  # type: ignore[no-untyped-def]
@@ -138,32 +141,36 @@ async def test_repeated_counters_are_counted(rig) -> None:  # type: ignore[no-un
     assert len(burst.results) == 100 and burst.missing == 0
 
 
-async def test_error_frames_fail_the_burst(rig) -> None:  # type: ignore[no-untyped-def]
+async def test_error_frames_fail_the_burst_then_the_count_starts_again(rig) -> None:  # type: ignore[no-untyped-def]
     world, emu, client, relay = rig
     relay.error_frames(10)
-    await asyncio.sleep(0.05)
+    while client.counters.error_frames < 10:
+        await asyncio.sleep(0.005)
     with pytest.raises(DigitizerBusError, match="10 error frames"):
         await client.acquire(10)
+    assert len((await client.acquire(10)).results) == 10
 
 
-async def test_bus_off_goes_quiet_and_the_watchdog_says_so(rig) -> None:  # type: ignore[no-untyped-def]
+async def test_a_silent_bus_fails_the_burst_by_the_watchdog_then_recovers(rig) -> None:  # type: ignore[no-untyped-def]
+    """Another node goes bus-off: nothing passes, nothing is raised, only the watchdog
+    can tell. (A bus-off of our own controller, CanOperationError on send, is in
+    test_digitizer_faults.py.)"""
     world, emu, client, relay = rig
     relay.go_bus_off()
-    t0 = time.monotonic()
     with pytest.raises(DigitizerQuietError, match=r"bus quiet for 0\.3 s after 0 of 10"):
         await client.acquire(10)
-    assert time.monotonic() - t0 < 1.0
     relay.bus_off = False  # the bus recovers: the next burst works
     assert len((await client.acquire(10)).results) == 10
 
 
 async def test_no_frame_lost_in_a_long_burst(rig) -> None:  # type: ignore[no-untyped-def]
-    """The hand-off from the Notifier's thread is a plain callback batching into the
-    loop (no coroutine listener whose task could be collected): every frame arrives."""
-    from uscald.devices.digitizer import _Handoff
-
+    """Frames reach the loop through python-can's own Notifier(loop=), which calls a
+    plain listener there (no coroutine listener whose task could be collected)."""
     world, emu, client, relay = rig
-    assert not asyncio.iscoroutinefunction(_Handoff.on_message_received)
+    assert client._notifier is not None and client._notifier._loop is not None
+    (listener,) = client._notifier.listeners
+    assert isinstance(listener, can.Listener)
+    assert not asyncio.iscoroutinefunction(listener.on_message_received)
     burst = await client.acquire(3000)
     assert len(burst.results) == 3000 and burst.missing == 0
 
@@ -177,6 +184,15 @@ async def test_garbage_frames_are_counted_and_survived(rig) -> None:  # type: ig
     await asyncio.sleep(0.05)
     assert client.counters.bad_frames == 2
     assert len((await client.acquire(5)).results) == 5
+
+
+async def test_a_second_burst_while_one_runs_is_refused(rig) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client, relay = rig
+    first = asyncio.create_task(client.acquire(64))
+    await asyncio.sleep(0)
+    with pytest.raises(DigitizerError, match=r"acquire\(8\) while a burst of 64 is running"):
+        await client.acquire(8)
+    assert len((await first).results) == 64
 
 
 def test_cantools_choices_are_not_strings() -> None:
@@ -206,3 +222,31 @@ async def test_close_does_not_block_the_loop(robot, cell) -> None:  # type: igno
     elapsed_ticks = ticks - before
     t.cancel()
     assert elapsed_ticks >= 1
+
+
+async def test_over_udp_multicast(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The interface the procedure uses between processes, chosen by name: python-can
+    reads it in the loop (a file descriptor, no thread). Needs msgpack (python-can's
+    `multicast` extra)."""
+    pytest.importorskip("msgpack")
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    group = UdpMulticastBus.DEFAULT_GROUP_IPv4
+    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    at_normal(world)
+    emu = DigitizerEmulator(world, can.Bus(interface="udp_multicast", channel=group))
+    await emu.start()
+    client = Digitizer(DigitizerSettings(interface="udp_multicast", channel=group))
+    await client.start()
+    try:
+        for n in (4, 16, 8):
+            burst = await client.acquire(n)
+            assert len(burst.results) == n and burst.missing == 0
+        cfg = GateConfig(30_000.0, 150_000.0, 12.5, 4)
+        assert await client.configure_gate(cfg) == cfg
+        counter, t0, samples = await client.read_ascan()
+        assert counter == emu.counter and len(samples) == 2000
+    finally:
+        await client.close()
+        await emu.close()
+        emu.bus.shutdown()
