@@ -35,6 +35,7 @@ from uscald.calibration import (
 from uscald.config import CellConfig
 from uscald.geometry import CalibrationBlock
 from uscald.kinematics import RobotModel
+from uscald.procedure import FINE
 from uscald.sim.cell import EmulatedCell
 
 
@@ -119,7 +120,7 @@ def _failing(robot: RobotModel, cell: CellConfig, seed: int, phase: Phase, words
                     during(emu, devices, m)
 
             with pytest.raises(CalibrationFailedError) as err:
-                await run_calibration(robot, cell, devices, RunOptions(seed=seed), sink=sink)
+                await run_calibration(robot, cell, devices, SHORT(seed), sink=sink)
             assert err.value.phase == phase, err.value
             assert words in str(err.value), err.value
             await asyncio.sleep(0.05)
@@ -129,6 +130,11 @@ def _failing(robot: RobotModel, cell: CellConfig, seed: int, phase: Phase, words
 
 
 SEEDS = range(3)
+
+
+def SHORT(seed: int) -> RunOptions:  # noqa: N802
+    """A run with a short fine round: the failures, not the accuracy, are under test."""
+    return RunOptions(seed=seed, fine=dataclasses.replace(FINE, n_poses=6))
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -218,9 +224,26 @@ async def test_cancel_stops_the_arm_and_writes_nothing(robot, cell, seed: int) -
             if m.index == 3 + seed:
                 asyncio.get_running_loop().create_task(cancel_in_next_move())
 
-        task = asyncio.create_task(run_calibration(robot, cell, devices,
-                                                   RunOptions(seed=seed), sink=sink))
+        task = asyncio.create_task(run_calibration(robot, cell, devices, SHORT(seed),
+                                                   sink=sink))
         with pytest.raises(asyncio.CancelledError):
             await task
         assert moving_at_cancel == [True]  # the cancel did come in the middle of a move
         assert_left_safe(emu)
+
+
+async def test_cancel_after_the_write_puts_the_old_correction_back(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    async with emulated(robot, cell, 31) as (emu, devices):
+        task: asyncio.Task[Any] | None = None
+
+        def progress(e: ProgressEvent) -> None:
+            if e.phase == Phase.VERIFY and "point 3 of" in e.message and task is not None:
+                task.cancel()
+
+        task = asyncio.create_task(run_calibration(robot, cell, devices, SHORT(31),
+                                                   progress=progress))
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert not emu.world.arm.moving
+        assert emu.controller.version == 2  # written, then the old one restored
+        assert np.all(emu.controller.correction == 0.0)

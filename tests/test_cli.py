@@ -88,11 +88,15 @@ def test_demo_json_noise_free() -> None:
 def test_demo_is_reproducible_from_seed() -> None:
     a = json.loads(run("demo", "--json", "--seed", "5").stdout)
     b = json.loads(run("demo", "--json", "--seed", "5").stdout)
-    c = json.loads(run("demo", "--json", "--seed", "6").stdout)
     assert a.pop("wall_time_s") > 0 and b.pop("wall_time_s") > 0  # the one thing that varies
     assert a == b
-    assert a["true_offsets_deg"] != c["true_offsets_deg"]
     assert all(abs(v) <= 5 for v in a["true_offsets_deg"])
+    # Another seed, another hidden zero (the emulated world drawn as the demo draws it).
+    from uscald.config import load_cell, load_robot
+    from uscald.sim.world import CellWorld
+
+    other = CellWorld.build(load_robot(), load_cell(), 6).truth.offsets_deg
+    assert np.max(np.abs(other - np.array(a["true_offsets_deg"]))) > 0.1
 
 
 def test_solve_round_trip_and_refusals(tmp_path: Path) -> None:

@@ -191,6 +191,7 @@ class _Run:
         self.total = len(cell.teach) + options.coarse.n_poses + options.fine.n_poses
         self.prior = Prior(offset_deg=cell.checks.max_zero_error_deg / math.sqrt(3.0))
         self.search: EchoSearch | None = None
+        self.correction_before: Correction | None = None
         self.notes: list[str] = []
 
     # ---------------------------------------------------------- reporting
@@ -417,6 +418,7 @@ async def run_calibration(
     written: Correction | None = None
     try:
         temp, before = await run.preflight()
+        run.correction_before = before
         taught = await run.teach()
         await run.round(Phase.COARSE, replace(opt.coarse, seed=opt.seed), taught, (),
                         run.zero().offsets_deg)
@@ -445,6 +447,8 @@ async def run_calibration(
         run.progress("done", 1.0)
     except asyncio.CancelledError:
         await _leave_stopped(devices.controller)
+        if run.phase in (Phase.APPLY, Phase.VERIFY):
+            await _restore(devices.controller, run)
         raise
     except CalibrationFailedError:
         await _leave_stopped(devices.controller)
@@ -457,6 +461,20 @@ async def run_calibration(
         run.notes.append(f"{run.missed} planned poses found no echo and were skipped")
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
                           verification, temp, run.missed, run.notes)
+
+
+async def _restore(controller: StaubliController, run: _Run) -> None:
+    """A run cancelled once its correction may be on the controller: put the one it
+    found back (as a new version, so that the history shows both)."""
+    before = run.correction_before
+    if before is None:
+        return
+    with contextlib.suppress(DeviceError, OSError):
+        now = await controller.read_correction()
+        if now.values_deg != before.values_deg:
+            back = await controller.rollback_correction(to_version=before.version)
+            log.warning("cancelled after the correction was written: version %d restored "
+                        "as version %d", before.version, back.version)
 
 
 async def _leave_stopped(controller: StaubliController) -> None:

@@ -67,7 +67,7 @@ Tilt = tuple[float, float]
 class SearchSettings:
     speed_pct: float = 25.0
     cone_half_angle_deg: float = 12.0
-    acquire_spacing_deg: float = 1.3
+    acquire_spacing_deg: float = 0.9  # finer than the -6 dB width (0.94 deg)
     acquire_gain_boost_db: float = 8.0
     acquire_pulses: int = 2
     climb_step_deg: float = 0.8
