@@ -10,6 +10,7 @@ from uscald.geometry import TransducerMount
 from uscald.identification.exact import build_model, identify
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import IdentificationError, UnobservableError
+from uscald.identification.weighting import identify_weighted
 from uscald.procedure import calibrate
 
 
@@ -116,3 +117,17 @@ def test_residuals_are_signed(robot, block, mount, clean_run) -> None:  # type: 
     r = build_model(robot, mount, block, obs, IdentificationOptions()).physical_residuals(x)
     assert r[5, 2] == pytest.approx(-0.1 * x[model.layout.index["sound_speed_scale"]], abs=1e-6)
     assert np.max(np.abs(np.delete(r[:, 2], 5))) < 1e-6
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_weights_are_estimated_from_the_residuals(robot, cell, mount, block, seed) -> None:  # type: ignore[no-untyped-def]
+    """The twin's realistic noise: 0.01 deg per tangent on the angles; 0.01 mm on the
+    distance plus 0.01 mm per axis of repeatability along the face normal, 0.014 mm."""
+    twin = make_twin(robot, block, mount, seed, noise="realistic")
+    obs = calibrate(robot, mount, block, teach_poses(cell), twin).observations
+    result, opts = identify_weighted(robot, mount, block, obs,
+                                     IdentificationOptions(angle_sigma_deg=0.05,
+                                                           distance_sigma_mm=0.001))
+    assert opts.angle_sigma_deg == pytest.approx(0.01, rel=0.25)
+    assert opts.distance_sigma_mm == pytest.approx(np.hypot(0.01, 0.01), rel=0.25)
+    assert result.variance_factor == pytest.approx(1.0, rel=0.1)

@@ -68,8 +68,9 @@ from uscald.identification.sequential import (
     predict_normal_incidence,
     provisional_zero,
 )
+from uscald.identification.weighting import identify_weighted
 from uscald.kinematics import Array, JointLimitError, RobotModel
-from uscald.planning import PlanSettings, plan_poses
+from uscald.planning import SINGULAR_COS_J5, PlanSettings, plan_poses
 from uscald.procedure import COARSE, FINE
 from uscald.search import Budget, EchoPeak, EchoSearch, SearchSettings
 from uscald.verification import top_face, verification_plan
@@ -240,6 +241,14 @@ class _Run:
             if bad:
                 raise CalibrationFailedError(
                     Phase.PREFLIGHT, f"teach pose of face {t.face}: {'; '.join(bad)}")
+            j5 = t.joints_deg[4]
+            if abs(math.cos(math.radians(j5))) < SINGULAR_COS_J5:
+                raise CalibrationFailedError(
+                    Phase.PREFLIGHT,
+                    f"teach pose of face {t.face}: J5 = {j5:.1f} deg is within "
+                    f"{math.degrees(math.asin(SINGULAR_COS_J5)):.1f} deg of the wrist "
+                    "singularity (J5 = +-90 deg), where the search cannot tilt the beam: "
+                    "teach it again with the wrist bent further")
         corr = await ctl.read_correction()
         self.search = EchoSearch(
             self.robot, self.mount, self.block, ctl, pul, dig,
@@ -314,10 +323,13 @@ class _Run:
     def solve(self) -> CalibrationResult:
         self.phase = Phase.SOLVE
         self.progress(f"identifying from {len(self.peaks)} observations")
-        opts = self.opt.identification
         try:
-            return identify(self.robot, self.mount, self.block,
-                            [p.observation() for p in self.peaks], opts)
+            # The sigmas of the angles and the water paths estimated with the offsets:
+            # the search's precision and the arm's repeatability, not assumed ones.
+            result, _ = identify_weighted(self.robot, self.mount, self.block,
+                                          [p.observation() for p in self.peaks],
+                                          self.opt.identification)
+            return result
         except IdentificationError as exc:
             raise CalibrationFailedError(Phase.SOLVE, str(exc)) from None
 

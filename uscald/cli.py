@@ -286,13 +286,14 @@ def _cmd_correction(args: argparse.Namespace) -> int:
 
 def _cmd_solve(args: argparse.Namespace) -> int:
     from uscald.config import load_cell
-    from uscald.identification.exact import identify
+    from uscald.identification.weighting import identify_weighted
     from uscald.records import load_observations
 
     cell_name, observations = load_observations(Path(args.observations))
     cell = load_cell(args.cell or cell_name)
     robot = load_robot(cell.robot)
-    result = identify(robot, cell.transducer.to_mount(), cell.block.to_block(), observations)
+    result, _ = identify_weighted(robot, cell.transducer.to_mount(), cell.block.to_block(),
+                                  observations)
     out = result.summary_dict()
     if args.json:
         print(json.dumps(out))

@@ -61,6 +61,9 @@ log = logging.getLogger("uscald.search")
 
 TOF_METHODS = ("gate", "ascan")
 Tilt = tuple[float, float]
+# Largest joint turn (deg) per degree of tilt: 1 / 0.25, the planner's distance from the
+# wrist singularity (planning.SINGULAR_COS_J5).
+MAX_TURN_PER_TILT = 4.0
 
 
 @dataclass(frozen=True)
@@ -314,7 +317,12 @@ class EchoSearch:
         T[:, :3, 3] = p + np.einsum("kij,j->ki", R, F0[:3, 3] - p)
         q, ok = self.robot.inverse(T, np.repeat(q0[None], len(tilts), axis=0))
         q_enc = np.degrees(q - dq)
-        ok = ok & self.robot.within_limits(q_enc)
+        # Near the wrist singularity a small tilt takes large, opposite turns of J4 and J6,
+        # which the real arm (its zero not yet known) would not follow as the model does:
+        # such a target is refused, as one outside the limits is.
+        turn = np.max(np.abs(q_enc - centre.joints_deg), axis=1)
+        sane = turn <= MAX_TURN_PER_TILT * np.degrees(np.linalg.norm(tilts, axis=1)) + 1.0
+        ok = ok & self.robot.within_limits(q_enc) & sane
         return q_enc, ok
 
     # ----------------------------------------------------------- the search
