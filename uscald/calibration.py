@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from uscald.config import CellConfig
+from uscald.config import CellConfig, TeachPose
 from uscald.devices.controller import Correction, StaubliController
 from uscald.devices.digitizer import Digitizer
 from uscald.devices.pulser import PulserReceiver
@@ -269,7 +269,9 @@ class _Run:
         """One observation: predicted from the provisional zero, found by the search. At a
         taught pose the search first looks where the echo was taught."""
         assert self.search is not None
-        z = self.zero()
+        # The fits run off the event loop: the device links (heartbeat, state stream)
+        # and a service's requests keep being served meanwhile.
+        z = await asyncio.to_thread(self.zero)
         pred = predict_normal_incidence(self.robot, self.mount, self.block, z, q_deg, face)
         name = self.block.face_name(face)
         why = None
@@ -298,9 +300,22 @@ class _Run:
         self._took(peak)
         return peak
 
+    def teach_order(self) -> list[TeachPose]:
+        """The taught poses, the one the zero's uncertainty moves least first: its search
+        has the smallest cone, and what it finds narrows the others'."""
+        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.identification,
+                             self.prior)
+
+        def spread(t: TeachPose) -> float:
+            p = predict_normal_incidence(self.robot, self.mount, self.block, z,
+                                         np.array(t.joints_deg), t.face)
+            return math.inf if p is None else p.direction_sigma_deg
+
+        return sorted(self.cell.teach, key=spread)
+
     async def teach(self) -> list[Observation]:
         taught: list[Observation] = []
-        for i, t in enumerate(self.cell.teach):
+        for i, t in enumerate(self.teach_order()):
             self.phase = Phase.PREFLIGHT if i == 0 else Phase.TEACH
             self.progress(f"finding the echo of face {self.block.face_name(t.face)} "
                           f"({i + 1} of {len(self.cell.teach)} taught poses)")
@@ -313,22 +328,22 @@ class _Run:
     async def round(self, phase: Phase, settings: PlanSettings, taught: list[Observation],
                     measured: tuple[Observation, ...], prior_deg: Array) -> None:
         self.phase = phase
-        plan = plan_poses(self.robot, self.mount, self.block, taught, settings,
-                          self.opt.identification, measured=measured,
-                          prior_offsets_deg=prior_deg)
+        plan = await asyncio.to_thread(
+            plan_poses, self.robot, self.mount, self.block, taught, settings,
+            self.opt.identification, measured=measured, prior_offsets_deg=prior_deg)
         for i, pose in enumerate(plan.poses):
             self.progress(f"{phase.value}: pose {i + 1} of {len(plan.poses)}")
             await self.measure(pose.joints_deg, pose.face, required=False)
 
-    def solve(self) -> CalibrationResult:
+    async def solve(self) -> CalibrationResult:
         self.phase = Phase.SOLVE
         self.progress(f"identifying from {len(self.peaks)} observations")
         try:
             # The sigmas of the angles and the water paths estimated with the offsets:
             # the search's precision and the arm's repeatability, not assumed ones.
-            result, _ = identify_weighted(self.robot, self.mount, self.block,
-                                          [p.observation() for p in self.peaks],
-                                          self.opt.identification)
+            result, _ = await asyncio.to_thread(
+                identify_weighted, self.robot, self.mount, self.block,
+                [p.observation() for p in self.peaks], self.opt.identification)
             return result
         except IdentificationError as exc:
             raise CalibrationFailedError(Phase.SOLVE, str(exc)) from None
@@ -433,16 +448,17 @@ async def run_calibration(
         run.correction_before = before
         taught = await run.teach()
         await run.round(Phase.COARSE, replace(opt.coarse, seed=opt.seed), taught, (),
-                        run.zero().offsets_deg)
+                        (await asyncio.to_thread(run.zero)).offsets_deg)
         coarse_obs = tuple(p.observation() for p in run.peaks[len(taught):])
         try:
-            coarse = identify(robot, run.mount, run.block, [*taught, *coarse_obs],
-                              opt.identification).offsets_deg
+            coarse = (await asyncio.to_thread(
+                identify, robot, run.mount, run.block, [*taught, *coarse_obs],
+                opt.identification)).offsets_deg
         except IdentificationError:
-            coarse = run.zero().offsets_deg
+            coarse = (await asyncio.to_thread(run.zero)).offsets_deg
         await run.round(Phase.FINE, replace(opt.fine, seed=opt.seed + 1), taught, coarse_obs,
                         coarse)
-        result = run.solve()
+        result = await run.solve()
         checks = run.validate(result, before)
         if not opt.dry_run:
             written = await run.apply(result, before)

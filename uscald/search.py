@@ -37,6 +37,7 @@ defined from one centre, so nothing drifts from step to step.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Awaitable, Callable
@@ -79,7 +80,7 @@ class SearchSettings:
     refine_half_span_deg: float = 0.35
     refine_pulses: int = 4
     refine_tolerance_deg: float = 0.004
-    refine_max_iterations: int = 4
+    refine_max_iterations: int = 8
     final_pulses: int = 16
     side_lobe_ratio: float = 0.3
     expected_echo_pct: float = 60.0  # at normal incidence, until the run measures it
@@ -358,27 +359,10 @@ class EchoSearch:
                 L = shot.water_path_mm(self.temperature_c)
                 found = (replace(self.prediction_at(first_look, zero_deg, centre),
                                  water_path_mm=L), (0.0, 0.0), L)
-        for back in ([] if found is not None else self.standoffs(centre)):
-            at_pose = self.standoff(centre, zero_deg, back)
-            if at_pose is None:
-                tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
-                continue
-            await self.set_gate(at_pose.water_path_mm - s.gate_margin_mm - 2.2
-                                * centre.water_path_sigma_mm,
-                                at_pose.water_path_mm + s.gate_margin_mm + 2.2
-                                * centre.water_path_sigma_mm)
-            await self.move(at_pose.joints_deg, travel=True)
-            first = await self.shoot(s.refine_pulses)
-            if first.has_echo:
-                found = (at_pose, (0.0, 0.0), first.water_path_mm(self.temperature_c))
-                break
-            hit = await self._acquire(at_pose, zero_deg, cone)
-            tried.append(f"{at_pose.water_path_mm:.0f} mm")
-            if hit is not None:
-                found = (at_pose, hit[0], hit[1])
-                acquired = True
-                break
-        if found is None and all("out of reach" in t for t in tried):
+        if found is None:
+            found = await self._locate(centre, zero_deg, cone, tried)
+            acquired = found is not None and found[1] != (0.0, 0.0)
+        if found is None and tried and all("out of reach" in t for t in tried):
             raise NoEchoError(
                 f"face {name} is out of reach: no joint solution puts the transducer at the "
                 f"water paths it needs ({', '.join(tried)}); check the block's position in "
@@ -401,8 +385,9 @@ class EchoSearch:
             q, ok = self.tilt_targets(centre, zero_deg, np.array([tilt]))
             if not ok[0]:
                 raise NoEchoError(
-                    f"face {name}: the search would leave the joint range at tilt "
-                    f"({tilt[0]:.2f}, {tilt[1]:.2f}) deg from the predicted pose")
+                    f"face {name}: no reachable pose for a tilt of ({tilt[0]:.2f}, "
+                    f"{tilt[1]:.2f}) deg from the predicted pose (outside the joint ranges, "
+                    "or so near the wrist singularity that the wrist would swing)")
             await self.move(q[0])
             shot = await self.shoot(n)
             measured[key] = shot
@@ -465,27 +450,61 @@ class EchoSearch:
             amplitude_map=amap,
         )
 
-    async def _acquire(self, centre: Prediction, zero_deg: Array,
-                       cone_deg: float) -> tuple[Tilt, float] | None:
-        """Step and shoot over the cone at the raised gain; the first tilt with an echo
-        and the water path it gave, or None."""
+    async def _locate(self, centre: Prediction, zero_deg: Array, cone_deg: float,
+                      tried: list[str]) -> tuple[Prediction, Tilt, float] | None:
+        """Where along the beam and in which direction the echo is: a shot at each
+        standoff's centre, then the cone in shells (inner third, middle, outer), each
+        shell at every standoff before the next, so that a face far along the beam does
+        not wait for a whole cone at the near standoff. The pose, tilt and water path of
+        the first echo, or None (and `tried` says where it looked)."""
         s = self.settings
+        # Any echo within the transducer's range counts here; the refinement gates the
+        # one found closely.
+        await self.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
+        poses: list[Prediction] = []
+        for back in self.standoffs(centre):
+            at_pose = self.standoff(centre, zero_deg, back)
+            if at_pose is None:
+                tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
+                continue
+            tried.append(f"{at_pose.water_path_mm:.0f} mm")
+            await self.move(at_pose.joints_deg, travel=True)
+            first = await self.shoot(s.refine_pulses)
+            if first.has_echo:
+                return at_pose, (0.0, 0.0), first.water_path_mm(self.temperature_c)
+            poses.append(at_pose)
+        pts = hex_rings(s.acquire_spacing_deg, cone_deg)[1:]
+        if not pts or not poses:
+            return None
+        r = np.hypot(*np.array(pts).T)
+        edges = [0.0, cone_deg] if len(poses) == 1 else [0.0, cone_deg / 3,
+                                                         2 * cone_deg / 3, cone_deg]
+        targets = [self.tilt_targets(p, zero_deg, np.array(pts)) for p in poses]
         await self._set_gain(min(self.gain_db + s.acquire_gain_boost_db, 60.0))
         try:
-            pts = hex_rings(s.acquire_spacing_deg, cone_deg)[1:]
-            if not pts:
-                return None
-            q, ok = self.tilt_targets(centre, zero_deg, np.array(pts))
-            for (a, b), qi, oki in zip(pts, q, ok, strict=True):
-                if not oki:
-                    continue
-                await self.move(qi)
-                shot = await self.shoot(s.acquire_pulses)
-                if shot.has_echo:
-                    return (a, b), shot.water_path_mm(self.temperature_c)
+            for lo, hi in itertools.pairwise(edges):
+                shell = np.flatnonzero((r > lo) & (r <= hi))
+                for pose, (q, ok) in zip(poses, targets, strict=True):
+                    hit = await self._acquire(pts, q, ok, shell)
+                    if hit is not None:
+                        return pose, hit[0], hit[1]
             return None
         finally:
             await self._set_gain(self.gain_db)
+
+    async def _acquire(self, pts: list[Tilt], q: Array, ok: np.ndarray,
+                       shell: np.ndarray) -> tuple[Tilt, float] | None:
+        """Step and shoot over the points `shell` of the cone (at the raised gain); the
+        first tilt with an echo and the water path it gave, or None."""
+        s = self.settings
+        for i in shell:
+            if not ok[i]:
+                continue
+            await self.move(q[i])
+            shot = await self.shoot(s.acquire_pulses)
+            if shot.has_echo:
+                return pts[i], shot.water_path_mm(self.temperature_c)
+        return None
 
     async def _climb(self, c: tuple[float, float], at: _At) -> tuple[float, float]:
         s = self.settings
@@ -510,13 +529,17 @@ class EchoSearch:
         return c
 
     async def _refine(self, c: tuple[float, float], at: _At) -> tuple[tuple[float, float], float]:
+        """Three-point fits along both axes, recentred until the step is within its own
+        noise. An axis that is not concave here (a null, a lobe's flank) steps towards
+        its stronger side instead and keeps the search going. NoEchoError if it never
+        settles."""
         s = self.settings
         h = s.refine_half_span_deg
-        sigma = h
         for _ in range(s.refine_max_iterations):
             A0 = await at(c, s.refine_pulses)
             step = [0.0, 0.0]
             sig = [h, h]
+            fitted = [False, False]
             for ax in (0, 1):
                 e = (1.0, 0.0) if ax == 0 else (0.0, 1.0)
                 plus = await at((c[0] + h * e[0], c[1] + h * e[1]), s.refine_pulses)
@@ -527,6 +550,7 @@ class EchoSearch:
                 if den <= 0.02:  # not a peak here: climb towards the stronger side
                     step[ax] = h if lp > lm else -h
                     continue
+                fitted[ax] = True
                 step[ax] = float(np.clip(h * (lp - lm) / (2.0 * den), -1.5 * h, 1.5 * h))
                 # Noise of ln A per point, pulses averaged: propagated to x0.
                 sl = math.sqrt((plus.log_sigma**2 + minus.log_sigma**2) / s.refine_pulses)
@@ -535,11 +559,13 @@ class EchoSearch:
             sigma = float(np.sqrt(0.5 * (sig[0] ** 2 + sig[1] ** 2)))
             log.debug("refine: A0 %.2f step (%.4f, %.4f) sigma %.4f", A0.amplitude_pct,
                       step[0], step[1], sigma)
-            # Done when the step is within the tolerance or within the noise of its own
-            # estimate (another iteration would move by noise alone).
-            if math.hypot(*step) < max(s.refine_tolerance_deg, 2.5 * sigma):
-                break
-        return c, sigma
+            # Done when both axes were fitted and the step is within the tolerance or
+            # within the noise of its own estimate (another iteration would move by noise).
+            if all(fitted) and math.hypot(*step) < max(s.refine_tolerance_deg, 2.5 * sigma):
+                return c, sigma
+        raise NoEchoError(f"the search did not settle on a peak within "
+                          f"{s.refine_max_iterations} refinements (last at "
+                          f"{A0.amplitude_pct:.1f} %FSH)")
 
     async def _time_of_flight(self, final: Shot) -> TimeOfFlight:
         tofs = final.tof_ns * 1e-9
