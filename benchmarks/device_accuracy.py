@@ -112,6 +112,10 @@ def summary(name: str, runs: list[dict[str, Any]]) -> None:
           "pulses {:.1f}".format(*np.median(budget, axis=0)))
     print(f"  wall time                    median {np.median(wall):.1f} s, max "
           f"{wall.max():.1f} s")
+    ang = np.array([r["weights"]["angle_sigma_deg"] for r in runs])
+    dist = np.array([r["weights"]["distance_sigma_mm"] for r in runs])
+    print(f"  estimated sigmas (median)    angles {np.median(ang):.4f} deg, water paths "
+          f"{np.median(dist):.4f} mm (assumed before the fit: 0.01 deg, 0.015 mm)")
 
 
 def main() -> None:

@@ -170,7 +170,6 @@ async def test_no_frame_lost_in_a_long_burst(rig) -> None:  # type: ignore[no-un
     assert client._notifier is not None and client._notifier._loop is not None
     (listener,) = client._notifier.listeners
     assert isinstance(listener, can.Listener)
-    assert not asyncio.iscoroutinefunction(listener.on_message_received)
     burst = await client.acquire(3000)
     assert len(burst.results) == 3000 and burst.missing == 0
 

@@ -163,6 +163,7 @@ class CalibrationRun:
     correction_written: Correction | None
     verification: Verification | None
     water_temperature_c: float
+    weights: IdentificationOptions  # with the sigmas estimated from the residuals
     missed: int = 0
     notes: list[str] = field(default_factory=list)
 
@@ -193,6 +194,7 @@ class _Run:
         self.prior = Prior(offset_deg=cell.checks.max_zero_error_deg / math.sqrt(3.0))
         self.search: EchoSearch | None = None
         self.correction_before: Correction | None = None
+        self.weights: IdentificationOptions = options.identification
         self.notes: list[str] = []
 
     # ---------------------------------------------------------- reporting
@@ -341,7 +343,7 @@ class _Run:
         try:
             # The sigmas of the angles and the water paths estimated with the offsets:
             # the search's precision and the arm's repeatability, not assumed ones.
-            result, _ = await asyncio.to_thread(
+            result, self.weights = await asyncio.to_thread(
                 identify_weighted, self.robot, self.mount, self.block,
                 [p.observation() for p in self.peaks], self.opt.identification)
             return result
@@ -488,7 +490,7 @@ async def run_calibration(
     if run.missed:
         run.notes.append(f"{run.missed} planned poses found no echo and were skipped")
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
-                          verification, temp, run.missed, run.notes)
+                          verification, temp, run.weights, run.missed, run.notes)
 
 
 async def _restore(controller: StaubliController, run: _Run) -> None:

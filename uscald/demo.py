@@ -98,6 +98,8 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
             acquisitions=sum(1 for p in run.peaks if p.acquired),
             budget=run.budget.as_dict(),
             water_temperature_c=run.water_temperature_c,
+            weights={"angle_sigma_deg": run.weights.angle_sigma_deg,
+                     "distance_sigma_mm": run.weights.distance_sigma_mm},
             correction={"before_version": run.correction_before.version,
                         "written_version": None if run.correction_written is None
                         else run.correction_written.version,

@@ -6,9 +6,10 @@ covariance by one variance factor. When the assumed ratio is wrong, one kind is
 over-trusted: the estimate is not the best one and its sigmas are wrong in both
 directions (through the devices the echo search is about four times better than the
 default 0.01 deg, while the water paths carry the arm's repeatability). This estimates
-one variance component per kind (Helmert's estimation, with each group's redundancy
-taken as its share of the rows: Foerstner 1979) and refits with the new sigmas until
-they settle, so that each group's variance factor is one. Not in the paper, which
+one variance component per kind (Helmert's estimation in Foerstner's form, 1979: each
+group's squared whitened residuals over its redundancy, the sum of 1 - h_ii of its rows)
+and refits with the new sigmas until they settle, so that each group's variance factor
+is one. Not in the paper, which
 weighs nothing (one Taylor step, eqs. 8-11).
 """
 
@@ -19,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.exact import identify
+from uscald.identification.exact import build_model, identify
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import CalibrationResult, Observation
 from uscald.kinematics import RobotModel
@@ -44,19 +45,26 @@ def identify_weighted(
     opts = options or IdentificationOptions()
     result = identify(robot, mount, block, observations, opts)
     for _ in range(iterations):
-        res = result.residuals  # deg, deg, mm
-        m = len(res)
-        n = len(result.parameters)
-        share = (3 * m - n) / (3 * m)  # each row's mean redundancy
-        if share <= 0:
+        model = build_model(robot, mount, block, observations, opts)
+        layout = model.layout
+        x = np.array([p.value / layout.report_scale(p.name) for p in result.parameters])
+        r, J = model.evaluate(x)
+        assert J is not None
+        # Redundancy of each row, 1 - h_ii (h the hat matrix of the whitened problem):
+        # each group's share of the degrees of freedom, exactly.
+        Q = np.linalg.pinv(J.T @ J)
+        red = (1.0 - np.einsum("ij,jk,ik->i", J, Q, J)).reshape(-1, 3)
+        rr = r.reshape(-1, 3) ** 2
+        r_ang, r_mm = float(red[:, :2].sum()), float(red[:, 2].sum())
+        if r_ang <= 1.0 or r_mm <= 1.0:
             return result, opts
-        s_ang = max(float(np.sqrt(np.sum(res[:, :2] ** 2) / (2 * m * share))),
-                    MIN_ANGLE_SIGMA_DEG)
-        s_mm = max(float(np.sqrt(np.sum(res[:, 2] ** 2) / (m * share))), MIN_DISTANCE_SIGMA_MM)
-        done = (abs(s_ang / opts.angle_sigma_deg - 1.0) < 0.02
-                and abs(s_mm / opts.distance_sigma_mm - 1.0) < 0.02)
-        opts = replace(opts, angle_sigma_deg=s_ang, distance_sigma_mm=s_mm)
-        result = identify(robot, mount, block, observations, opts)
+        f_ang = float(rr[:, :2].sum()) / r_ang  # variance factor of each group
+        f_mm = float(rr[:, 2].sum()) / r_mm
+        s_ang = max(opts.angle_sigma_deg * np.sqrt(f_ang), MIN_ANGLE_SIGMA_DEG)
+        s_mm = max(opts.distance_sigma_mm * np.sqrt(f_mm), MIN_DISTANCE_SIGMA_MM)
+        done = abs(f_ang - 1.0) < 0.02 and abs(f_mm - 1.0) < 0.02
+        opts = replace(opts, angle_sigma_deg=float(s_ang), distance_sigma_mm=float(s_mm))
         if done:
             break
+        result = identify(robot, mount, block, observations, opts)
     return result, opts
