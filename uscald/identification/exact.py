@@ -8,24 +8,39 @@ transducer's squint with the offsets, and reports how well each is known:
 
 - standard errors from the covariance s^2 (J^T J)^-1 with s^2 = 2 cost / (m - n), the
   a-posteriori variance factor of the whitened residuals;
-- the singular values and condition number of the column-scaled Jacobian;
+- the singular values and condition number of the Jacobian scaled by the prior ranges;
 - parameter pairs correlated above 0.9;
 - the residuals of every observation.
 
-It refuses, with the reason in words, when the observations cannot tell the unknowns
-apart (identification.observability), rather than return an offset it cannot observe.
+It refuses, with the reason in words, rather than return an offset it cannot vouch for
+(docs/method.md, section 10): when the observations cannot tell the unknowns apart or
+leave an offset's sigma above a limit, judged at the solution (identification.
+observability); when the beam is within a few degrees of joint 6's axis; when the
+variance factor fails its chi-square test, in which case it names the observation that
+explains it (a mislabelled face, an outlier) if one does; when the degrees of freedom
+are too few for a sigma; when an offset is beyond the controller's correction limit.
 """
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import dataclass
+
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import OptimizeResult, least_squares
+from scipy.stats import chi2
 
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import IdentificationOptions, MeasurementModel, ParameterLayout
-from uscald.identification.observability import analyse, explain, explain_all
+from uscald.identification.observability import (
+    ObservabilityReport,
+    analyse,
+    explain,
+    explain_all,
+)
 from uscald.identification.observations import (
     CalibrationResult,
+    GrossError,
     IdentificationError,
     Observation,
     ObservationSet,
@@ -35,6 +50,9 @@ from uscald.identification.observations import (
 from uscald.kinematics import Array, RobotModel
 
 CORRELATION_REPORTED = 0.9
+# A measured water path may exceed the transducer's nominal range by the sound-speed
+# error and the noise (the range is on the true path); beyond this it is no reading.
+WATER_PATH_MARGIN_MM = 1.0
 
 
 def build_model(
@@ -55,33 +73,59 @@ def build_model(
         raise IdentificationError(
             f"observation {int(np.flatnonzero(bad)[0])}: joints or water path not a number"
         )
+    for i, q in enumerate(obs.joints_deg):
+        outside = robot.limit_violations(q)
+        if outside:
+            raise IdentificationError(f"observation {i}: {outside[0]}")
+    lo = mount.water_path_min_mm - WATER_PATH_MARGIN_MM
+    hi = mount.water_path_max_mm + WATER_PATH_MARGIN_MM
+    for i, L in enumerate(obs.water_path_mm):
+        if not lo <= L <= hi:
+            raise IdentificationError(
+                f"observation {i}: water path {L:g} mm is outside the transducer's range "
+                f"[{mount.water_path_min_mm:g}, {mount.water_path_max_mm:g}] mm"
+            )
     faces = sorted({int(k) for k in obs.face})
     layout = ParameterLayout(faces, options)
     return MeasurementModel(robot, mount, block, obs, layout)
 
 
+def beam_angle_deg(mount: TransducerMount) -> float:
+    """Angle between the beam and joint 6's axis, 0..90 deg (either direction)."""
+    s = float(np.linalg.norm(np.cross([0.0, 0.0, 1.0], mount.beam)))
+    return float(np.degrees(np.arcsin(min(1.0, s))))
+
+
 def check_observability(model: MeasurementModel, x: Array) -> list[str]:
-    """Raise UnobservableError if the unknowns cannot be told apart at x; return warnings."""
+    """Raise if the unknowns cannot be told apart at x (structurally: too few equations,
+    a near-coaxial beam, a direction no observation sees); return warnings."""
     layout = model.layout
+    opts = layout.options
     n = len(layout)
     m = len(model.obs)
-    if 3 * m < n:
-        need = -(-n // 3)
+    if 3 * m < n + opts.min_degrees_of_freedom:
+        need = -(-(n + opts.min_degrees_of_freedom) // 3)
         raise IdentificationError(
             f"{m} observations give {3 * m} equations for {n} unknowns "
-            f"({', '.join(layout.names)}); at least {need} observations are needed"
+            f"({', '.join(layout.names)}); at least {need} observations are needed "
+            f"({opts.min_degrees_of_freedom} degrees of freedom for the variance factor "
+            "and the sigmas)"
         )
-    if model.mount.coaxial:
+    angle = beam_angle_deg(model.mount)
+    if angle < opts.min_beam_angle_deg:
+        # Near-coaxial is as bad as coaxial: joint 6 then moves the beam by sin(angle)
+        # only, and its offset trades against the squint and the noise.
         raise UnobservableError(
-            explain(["offset_j6"], coaxial_tool=True), ["offset_j6"]
+            explain(["offset_j6"], coaxial_tool=True)
+            + f" (the beam is {angle:.3g} deg from joint 6's axis, below the "
+            f"{opts.min_beam_angle_deg:g} deg minimum)",
+            ["offset_j6"],
         )
     _, J = model.evaluate(x)
     assert J is not None
-    report = analyse(J, layout.names)
+    report = analyse(J, layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
-    return [
-        "weakly observed: " + explain(g, coaxial_tool=False) for g in report.weak
-    ]
+    return []
 
 
 def _raise_unobservable(groups: list[list[str]], n: int) -> None:
@@ -106,10 +150,36 @@ def identify(
     """
     options = options or IdentificationOptions()
     model = build_model(robot, mount, block, observations, options)
-    layout = model.layout
-    x0 = model.initial_guess()
-    warnings = check_observability(model, x0)
+    with warnings.catch_warnings(record=True) as caught:
+        # Numeric warnings (overflow in a trial step, ...) become one line of the
+        # result's warnings, not numpy's text on stderr.
+        warnings.simplefilter("always")
+        result = _identify(model)
+    numeric = [w for w in caught if issubclass(w.category, RuntimeWarning)]
+    if numeric:
+        result.warnings.append(
+            f"{len(numeric)} numeric warning(s) during the solve, first: {numeric[0].message}"
+        )
+    return result
 
+
+@dataclass
+class _Fit:
+    x: Array
+    r: Array
+    J: Array
+    sol: OptimizeResult
+
+    @property
+    def dof(self) -> int:
+        return int(self.J.shape[0] - self.J.shape[1])
+
+    @property
+    def variance_factor(self) -> float:
+        return float(self.r @ self.r) / self.dof if self.dof > 0 else float("nan")
+
+
+def _fit(model: MeasurementModel, x0: Array) -> _Fit:
     def fun(x: Array) -> Array:
         return model.evaluate(x, want_jac=False)[0]
 
@@ -118,22 +188,197 @@ def identify(
         assert J is not None
         return J
 
-    m3, n = 3 * len(model.obs), len(layout)
+    m3, n = 3 * len(model.obs), len(model.layout)
     sol = least_squares(
         fun, x0, jac=jac, method="lm" if m3 >= n else "trf", xtol=1e-15, ftol=1e-15,
         gtol=1e-15, max_nfev=200 * n, x_scale="jac",
     )
-    x = sol.x
+    x = np.array(sol.x)
+    x[:6] = _wrap_rad(x[:6])
     r, J = model.evaluate(x)
     assert J is not None
-    report = analyse(J, layout.names)
+    return _Fit(x, r, J, sol)
+
+
+def _wrap_rad(a: Array) -> Array:
+    """Angles to (-pi, pi]: an offset of 361 deg is one of 1 deg."""
+    out: Array = np.pi - np.mod(np.pi - a, 2 * np.pi)
+    return out
+
+
+@dataclass(frozen=True)
+class _Tests:
+    """Chi-square tests of a fit, with the a-priori sigma (whitened residuals)."""
+
+    variance_factor: float
+    upper: float  # limit of the variance factor
+    lower: float
+    per_observation: Array  # r_i^T Q_i^-1 r_i, chi-square with 3 dof each
+    per_observation_limit: float
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.variance_factor <= self.upper
+                    and np.max(self.per_observation) <= self.per_observation_limit)
+
+
+def _tests(fit: _Fit, alpha: float) -> _Tests:
+    dof = fit.dof
+    m = fit.J.shape[0] // 3
+    # The residuals' cofactor is I - H, H = U U^T (J = U S V^T); each observation's three
+    # residuals tested together against their 3x3 block (Baarda's data snooping, the
+    # multivariate form), at alpha / m so that the m tests share the false-alarm rate.
+    U, sv, _ = np.linalg.svd(fit.J, full_matrices=False)
+    U = U[:, sv > sv[0] * 1e-12]
+    r = fit.r.reshape(m, 3)
+    Ub = U.reshape(m, 3, -1)
+    Q = np.eye(3)[None] - Ub @ Ub.transpose(0, 2, 1)
+    T = np.array([float(ri @ np.linalg.pinv(Qi, rcond=1e-9, hermitian=True) @ ri)
+                  for ri, Qi in zip(r, Q, strict=True)])
+    return _Tests(
+        variance_factor=fit.variance_factor,
+        upper=float(chi2.ppf(1 - alpha, dof) / dof),
+        lower=float(chi2.ppf(alpha, dof) / dof),
+        per_observation=T,
+        per_observation_limit=float(chi2.ppf(1 - alpha / m, 3)),
+    )
+
+
+def _subset(model: MeasurementModel, keep: np.ndarray, face: np.ndarray | None = None
+            ) -> MeasurementModel:
+    o = model.obs
+    sub = ObservationSet(o.joints_deg[keep], (o.face if face is None else face)[keep],
+                         o.water_path_mm[keep])
+    return build_model(model.robot, model.mount, model.block, sub, model.layout.options)
+
+
+def _refit_passes(model: MeasurementModel) -> tuple[bool, _Fit | None]:
+    try:
+        check_observability(model, model.initial_guess())
+        f = _fit(model, model.initial_guess())
+    except IdentificationError:
+        return False, None
+    return _tests(f, model.layout.options.gross_error_alpha).passed, f
+
+
+def _describe_outlier(model: MeasurementModel, i: int, loo: MeasurementModel, x_loo: Array,
+                      x_full: Array) -> str:
+    """What observation i reads against the fit without it, in deg and mm."""
+    x = x_full.copy()
+    for name, j in model.layout.index.items():
+        if name in loo.layout.index:
+            x[j] = x_loo[loo.layout.index[name]]
+    res = model.physical_residuals(x)[i]
+    o = model.layout.options
+    parts = []
+    ang = float(np.hypot(res[0], res[1]))
+    if ang > 3 * o.angle_sigma_deg:
+        parts.append(f"its beam is {ang:.3g} deg from normal to face {model.obs.face[i]} "
+                     f"({ang / o.angle_sigma_deg:.0f} sigma)")
+    if abs(res[2]) > 3 * o.distance_sigma_mm:
+        # r3 = n.p - c - s L: a path read long gives a negative residual.
+        parts.append(f"its water path reads {abs(res[2]):.3g} mm "
+                     f"{'longer' if res[2] < 0 else 'shorter'} than the fit predicts "
+                     f"({abs(res[2]) / o.distance_sigma_mm:.0f} sigma)")
+    return " and ".join(parts) or "its residuals are large against the others"
+
+
+def _screen(model: MeasurementModel, fit: _Fit, t: _Tests) -> GrossError:
+    """Find the one observation that explains a failed test, and what is wrong with it:
+    leave each out in turn (most suspect first); if the rest then pass, try it with each
+    other observed face's label."""
+    o = model.layout.options
+    m = len(model.obs)
+    dof = fit.dof
+    if t.variance_factor > t.upper:
+        figure = (f"variance factor {t.variance_factor:.3g} above the chi-square limit "
+                  f"{t.upper:.3g} for {dof} degrees of freedom")
+    else:
+        worst = int(np.argmax(t.per_observation))
+        figure = (f"observation {worst}'s test statistic {t.per_observation[worst]:.3g} "
+                  f"above the chi-square limit {t.per_observation_limit:.3g} (3 dof)")
+    faces = sorted({int(k) for k in model.obs.face})
+    for i in np.argsort(-t.per_observation):
+        i = int(i)
+        keep = np.arange(m) != i
+        loo = _subset(model, keep)
+        ok, f_loo = _refit_passes(loo)
+        if not ok or f_loo is None:
+            continue
+        label = int(model.obs.face[i])
+        for k in faces:
+            if k == label:
+                continue
+            relabelled = model.obs.face.copy()
+            relabelled[i] = k
+            ok_k, f_k = _refit_passes(_subset(model, np.ones(m, bool), relabelled))
+            if ok_k and f_k is not None:
+                return GrossError(
+                    f"observation {i} is labelled face {label} but fits face {k}: a "
+                    f"mislabelled face ({figure}; {f_k.variance_factor:.3g} with it "
+                    f"relabelled); correct its face and solve again",
+                    observation=i, kind="mislabelled face", variance_factor=t.variance_factor,
+                    limit=t.upper, fits_face=k,
+                )
+        what = _describe_outlier(model, i, loo, f_loo.x, fit.x)
+        return GrossError(
+            f"observation {i} (face {label}) is an outlier: {what} ({figure}; "
+            f"{f_loo.variance_factor:.3g} without it); remeasure it or leave it out",
+            observation=i, kind="outlier", variance_factor=t.variance_factor, limit=t.upper,
+        )
+    return GrossError(
+        f"the model does not fit the observations: {figure} (alpha {o.gross_error_alpha:g}),"
+        " and no single observation explains it; check the cell's robot, holder and block "
+        f"and the assumed sigmas (angle {o.angle_sigma_deg:g} deg, distance "
+        f"{o.distance_sigma_mm:g} mm)",
+        observation=None, kind="misfit", variance_factor=t.variance_factor, limit=t.upper,
+    )
+
+
+def _identify(model: MeasurementModel) -> CalibrationResult:
+    layout = model.layout
+    o = layout.options
+    n = len(layout)
+    x0 = model.initial_guess()
+    warns = check_observability(model, x0)
+    fit = _fit(model, x0)
+    x, J, sol = fit.x, fit.J, fit.sol
+    # Observability where it matters: at the solution, with the prior ranges.
+    report = analyse(J, layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
-    dof = m3 - n
-    cost = 0.5 * float(r @ r)
-    s2 = 2.0 * cost / dof if dof > 0 else float("nan")
+    dof = fit.dof
+    s2 = fit.variance_factor
+    t = _tests(fit, o.gross_error_alpha)
+    if not t.passed:
+        raise _screen(model, fit, t)
+    if s2 < t.lower:
+        # Only pessimistic sigmas (the device search stops ~3x finer than 0.01 deg): the
+        # sigmas below are scaled by s^2, so they are right; the test is still sound.
+        warns.append(
+            f"variance factor {s2:.3g} below the chi-square bound {t.lower:.3g} for {dof} "
+            f"degrees of freedom: the observations are better than the assumed sigmas "
+            f"(angle {o.angle_sigma_deg:g} deg, distance {o.distance_sigma_mm:g} mm)"
+        )
     _, sv, Vt = np.linalg.svd(J, full_matrices=False)
-    cov = (Vt.T / sv**2) @ Vt * s2
+    cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
+    cov = cov_unit * s2
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    _refuse_unknown_offsets(layout.names, cov_unit, s2, report, o.max_offset_sigma_deg)
+    for g, frac in zip(report.weak, report.weak_fraction, strict=True):
+        warns.append(f"weakly observed (a-priori sigma {100 * frac:.0f} % of its prior "
+                     "range): " + explain(g, coaxial_tool=False))
+    if len(layout.faces) == 1:
+        warns.append(f"only face {layout.faces[0]} was observed: the offsets rest on one "
+                     "plane; the paper's protocol (section 4.3) uses all three faces")
+    offsets = np.degrees(x[:6])
+    beyond = np.flatnonzero(np.abs(offsets) > o.max_offset_deg)
+    if beyond.size:
+        j = int(beyond[0])
+        raise IdentificationError(
+            f"joint {j + 1}'s offset {offsets[j]:.3f} deg is beyond the controller's "
+            f"correction limit of {o.max_offset_deg:g} deg: check the robot model and the "
+            "taught poses"
+        )
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sigma, sigma)
     pairs: list[tuple[str, str, float]] = []
@@ -142,7 +387,7 @@ def identify(
             if np.isfinite(corr[i, j]) and abs(corr[i, j]) > CORRELATION_REPORTED:
                 pairs.append((layout.names[i], layout.names[j], float(corr[i, j])))
     if not sol.success:
-        warnings.append(f"solver stopped without converging: {sol.message}")
+        warns.append(f"solver stopped without converging: {sol.message}")
     params = [
         Parameter(name, float(x[i] * layout.report_scale(name)),
                   float(sigma[i] * layout.report_scale(name)), layout.unit(name))
@@ -150,7 +395,7 @@ def identify(
     ]
     return CalibrationResult(
         method="exact",
-        offsets_deg=np.degrees(x[:6]),
+        offsets_deg=offsets,
         offset_sigma_deg=np.degrees(sigma[:6]),
         parameters=params,
         singular_values=report.singular_values,
@@ -158,7 +403,29 @@ def identify(
         correlations=pairs,
         residuals=model.physical_residuals(x),
         variance_factor=s2,
-        warnings=warnings,
+        warnings=warns,
         n_observations=len(model.obs),
         iterations=int(sol.nfev),
+        degrees_of_freedom=dof,
+    )
+
+
+def _refuse_unknown_offsets(names: list[str], cov_unit: Array, s2: float,
+                            report: ObservabilityReport, limit_deg: float) -> None:
+    """Refuse an offset whose sigma exceeds the limit. The sigma is taken at a variance
+    factor of at least 1: one below 1 may be luck of the draw, and must not pass an
+    offset the design cannot determine."""
+    sig = np.degrees(np.sqrt(np.clip(np.diag(cov_unit)[:6], 0, None) * max(s2, 1.0)))
+    bad = [j for j in range(6) if not sig[j] <= limit_deg]
+    if not bad:
+        return
+    offs = [f"offset_j{j + 1}" for j in bad]
+    groups = [g for g in report.weak if set(g) & set(offs)]
+    why = "; ".join(explain(g, coaxial_tool=False) for g in groups) or (
+        "add poses that move the joints involved and use all three faces")
+    listed = ", ".join(f"joint {j + 1}'s offset (sigma {sig[j]:.3g} deg)" for j in bad)
+    raise UnobservableError(
+        f"not determined by these observations: {listed}, above the limit of "
+        f"{limit_deg:g} deg; {why}",
+        sorted(set(offs) | {p for g in groups for p in g}),
     )

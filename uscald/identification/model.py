@@ -42,6 +42,19 @@ class IdentificationOptions:
     estimate_block_tilt: tuple[str, ...] = ()
     angle_sigma_deg: float = 0.01
     distance_sigma_mm: float = 0.015
+    # Prior ranges: how far each unknown may plausibly be from nominal. They scale the
+    # Jacobian for observability (identification.observability), nothing else.
+    offset_prior_deg: float = 5.0  # the cell's worst zero error (RunChecks.max_zero_error_deg)
+    face_prior_mm: float = 5.0  # the block's placement tolerance
+    squint_prior_deg: float = 0.5  # the holder's squint tolerance
+    sound_speed_prior: float = 0.01  # 1 % of the sound speed: about 3 K of thermometer error
+    block_tilt_prior_deg: float = 0.5  # the block's levelling tolerance
+    # Refusals (docs/method.md, section 10).
+    max_offset_sigma_deg: float = 0.1  # an offset known worse than this is not returned
+    min_beam_angle_deg: float = 5.0  # beam to joint 6's axis: below this joint 6 is blind
+    max_offset_deg: float = 10.0  # the controller's correction limit
+    min_degrees_of_freedom: int = 10  # for a variance factor and sigmas worth the name
+    gross_error_alpha: float = 1e-3  # false-alarm rate of the chi-square tests
 
 
 class ParameterLayout:
@@ -74,6 +87,23 @@ class ParameterLayout:
         if name == "sound_speed_scale":
             return "1"
         return "deg"
+
+    def prior(self) -> Array:
+        """Each unknown's prior range in internal units (rad, mm, 1)."""
+        o = self.options
+        out = []
+        for name in self.names:
+            if name.startswith("offset_j"):
+                out.append(np.radians(o.offset_prior_deg))
+            elif name.startswith("face_"):
+                out.append(o.face_prior_mm)
+            elif name.startswith("squint_"):
+                out.append(np.radians(o.squint_prior_deg))
+            elif name == "sound_speed_scale":
+                out.append(o.sound_speed_prior)
+            else:
+                out.append(np.radians(o.block_tilt_prior_deg))
+        return np.array(out, dtype=float)
 
     def report_scale(self, name: str) -> float:
         """Factor from the internal unit (rad, mm, 1) to the reported one."""

@@ -1,10 +1,15 @@
 """What a pose set can and cannot tell apart.
 
 The identification Jacobian J (whitened residuals by parameters) is scaled column by
-column to unit norm, so that the singular values compare parameters of different units
-on the information they get, not on their units. A singular value that vanishes
-(relative to the largest) is a direction of the parameters that no observation sees;
-its right singular vector names the parameters involved.
+column by each parameter's prior range (how far it may plausibly be from its nominal
+value: the cell's worst zero error for an offset, the block's placement tolerance for a
+face, ...). A singular value s of the scaled J is then the information on a direction of
+the parameters in units of that prior: 1/s is its a-priori standard deviation as a
+fraction of the prior range. Column-norm scaling (the former choice, still used by the
+planner) made every parameter look seen as soon as its column was non-zero: a column
+2e-5 of the largest one passed. A singular value that vanishes (relative to the largest)
+is a direction no observation sees; one whose 1/s is a sizeable share of the prior range
+is seen poorly. The right singular vector names the parameters involved.
 """
 
 from __future__ import annotations
@@ -18,8 +23,12 @@ from uscald.kinematics import Array
 # Below this ratio to the largest singular value a direction is not observable (the
 # exact degeneracies of this problem sit at 1e-13 and below in double precision).
 UNOBSERVABLE_RATIO = 1e-8
-# Below this ratio the direction is observed, but poorly: worth a warning.
+# Below this ratio the direction is observed, but poorly: worth a warning (column-norm
+# scaling only).
 WEAK_RATIO = 1e-4
+# With prior ranges: a direction known a priori to worse than this share of its prior
+# range is weakly observed (the data narrow it less than tenfold).
+WEAK_PRIOR_FRACTION = 0.1
 PARTICIPATION = 0.15
 
 
@@ -29,6 +38,8 @@ class ObservabilityReport:
     condition_number: float
     unobservable: list[list[str]] = field(default_factory=list)
     weak: list[list[str]] = field(default_factory=list)
+    # per weak group: its a-priori sigma as a share of the prior range (prior scaling)
+    weak_fraction: list[float] = field(default_factory=list)
 
     @property
     def observable(self) -> bool:
@@ -42,8 +53,14 @@ def scaled_jacobian(J: Array) -> tuple[Array, Array]:
     return J / safe, norms
 
 
-def analyse(J: Array, names: list[str]) -> ObservabilityReport:
-    Js, norms = scaled_jacobian(J)
+def analyse(J: Array, names: list[str], prior: Array | None = None) -> ObservabilityReport:
+    """Observability of J; `prior` (one range per parameter, internal units) scales the
+    columns by the prior ranges, else they are scaled to unit norm."""
+    if prior is None:
+        Js, norms = scaled_jacobian(J)
+    else:
+        Js = J * prior
+        norms = np.linalg.norm(J, axis=0)
     _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
     smax = float(sv[0]) if sv.size else 0.0
     smin = float(sv[-1]) if sv.size else 0.0
@@ -54,13 +71,24 @@ def analyse(J: Array, names: list[str]) -> ObservabilityReport:
         report.unobservable.extend([[b] for b in blind])
     for i, s in enumerate(sv):
         ratio = s / smax if smax > 0 else 0.0
-        if ratio >= WEAK_RATIO:
+        fraction = 1.0 / s if s > 0 else float("inf")
+        weak = fraction > WEAK_PRIOR_FRACTION if prior is not None else ratio < WEAK_RATIO
+        if not weak and ratio >= UNOBSERVABLE_RATIO:
             continue
         v = np.abs(Vt[i])
+        if prior is not None:
+            # Name parameters by what they move in the residuals (column norm times the
+            # step), not by prior units: a 5 deg prior on J1 against 0.5 deg on the
+            # block's yaw would hide J1 from the pair that trade one for one.
+            v = v * prior * norms
         group = [names[j] for j in np.flatnonzero(v > PARTICIPATION * v.max()) if norms[j] > 0]
         if not group:
             continue
-        (report.unobservable if ratio < UNOBSERVABLE_RATIO else report.weak).append(group)
+        if ratio < UNOBSERVABLE_RATIO:
+            report.unobservable.append(group)
+        else:
+            report.weak.append(group)
+            report.weak_fraction.append(fraction)
     return report
 
 

@@ -79,6 +79,7 @@ class CalibrationResult:
     warnings: list[str] = field(default_factory=list)
     n_observations: int = 0
     iterations: int = 0
+    degrees_of_freedom: int = 0
 
     def parameter(self, name: str) -> Parameter:
         for p in self.parameters:
@@ -100,6 +101,7 @@ class CalibrationResult:
             "variance_factor": float(self.variance_factor),
             "warnings": list(self.warnings),
             "n_observations": self.n_observations,
+            "degrees_of_freedom": self.degrees_of_freedom,
         }
 
 
@@ -113,3 +115,22 @@ class UnobservableError(IdentificationError):
     def __init__(self, message: str, parameters: list[str]) -> None:
         super().__init__(message)
         self.parameters = parameters
+
+
+class GrossError(IdentificationError):
+    """The observations do not fit the model: the chi-square test of the variance factor
+    (or of one observation) failed. `observation` is the index of the observation found
+    to explain it (None if no single one does), `kind` says what is wrong with it
+    ("mislabelled face", "outlier" or "misfit"), `fits_face` the face a mislabelled
+    observation fits."""
+
+    def __init__(
+        self, message: str, *, observation: int | None, kind: str, variance_factor: float,
+        limit: float, fits_face: int | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.observation = observation
+        self.kind = kind
+        self.variance_factor = variance_factor
+        self.limit = limit
+        self.fits_face = fits_face
