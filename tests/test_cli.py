@@ -163,3 +163,124 @@ def test_sim_process_serves_real_clients(robot) -> None:  # type: ignore[no-unty
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=10) == 0
         assert p.stderr is not None and "Traceback" not in p.stderr.read()
+
+
+def _in_process_error(capsys: pytest.CaptureFixture[str], argv: list[str], pattern: str) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert pattern in lines[0], lines[0]
+
+
+def test_numbers_with_underscores_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    _in_process_error(capsys, ["fk", "1_0", "0", "0", "0", "0", "0"], "'1_0' is not a number")
+    _in_process_error(capsys, ["demo", "--seed", "1_0"], "'1_0' is not a whole number")
+    _in_process_error(capsys, ["demo", "--offsets", "0,0,0,0,0,1_0"], "'1_0' is not a number")
+
+
+def test_demo_offsets_beyond_the_correction_limit(capsys: pytest.CaptureFixture[str]) -> None:
+    _in_process_error(capsys, ["demo", "--offsets", "0,0,0,0,0,1000"],
+                      "J6 = 1000 deg is beyond the controller's correction limit of +-10 deg")
+
+
+def test_save_observations_to_a_bad_path_fails_before_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import time
+
+    t = time.monotonic()
+    _in_process_error(capsys, ["demo", "--save-observations", str(tmp_path / "no" / "o.json")],
+                      f"--save-observations {tmp_path / 'no' / 'o.json'}: directory "
+                      f"{tmp_path / 'no'} does not exist")
+    _in_process_error(capsys, ["demo", "--save-observations", str(tmp_path)], "is a directory")
+    assert time.monotonic() - t < 5.0  # no calibration was run first
+
+
+@pytest.fixture(scope="module")
+def obs_doc(robot, block, mount, cell) -> dict:  # type: ignore[no-untyped-def,type-arg]
+    from conftest import make_twin, teach_poses
+
+    from uscald.procedure import calibrate
+    from uscald.records import save_observations
+
+    twin = make_twin(robot, block, mount, 21, "realistic")
+    obs = calibrate(robot, mount, block, teach_poses(cell), twin).observations
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "o.json"
+        save_observations(f, "demo_cell", obs)
+        doc: dict = json.loads(f.read_text())  # type: ignore[type-arg]
+    return doc
+
+
+def _solve_error(tmp_path: Path, capsys: pytest.CaptureFixture[str], doc: dict,  # type: ignore[type-arg]
+                 pattern: str) -> None:
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps(doc))
+    _in_process_error(capsys, ["solve", str(f)], pattern)
+
+
+def test_solve_refuses_bad_observation_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], obs_doc: dict  # type: ignore[type-arg]
+) -> None:
+    import copy
+
+    for face in (True, "0", 1.0):
+        doc = copy.deepcopy(obs_doc)
+        doc["observations"][4]["face"] = face
+        _solve_error(tmp_path, capsys, doc, "observations.4.face: Input should be a valid "
+                     "integer")
+    doc = copy.deepcopy(obs_doc)
+    doc["observations"][2]["joints_deg"][0] = 1e6
+    _solve_error(tmp_path, capsys, doc,
+                 "observation 2: J1 = 1000000.0000 deg is outside its range [-180.0, 180.0]")
+    doc = copy.deepcopy(obs_doc)
+    doc["observations"][2]["water_path_mm"] = 900.0
+    _solve_error(tmp_path, capsys, doc, "observation 2: water path 900 mm is outside the "
+                 "transducer's range [20, 150] mm")
+    doc = dict(obs_doc, observations=obs_doc["observations"][:5])
+    _solve_error(tmp_path, capsys, doc, "5 observations give 15 equations for 11 unknowns")
+
+
+def test_solve_names_a_mislabelled_face_and_an_outlier(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], obs_doc: dict  # type: ignore[type-arg]
+) -> None:
+    import copy
+
+    doc = copy.deepcopy(obs_doc)
+    k = doc["observations"][30]["face"]
+    doc["observations"][30]["face"] = (k + 1) % 3
+    _solve_error(tmp_path, capsys, doc,
+                 f"observation 30 is labelled face {(k + 1) % 3} but fits face {k}")
+    doc = copy.deepcopy(obs_doc)
+    doc["observations"][12]["water_path_mm"] += 5.0
+    _solve_error(tmp_path, capsys, doc, "observation 12 (face")
+    _solve_error(tmp_path, capsys, doc, "is an outlier: its water path reads")
+
+
+def test_solve_numeric_warnings_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], obs_doc: dict,  # type: ignore[type-arg]
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import warnings
+
+    import uscald.identification.exact as exact
+
+    real = exact.identify
+
+    def noisy(*a, **k):  # type: ignore[no-untyped-def]
+        warnings.warn("overflow encountered in multiply", RuntimeWarning, stacklevel=1)
+        np.float64(1e308) * 10  # numpy's own RuntimeWarning
+        return real(*a, **k)
+
+    monkeypatch.setattr(exact, "identify", noisy)
+    f = tmp_path / "o.json"
+    f.write_text(json.dumps(obs_doc))
+    assert main(["solve", str(f)]) == 0
+    out, err = capsys.readouterr()
+    assert err == ""
+    lines = [ln for ln in out.splitlines() if "numeric warning" in ln]
+    assert lines == ["warning: 2 numeric warning(s) during the solve, first: overflow "
+                     "encountered in multiply"]

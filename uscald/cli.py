@@ -11,6 +11,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
@@ -24,6 +25,9 @@ from uscald.identification.observations import JOINT_NAMES
 from uscald.sim import UDP_MULTICAST_PORT
 
 EXIT_USAGE = 2
+# The controller's correction limit (RunChecks.max_correction_deg's ceiling): an emulated
+# offset beyond it could not be corrected, and one of 1000 deg is one of -80.
+MAX_OFFSET_DEG = 10.0
 
 
 class UsageError(Exception):
@@ -35,7 +39,14 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+def _no_underscore(text: str, what: str) -> None:
+    # Python's float() and int() read "1_0" as 10; on a command line it is a typo.
+    if "_" in text:
+        raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+
+
 def _joint_value(text: str) -> float:
+    _no_underscore(text, "a number")
     try:
         v = float(text)
     except ValueError:
@@ -46,6 +57,7 @@ def _joint_value(text: str) -> float:
 
 
 def _seed(text: str) -> int:
+    _no_underscore(text, "a whole number")
     try:
         v = int(text)
     except ValueError:
@@ -56,6 +68,7 @@ def _seed(text: str) -> int:
 
 
 def _port(text: str) -> int:
+    _no_underscore(text, "a port number")
     try:
         v = int(text)
     except ValueError:
@@ -71,7 +84,32 @@ def _offsets(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(
             f"needs 6 comma-separated values (J1..J6, deg), got {len(parts)}: {text!r}"
         )
-    return tuple(_joint_value(p) for p in parts)
+    values = tuple(_joint_value(p) for p in parts)
+    for j, v in enumerate(values):
+        if abs(v) > MAX_OFFSET_DEG:
+            raise argparse.ArgumentTypeError(
+                f"J{j + 1} = {v:g} deg is beyond the controller's correction limit of "
+                f"+-{MAX_OFFSET_DEG:g} deg"
+            )
+    return values
+
+
+def _wrap_deg(v: float) -> float:
+    """An angle difference in (-180, 180]."""
+    return 180.0 - (180.0 - v) % 360.0
+
+
+def _check_writable(name: str, option: str) -> Path:
+    """Fail before a run, not after it, when its output cannot be written."""
+    path = Path(name)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise ConfigError(f"{option} {name}: is a directory")
+    if not parent.is_dir():
+        raise ConfigError(f"{option} {name}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ConfigError(f"{option} {name}: not writable")
+    return path
 
 
 def _build_parser() -> _Parser:
@@ -174,6 +212,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from uscald.calibration import ProgressEvent
     from uscald.demo import DemoRequest, run_demo
 
+    save = (None if args.save_observations is None
+            else _check_writable(args.save_observations, "--save-observations"))
     req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell,
                       reteach=args.reteach)
     # Progress on standard error: a bar where it is a terminal, a line per phase elsewhere.
@@ -195,10 +235,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     observations = out.pop("_observations")
-    if args.save_observations:
+    if save is not None:
         from uscald.records import save_observations
 
-        save_observations(Path(args.save_observations), args.cell, observations)
+        save_observations(save, args.cell, observations)
     if args.json:
         print(json.dumps(out))
         return 0
@@ -209,7 +249,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         t, e = out["true_offsets_deg"][j], out["estimated_offsets_deg"][j]
         s = out["offset_sigma_deg"][j]
         s_txt = "   n/a" if math.isnan(s) else f"{s:9.5f}"
-        print(f"{name:>5} {t:11.5f} {e:11.5f} {e - t:10.5f} {s_txt}")
+        print(f"{name:>5} {t:11.5f} {e:11.5f} {_wrap_deg(e - t):10.5f} {s_txt}")
     v = out["verification"]
     print(f"verification, {v['points']} poses 30 mm above the block: max deviation "
           f"{v['before_max_mm']:.3f} mm before, {v['after_max_mm']:.4f} mm after")
@@ -292,13 +332,21 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     cell_name, observations = load_observations(Path(args.observations))
     cell = load_cell(args.cell or cell_name)
     robot = load_robot(cell.robot)
-    result = identify(robot, cell.transducer.to_mount(), cell.block.to_block(), observations)
+    with warnings.catch_warnings(record=True) as caught:
+        # numpy/scipy warnings are no text for a field engineer: one line, below.
+        warnings.simplefilter("always")
+        result = identify(robot, cell.transducer.to_mount(), cell.block.to_block(),
+                          observations)
+    if caught:
+        result.warnings.append(f"{len(caught)} numeric warning(s) during the solve, "
+                               f"first: {str(caught[0].message).splitlines()[0]}")
     out = result.summary_dict()
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"exact identification from {result.n_observations} observations, condition "
-          f"number {result.condition_number:.1f}, variance factor {result.variance_factor:.3g}")
+    print(f"exact identification from {result.n_observations} observations "
+          f"({result.degrees_of_freedom} degrees of freedom), condition number "
+          f"{result.condition_number:.1f}, variance factor {result.variance_factor:.3g}")
     print(f"{'parameter':>20} {'value':>12} {'sigma':>10}  unit")
     for p in result.parameters:
         print(f"{p.name:>20} {p.value:12.5f} {p.sigma:10.5f}  {p.unit}")

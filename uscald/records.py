@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError
 
 from uscald.config import ConfigError
 from uscald.identification.observations import Observation
@@ -25,7 +25,7 @@ class ObservationRecord(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     joints_deg: Annotated[list[Finite], Field(min_length=6, max_length=6)]
-    face: Annotated[int, Field(ge=0, le=2)]
+    face: Annotated[StrictInt, Field(ge=0, le=2)]  # strict: no true, 1.0 or "0"
     water_path_mm: Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 

@@ -114,8 +114,9 @@ def explain(group: list[str], *, coaxial_tool: bool) -> str:
     g = set(group)
     if "offset_j6" in g and coaxial_tool:
         return (
-            "joint 6's offset is not observable: the beam lies along joint 6's axis, so "
-            "turning joint 6 changes no measurement; mount the transducer in an angled holder"
+            "joint 6's offset is not observable: the beam lies along (or close to) joint 6's "
+            "axis, so turning joint 6 changes (almost) no measurement; mount the transducer "
+            "in an angled holder"
         )
     if {"offset_j1", "block_tilt_z"} <= g:
         return (

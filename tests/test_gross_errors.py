@@ -1,0 +1,185 @@
+"""Refusal at the solution and gross-error screening, swept over seeded realistic cells.
+
+Every case here was returned silently before (issue 8): with realistic noise the
+out-of-plane squint was estimated with joint 6 tens of degrees off, one face gave joint 1
+8 deg off, a 0.3 deg holder passed the coaxial check, a mislabelled face or a 5 mm
+outlier gave offsets with exit 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from conftest import make_twin, teach_poses
+
+from uscald.errors import NoEchoError
+from uscald.geometry import TransducerMount
+from uscald.identification.exact import identify
+from uscald.identification.model import IdentificationOptions
+from uscald.identification.observations import (
+    GrossError,
+    IdentificationError,
+    Observation,
+    UnobservableError,
+)
+from uscald.procedure import calibrate
+
+SEEDS = range(300, 306)
+
+
+def coaxial_teach(twin):  # type: ignore[no-untyped-def]
+    """Teach guesses for a straight holder (beam along z6; the demo cell's are for a
+    90 deg one): the operator's jog, tried from a grid of wrist postures."""
+    poses = []
+    for face in range(3):
+        for j4, j5 in itertools.product(range(-180, 181, 45), range(-120, 121, 30)):
+            q = np.array([0.0, 45.0, 20.0, j4, j5, 0.0])
+            try:
+                twin.observe(twin.teach(q, face), face)
+            except NoEchoError:
+                continue
+            poses.append((q, face))
+            break
+    assert len(poses) == 3
+    return poses
+
+
+@pytest.fixture(scope="module")
+def runs(robot, block, mount, cell):  # type: ignore[no-untyped-def]
+    out = []
+    for seed in SEEDS:
+        twin = make_twin(robot, block, mount, seed, "realistic")
+        out.append((seed, twin, calibrate(robot, mount, block, teach_poses(cell), twin)))
+    return out
+
+
+def test_clean_runs_pass_the_chi_square_test(runs) -> None:  # type: ignore[no-untyped-def]
+    for _, twin, rep in runs:
+        res = rep.result
+        assert res.degrees_of_freedom == 3 * len(rep.observations) - len(res.parameters)
+        assert 0.5 < res.variance_factor < 1.5
+        assert not res.warnings
+        assert np.max(np.abs(res.offsets_deg - twin.truth.offsets_deg)) < 0.01
+
+
+def test_out_of_plane_squint_with_noise_is_refused(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    opts = IdentificationOptions(estimate_squint_out_of_plane=True)
+    for _, _, rep in runs:
+        with pytest.raises(UnobservableError, match=r"joint 6's offset.*out-of-plane squint"):
+            identify(robot, mount, block, rep.observations, opts)
+
+
+def test_block_yaw_with_noise_is_refused(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    opts = IdentificationOptions(estimate_block_tilt=("z",))
+    for _, _, rep in runs:
+        with pytest.raises(UnobservableError, match="cannot be told apart from joint 1's"):
+            identify(robot, mount, block, rep.observations, opts)
+
+
+def test_one_face_is_refused_or_flagged_never_silently_wrong(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    for _, twin, rep in runs:
+        for k in range(3):
+            obs = [o for o in rep.observations if o.face == k]
+            try:
+                res = identify(robot, mount, block, obs)
+            except UnobservableError as exc:
+                assert "not determined by these observations" in str(exc)
+                continue
+            assert f"only face {k} was observed" in " ".join(res.warnings)
+            err = res.offsets_deg - twin.truth.offsets_deg
+            assert np.all(np.abs(err) < 5 * res.offset_sigma_deg + 1e-3)
+        # The top face alone cannot see joint 1 (it turns about the face's normal).
+        with pytest.raises(UnobservableError, match=r"joint 1's offset \(sigma"):
+            identify(robot, mount, block, [o for o in rep.observations if o.face == 2])
+
+
+@pytest.mark.parametrize("seed", [310, 311, 312])
+def test_near_coaxial_holder_is_refused(robot, block, seed) -> None:  # type: ignore[no-untyped-def]
+    a = np.radians(0.3)
+    holder = TransducerMount([0.0, 0.0, 150.0], [np.sin(a), 0.0, np.cos(a)])
+    twin = make_twin(robot, block, holder, seed, "realistic")
+    with pytest.raises(UnobservableError, match=r"0\.3 deg from joint 6's axis, below the "
+                       r"5 deg minimum") as exc:
+        calibrate(robot, holder, block, coaxial_teach(twin), twin)
+    assert exc.value.parameters == ["offset_j6"]
+
+
+def test_mislabelled_face_is_found_and_named(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    for seed, _, rep in runs:
+        rng = np.random.default_rng(seed)
+        obs = list(rep.observations)
+        i = int(rng.integers(len(obs)))
+        true_face = obs[i].face
+        wrong = (true_face + 1 + int(rng.integers(2))) % 3
+        obs[i] = Observation(obs[i].joints_deg, wrong, obs[i].water_path_mm)
+        with pytest.raises(GrossError, match=rf"observation {i} is labelled face {wrong} but "
+                           rf"fits face {true_face}: a mislabelled face \(variance factor") as exc:
+            identify(robot, mount, block, obs)
+        assert exc.value.observation == i and exc.value.kind == "mislabelled face"
+        assert exc.value.fits_face == true_face
+        assert exc.value.variance_factor > exc.value.limit
+
+
+def test_5mm_outlier_is_found_and_named(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    for seed, _, rep in runs:
+        rng = np.random.default_rng(seed)
+        obs = list(rep.observations)
+        i = int(rng.integers(len(obs)))
+        o = obs[i]
+        obs[i] = Observation(o.joints_deg, o.face, o.water_path_mm + 5.0)
+        with pytest.raises(GrossError, match=rf"observation {i} \(face {o.face}\) is an "
+                           r"outlier: its water path reads (4\.9\d|5\.0\d) mm longer") as exc:
+            identify(robot, mount, block, obs)
+        assert exc.value.observation == i and exc.value.kind == "outlier"
+
+
+def test_small_outlier_caught_by_the_per_observation_test(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    """0.15 mm (10 sigma) on one path barely moves the variance factor; the observation's
+    own test finds it."""
+    for seed, _, rep in runs:
+        obs = list(rep.observations)
+        i = 7 + seed % 40
+        o = obs[i]
+        obs[i] = Observation(o.joints_deg, o.face, o.water_path_mm - 0.15)
+        with pytest.raises(GrossError, match=rf"observation {i} .*is an outlier: its water "
+                           r"path reads 0\.1\d* mm shorter"):
+            identify(robot, mount, block, obs)
+
+
+def test_optimistic_sigmas_are_a_misfit_naming_no_observation(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    _, _, rep = runs[0]
+    opts = IdentificationOptions(angle_sigma_deg=0.004, distance_sigma_mm=0.006)
+    with pytest.raises(GrossError, match=r"the model does not fit the observations: variance "
+                       r"factor [\d.]+ above the chi-square limit") as exc:
+        identify(robot, mount, block, rep.observations, opts)
+    assert exc.value.observation is None and exc.value.kind == "misfit"
+
+
+def test_pessimistic_sigmas_only_warn(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    for _, twin, rep in runs:
+        opts = IdentificationOptions(angle_sigma_deg=0.03, distance_sigma_mm=0.045)
+        res = identify(robot, mount, block, rep.observations, opts)
+        assert res.variance_factor < 0.2
+        assert any("below the chi-square bound" in w for w in res.warnings)
+        assert np.max(np.abs(res.offsets_deg - twin.truth.offsets_deg)) < 0.01
+
+
+def test_range_and_limit_checks(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    _, twin, rep = runs[0]
+    obs = list(rep.observations)
+    o = obs[3]
+    bad = [*obs[:3], Observation(np.array([1e6, *o.joints_deg[1:]]), o.face, o.water_path_mm),
+           *obs[4:]]
+    with pytest.raises(IdentificationError, match=r"observation 3: J1 = 1000000\.0000 deg is "
+                       r"outside its range"):
+        identify(robot, mount, block, bad)
+    bad = [*obs[:3], Observation(o.joints_deg, o.face, 400.0), *obs[4:]]
+    with pytest.raises(IdentificationError, match=r"observation 3: water path 400 mm is "
+                       r"outside the transducer's range \[20, 150\] mm"):
+        identify(robot, mount, block, bad)
+    j = int(np.flatnonzero(np.abs(twin.truth.offsets_deg) > 1.01)[0])
+    with pytest.raises(IdentificationError, match=rf"joint {j + 1}'s offset .* beyond the "
+                       "controller's correction limit of 1 deg"):
+        identify(robot, mount, block, obs, IdentificationOptions(max_offset_deg=1.0))
