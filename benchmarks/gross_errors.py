@@ -89,6 +89,7 @@ def main() -> None:
     counts = {c: {"refused": 0, "flagged": 0, "silent": 0} for c in cases}
     named = {"mislabelled face": 0, "5 mm outlier": 0, "clean, passed": 0}
     vf: list[float] = []
+    cond: list[float] = []
     screen_s: list[float] = []
     for seed in range(args.seeds):
         tw = twin(seed, MOUNT)
@@ -96,6 +97,7 @@ def main() -> None:
         truth = tw.truth.offsets_deg
         clean = identify(ROBOT, MOUNT, BLOCK, obs)
         vf.append(clean.variance_factor)
+        cond.append(clean.condition_number)
         named["clean, passed"] += not clean.warnings
         squint = IdentificationOptions(estimate_squint_out_of_plane=True)
         yaw = IdentificationOptions(estimate_block_tilt=("z",))
@@ -138,6 +140,8 @@ def main() -> None:
     for label, v in named.items():
         print(f"{label}: named (or passed) in {v} of {n}")
     print(f"variance factor of the clean runs: {min(vf):.3f} .. {max(vf):.3f}")
+    print(f"condition number (prior-range scaling) of the clean runs: {min(cond):.0f} .. "
+          f"{max(cond):.0f}")
     print(f"screening time of a gross error: median {1e3 * np.median(screen_s):.0f} ms, "
           f"max {1e3 * max(screen_s):.0f} ms")
 
