@@ -97,7 +97,7 @@ def main() -> None:
         truth = tw.truth.offsets_deg
         clean = identify(ROBOT, MOUNT, BLOCK, obs)
         vf.append(clean.variance_factor)
-        cond.append(clean.condition_number)
+        cond.append(clean.prior_condition_number)
         named["clean, passed"] += not clean.warnings
         squint = IdentificationOptions(estimate_squint_out_of_plane=True)
         yaw = IdentificationOptions(estimate_block_tilt=("z",))

@@ -8,7 +8,8 @@ transducer's squint with the offsets, and reports how well each is known:
 
 - standard errors from the covariance s^2 (J^T J)^-1 with s^2 = 2 cost / (m - n), the
   a-posteriori variance factor of the whitened residuals;
-- the singular values and condition number of the Jacobian scaled by the prior ranges;
+- the singular values and condition number of the column-scaled Jacobian, and the
+  condition number with the columns scaled by the prior ranges instead;
 - parameter pairs correlated above 0.9;
 - the residuals of every observation.
 
@@ -346,6 +347,7 @@ def _identify(model: MeasurementModel) -> CalibrationResult:
     # Observability where it matters: at the solution, with the prior ranges.
     report = analyse(J, layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
+    unit_norm = analyse(J, layout.names)
     dof = fit.dof
     s2 = fit.variance_factor
     t = _tests(fit, o.gross_error_alpha)
@@ -398,8 +400,11 @@ def _identify(model: MeasurementModel) -> CalibrationResult:
         offsets_deg=offsets,
         offset_sigma_deg=np.degrees(sigma[:6]),
         parameters=params,
-        singular_values=report.singular_values,
-        condition_number=report.condition_number,
+        # The reported condition number keeps its unit-norm scaling: the cells' checks
+        # (RunChecks.max_condition_number) are set on it; the prior-scaled one decides.
+        singular_values=unit_norm.singular_values,
+        condition_number=unit_norm.condition_number,
+        prior_condition_number=report.condition_number,
         correlations=pairs,
         residuals=model.physical_residuals(x),
         variance_factor=s2,

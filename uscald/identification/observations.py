@@ -80,6 +80,7 @@ class CalibrationResult:
     n_observations: int = 0
     iterations: int = 0
     degrees_of_freedom: int = 0
+    prior_condition_number: float = float("nan")  # columns scaled by the prior ranges
 
     def parameter(self, name: str) -> Parameter:
         for p in self.parameters:
@@ -102,6 +103,7 @@ class CalibrationResult:
             "warnings": list(self.warnings),
             "n_observations": self.n_observations,
             "degrees_of_freedom": self.degrees_of_freedom,
+            "prior_condition_number": float(self.prior_condition_number),
         }
 
 
