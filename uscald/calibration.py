@@ -251,6 +251,7 @@ class _Run:
                     f"{math.degrees(math.asin(SINGULAR_COS_J5)):.1f} deg of the wrist "
                     "singularity (J5 = +-90 deg), where the search cannot tilt the beam: "
                     "teach it again with the wrist bent further")
+        self.check_reach()
         corr = await ctl.read_correction()
         self.search = EchoSearch(
             self.robot, self.mount, self.block, ctl, pul, dig,
@@ -260,6 +261,36 @@ class _Run:
             prf_hz=float(self.cell.pulser.prf_hz))
         await self.search.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
         return temp, corr
+
+    def check_reach(self) -> None:
+        """Before any motion: from each taught pose, the configured face must be where the
+        beam can find it, allowing for the worst zero error (3 sigma of the prediction)."""
+        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.identification,
+                             self.prior)
+        m = self.mount
+        for t in self.cell.teach:
+            name = self.block.face_name(t.face)
+            p = predict_normal_incidence(self.robot, self.mount, self.block, z,
+                                         np.array(t.joints_deg), t.face)
+            if p is None:
+                raise CalibrationFailedError(
+                    Phase.PREFLIGHT, f"face {name} is out of reach: the wrist cannot aim the "
+                    "beam at it from its taught pose; check the block's position in the cell "
+                    "config and the taught poses")
+            k = 3.0 * p.water_path_sigma_mm
+            hit = p.face_point_mm + p.water_path_mm * p.beam
+            off_face = not self.block.on_face(t.face, hit, margin_mm=-k)
+            if off_face or not (m.water_path_min_mm - k <= p.water_path_mm
+                                <= m.water_path_max_mm + k):
+                where = ("the beam would miss the face" if off_face else
+                         f"the face is {p.water_path_mm:.0f} mm away along the beam")
+                raise CalibrationFailedError(
+                    Phase.PREFLIGHT,
+                    f"face {name} is out of reach from its taught pose: {where}, beyond what "
+                    f"the worst zero error ({self.cell.checks.max_zero_error_deg:g} deg) and "
+                    f"the transducer's range [{m.water_path_min_mm:g}, "
+                    f"{m.water_path_max_mm:g}] mm allow; check the block's position in the "
+                    "cell config and the taught poses")
 
     def zero(self) -> ProvisionalZero:
         return provisional_zero(self.robot, self.mount, self.block,
