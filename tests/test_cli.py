@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from importlib.metadata import entry_points
@@ -266,21 +267,23 @@ def test_solve_numeric_warnings_are_one_line(
 ) -> None:
     import warnings
 
-    import uscald.identification.exact as exact
+    import uscald.identification.weighting as weighting
 
-    real = exact.identify
+    real = weighting.identify
 
     def noisy(*a, **k):  # type: ignore[no-untyped-def]
         warnings.warn("overflow encountered in multiply", RuntimeWarning, stacklevel=1)
         np.float64(1e308) * 10  # numpy's own RuntimeWarning
         return real(*a, **k)
 
-    monkeypatch.setattr(exact, "identify", noisy)
+    monkeypatch.setattr(weighting, "identify", noisy)
     f = tmp_path / "o.json"
     f.write_text(json.dumps(obs_doc))
     assert main(["solve", str(f)]) == 0
     out, err = capsys.readouterr()
     assert err == ""
     lines = [ln for ln in out.splitlines() if "numeric warning" in ln]
-    assert lines == ["warning: 2 numeric warning(s) during the solve, first: overflow "
-                     "encountered in multiply"]
+    # Two per fit; the weights take several fits.
+    assert len(lines) == 1
+    assert re.fullmatch(r"warning: \d+ numeric warning\(s\) during the solve, first: "
+                        r"overflow encountered in multiply", lines[0])

@@ -26,10 +26,11 @@ def test_plan_beats_random_and_stays_inside(robot, block, mount, cell) -> None: 
         cands += _candidates_around(robot, mount, block, t, settings, np.random.default_rng(4),
                                     np.zeros(6))
     fixed = [type(plan.poses[0])(t.joints_deg, t.face, t.water_path_mm, True) for t in taught]
-    planned = information_log_det(robot, mount, block, fixed + plan.poses)
+    # On the criterion the plan maximises (Ds: the offsets', nuisance estimated).
+    planned = information_log_det(robot, mount, block, fixed + plan.poses, criterion="Ds")
     for _ in range(20):
         pick = [cands[i] for i in rng.choice(len(cands), 24, replace=False)]
-        assert information_log_det(robot, mount, block, fixed + pick) < planned
+        assert information_log_det(robot, mount, block, fixed + pick, criterion="Ds") < planned
     # And every planned pose finds its echo on a twin with no offsets.
     for p in plan.poses:
         twin.observe(p.joints_deg, p.face)

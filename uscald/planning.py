@@ -245,10 +245,16 @@ def information_log_det(
     block: CalibrationBlock,
     poses: list[PlannedPose],
     options: IdentificationOptions | None = None,
+    criterion: str = "D",
 ) -> float:
-    """The D-criterion of any pose set (to compare a plan against, say, random poses)."""
+    """The D-criterion of any pose set (to compare a plan against, say, random poses), or
+    with criterion "Ds" the planner's own: the offsets' information, nuisance estimated."""
     model = build_model(robot, mount, block, _as_observations(poses),
                         options or IdentificationOptions())
     _, J = model.evaluate(model.initial_guess())
     assert J is not None
-    return float(np.linalg.slogdet(J.T @ J)[1])
+    M = J.T @ J
+    d = float(np.linalg.slogdet(M)[1])
+    if criterion == "Ds":
+        d -= float(np.linalg.slogdet(M[6:, 6:])[1])
+    return d

@@ -22,7 +22,7 @@ import numpy as np
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.exact import build_model, identify
 from uscald.identification.model import IdentificationOptions
-from uscald.identification.observations import CalibrationResult, Observation
+from uscald.identification.observations import CalibrationResult, GrossError, Observation
 from uscald.kinematics import RobotModel
 
 # Floors: below these the estimate would say more than the measurement can (an encoder's
@@ -42,7 +42,18 @@ def identify_weighted(
 ) -> tuple[CalibrationResult, IdentificationOptions]:
     """`identify` with the angle and distance sigmas estimated from the residuals; the
     result and the options (with those sigmas) it was computed with."""
-    opts = options or IdentificationOptions()
+    final = options or IdentificationOptions()
+    # A single bad observation (an outlier, a mislabelled face) is named with the assumed
+    # sigmas, before it could inflate the estimated ones; a misfit of the whole set may
+    # be the assumed sigmas' own, which is what the estimation decides.
+    try:
+        identify(robot, mount, block, observations, final)
+    except GrossError as exc:
+        if exc.kind != "misfit":
+            raise
+    # The fits that estimate the sigmas run no chi-square test (alpha 0); the final fit,
+    # with the sigmas estimated, runs them all.
+    opts = replace(final, gross_error_alpha=0.0)
     result = identify(robot, mount, block, observations, opts)
     for _ in range(iterations):
         model = build_model(robot, mount, block, observations, opts)
@@ -57,7 +68,7 @@ def identify_weighted(
         rr = r.reshape(-1, 3) ** 2
         r_ang, r_mm = float(red[:, :2].sum()), float(red[:, 2].sum())
         if r_ang <= 1.0 or r_mm <= 1.0:
-            return result, opts
+            break
         f_ang = float(rr[:, :2].sum()) / r_ang  # variance factor of each group
         f_mm = float(rr[:, 2].sum()) / r_mm
         s_ang = max(opts.angle_sigma_deg * np.sqrt(f_ang), MIN_ANGLE_SIGMA_DEG)
@@ -67,4 +78,5 @@ def identify_weighted(
         if done:
             break
         result = identify(robot, mount, block, observations, opts)
-    return result, opts
+    opts = replace(opts, gross_error_alpha=final.gross_error_alpha)
+    return identify(robot, mount, block, observations, opts), opts
