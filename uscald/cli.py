@@ -145,6 +145,27 @@ def _build_parser() -> _Parser:
     solve.add_argument("--cell", default=None,
                        help="cell config name or file (default: the one the file names)")
     solve.add_argument("--json", action="store_true", help="one JSON line on standard output")
+
+    serve = sub.add_parser(
+        "serve", help="run the daemon: REST API, history, the cell's devices",
+        description="Serve the REST API (/api/v1, OpenAPI at /docs) over the cell's devices "
+        "named in the config, with the history in SQLite in the state directory.",
+    )
+    serve.add_argument("--config", default=None, metavar="FILE",
+                       help="daemon config (TOML; default /etc/uscald/uscald.toml)")
+    serve.add_argument("--host", default=None, help="listen address (overrides the config)")
+    serve.add_argument("--port", type=_port, default=None,
+                       help="listen port (overrides the config)")
+
+    check = sub.add_parser(
+        "check-config", help="validate a daemon config; report every error at once",
+        description="Load the daemon config as `uscald serve` would (file, then environment "
+        "overrides) and the cell and robot it names; print every error, exit 2 if any.",
+    )
+    check.add_argument("--config", default=None, metavar="FILE",
+                       help="daemon config (TOML; default /etc/uscald/uscald.toml)")
+    check.add_argument("--json", action="store_true",
+                       help="print the effective settings as one JSON line")
     return p
 
 
@@ -309,6 +330,51 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _service_settings(args: argparse.Namespace) -> object:
+    from uscald.service.settings import load_settings
+
+    overrides = {}
+    if getattr(args, "host", None) is not None:
+        overrides["USCALD_SERVER__HOST"] = json.dumps(args.host)
+    if getattr(args, "port", None) is not None:
+        overrides["USCALD_SERVER__PORT"] = str(args.port)
+    return load_settings(Path(args.config) if args.config else None,
+                         {**os.environ, **overrides})
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from uscald.service.daemon import serve
+    from uscald.service.logs import setup_logging
+    from uscald.service.settings import ServiceSettings
+
+    settings = _service_settings(args)
+    assert isinstance(settings, ServiceSettings)
+    setup_logging()
+    return asyncio.run(serve(settings))
+
+
+def _cmd_check_config(args: argparse.Namespace) -> int:
+    from uscald.service.settings import ServiceSettings, check_cell
+
+    settings = _service_settings(args)
+    assert isinstance(settings, ServiceSettings)
+    problems = check_cell(settings)
+    try:
+        settings.api_token()
+    except ConfigError as exc:
+        problems.append(str(exc))
+    if problems:
+        raise ConfigError(f"{len(problems)} error{'s' if len(problems) > 1 else ''}: "
+                          + "; ".join(problems))
+    if args.json:
+        print(settings.model_dump_json(exclude={"server": {"token"}}))
+    else:
+        print(f"{args.config or '/etc/uscald/uscald.toml'}: ok")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     try:
@@ -321,6 +387,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_sim(args)
         if args.command == "correction":
             return _cmd_correction(args)
+        if args.command == "serve":
+            return _cmd_serve(args)
+        if args.command == "check-config":
+            return _cmd_check_config(args)
         return _cmd_demo(args)
     except SystemExit as exc:  # --help, --version
         return int(exc.code or 0)

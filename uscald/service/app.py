@@ -1,0 +1,376 @@
+"""The FastAPI app factory and its lifespan: the REST API (/api/v1, OpenAPI at /docs)."""
+
+
+import asyncio
+import contextlib
+import json
+import logging
+import secrets
+from collections.abc import AsyncIterator
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from uscald import __version__
+from uscald.calibration import (
+    CellDevices,
+    DeviceEndpoints,
+    close_devices,
+    open_devices,
+)
+from uscald.config import load_cell, load_robot
+from uscald.service.runner import ACTIVE, Runner, ServiceError
+from uscald.service.settings import ServiceSettings
+from uscald.service.store import Store
+
+log = logging.getLogger("uscald.service")
+
+API = "/api/v1"
+
+
+# ---------------------------------------------------------------- REST models
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CalibrationRequest(_In):
+    apply: Literal["manual", "auto"] = Field(
+        "manual", description="manual: written only on POST .../apply; auto: written at "
+        "once if the offsets are within the configured bounds")
+    dry_run: bool = Field(False, description="measure and solve only; never applied")
+    why: str | None = Field(None, max_length=500, description="recorded in the audit log")
+
+
+class ApplyRequest(_In):
+    why: str | None = Field(None, max_length=500)
+
+
+class RollbackRequest(_In):
+    version: Annotated[int, Field(ge=0)]
+    why: str | None = Field(None, max_length=500)
+
+
+class RunOut(BaseModel):
+    id: str
+    state: str
+    phase: str | None = None
+    progress: float = 0.0
+    message: str | None = None
+    observations: int = 0
+    options: dict[str, Any]
+    requested_by: str | None = None
+    created_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+    result: dict[str, Any] | None = None
+    failure: str | None = None
+    applied: dict[str, Any] | None = None
+
+
+class Accepted(BaseModel):
+    id: str
+    state: str
+    location: str
+
+
+class CorrectionOut(BaseModel):
+    version: int
+    values_deg: list[float]
+    checksum: int
+    persisted_version: int
+    recorded_versions: list[int]
+    writes: list[dict[str, Any]]
+
+
+class Health(BaseModel):
+    status: Literal["ok", "degraded", "starting"]
+    version: str
+    devices_ok: bool | None
+    devices_checked_at: float | None
+    devices_problem: str | None
+    active_run: str | None
+
+
+def _run_out(row: dict[str, Any]) -> RunOut:
+    return RunOut(**{k: row[k] for k in RunOut.model_fields if k in row})
+
+
+def _error(status: int, message: str, **context: Any) -> JSONResponse:
+    return JSONResponse({"message": message, **context}, status_code=status)
+
+
+def _sse(event: str, data: Any) -> str:
+    return f"event: {event}\ndata: {json.dumps(data)}\n\n"
+
+
+# ---------------------------------------------------------------- the factory
+async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[DeviceEndpoints, Any]:
+    """The device endpoints; in the embedded mode, the emulated cell started here first
+    (and handed back as the thing to close), whose endpoints are then used exactly as an
+    external `uscald sim`'s."""
+    d = settings.devices
+    if d.mode == "embedded":
+        import numpy as np
+
+        from uscald.sim.cell import EmulatedCell
+
+        cell, robot = app.state.cell, app.state.robot
+        e = d.emulated
+        emu = EmulatedCell(robot, cell, e.seed, noise=e.noise,
+                           offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
+                           can_interface="virtual",
+                           can_channel=f"uscald-embedded-{secrets.token_hex(4)}")
+        ends = await emu.start()
+        log.info("embedded emulated cell (seed %d) on %s", e.seed, ends.as_dict())
+        return DeviceEndpoints.of(ends.as_dict()), emu
+    dig = d.digitizer
+    opts = (("port", dig.port),) if dig.port is not None else ()
+    return DeviceEndpoints(d.controller.host, d.controller.motion_port, d.controller.state_port,
+                           d.pulser.url, dig.interface, dig.channel, opts), None
+
+
+def create_app(settings: ServiceSettings) -> FastAPI:
+    """The daemon's app for `settings` (no global state: everything hangs off app.state).
+    Loads the cell and robot now (a ConfigError is raised here); the lifespan opens the
+    store and the devices."""
+    cell = load_cell(settings.cell.config)
+    robot = load_robot(settings.cell.robot or cell.robot)
+    token = settings.api_token()
+    if token is None:
+        log.warning("no API token configured: the API is open to anyone on loopback")
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = Store(settings.state.directory)
+        cut = await store.open()
+        for run_id in cut:
+            log.warning("run %s was cut short at the last stop: marked interrupted", run_id)
+        emu = None
+        devices: CellDevices | None = None
+        try:
+            ends, emu = await _start_devices(settings, app)
+            devices = await open_devices(robot, ends)
+            runner = Runner(settings, robot, cell, devices, store)
+            if not await runner.check_links():
+                raise ServiceError(f"the devices do not answer: {runner.links_problem}")
+            c = await runner.read_correction()
+            log.info("devices answer; the controller holds correction version %d %s",
+                     c.version, list(c.values_deg))
+            app.state.runner = runner
+            yield
+        finally:
+            runner_ = getattr(app.state, "runner", None)
+            if runner_ is not None:
+                await runner_.shutdown()
+            if devices is not None:
+                await close_devices(devices)
+            if emu is not None:
+                await emu.close()
+            await store.close()
+            log.info("stopped")
+
+    app = FastAPI(title="uscald", version=__version__, lifespan=lifespan,
+                  description="Calibration daemon of robotic ultrasonic testing cells.")
+    app.state.settings = settings
+    app.state.cell = cell
+    app.state.robot = robot
+    app.state.runner = None
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_r: Request, exc: ServiceError) -> JSONResponse:
+        return _error(exc.status, exc.message, **exc.context)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_r: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = []
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e["loc"] if x != "body") or "body"
+            errors.append({"field": loc, "message": e["msg"]})
+        msg = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+        return _error(422, msg, errors=errors)
+
+    app.add_middleware(_Audit, app_of=app)
+
+    def authorized(request: Request) -> str:
+        client = request.client.host if request.client else "?"
+        if token is None:
+            request.state.who = f"open@{client}"
+            return request.state.who  # type: ignore[no-any-return]
+        auth = request.headers.get("authorization", "")
+        scheme, _, given = auth.partition(" ")
+        if scheme.lower() != "bearer" or not given:
+            raise _UnauthorizedError("Authorization: missing; send 'Authorization: Bearer <token>'")
+        if not secrets.compare_digest(given.strip().encode(), token.encode()):
+            raise _UnauthorizedError("Authorization: the bearer token is not the daemon's")
+        request.state.who = f"token@{client}"
+        return request.state.who  # type: ignore[no-any-return]
+
+    Who = Annotated[str, Depends(authorized)]
+
+    def runner_of() -> Runner:
+        r: Runner | None = app.state.runner
+        if r is None:
+            raise ServiceError("the daemon is starting: the devices are not connected yet")
+        return r
+
+    R = Annotated[Runner, Depends(runner_of)]
+    api = APIRouter(prefix=API)
+
+    @api.get("/health", response_model=Health)
+    async def health() -> Health:
+        r: Runner | None = app.state.runner
+        if r is None:
+            return Health(status="starting", version=__version__, devices_ok=None,
+                          devices_checked_at=None, devices_problem=None, active_run=None)
+        return Health(status="ok" if r.links_ok else "degraded", version=__version__,
+                      devices_ok=r.links_ok, devices_checked_at=r.links_checked_at,
+                      devices_problem=r.links_problem,
+                      active_run=None if r.active is None else r.active.id)
+
+    @api.post("/calibrations", status_code=202, response_model=Accepted,
+              responses={409: {"description": "another run is active"}})
+    async def trigger(body: CalibrationRequest, request: Request, response: Response,
+                      who: Who, runner: R) -> Accepted:
+        request.state.audit = body.model_dump()
+        if body.dry_run and body.apply == "auto":
+            raise ServiceError("apply: 'auto' contradicts dry_run: true", field="apply")
+        run = await runner.start(body.model_dump(), who)
+        loc = f"{API}/calibrations/{run.id}"
+        response.headers["Location"] = loc
+        return Accepted(id=run.id, state=run.state.value, location=loc)
+
+    @api.get("/calibrations", response_model=list[RunOut])
+    async def list_runs(who: Who, runner: R, limit: Annotated[int, Field(ge=1, le=1000)] = 100
+                        ) -> list[RunOut]:
+        rows = await runner.store.list_runs(limit)
+        if runner.active is not None:
+            for row in rows:
+                if row["id"] == runner.active.id:
+                    row.update(runner.active.live())
+        return [_run_out(r) for r in rows]
+
+    @api.get("/calibrations/{run_id}", response_model=RunOut)
+    async def get_run(run_id: str, who: Who, runner: R) -> RunOut:
+        return _run_out(await runner.get(run_id))
+
+    @api.get("/calibrations/{run_id}/observations")
+    async def observations(run_id: str, who: Who, runner: R) -> list[dict[str, Any]]:
+        await runner.get(run_id)
+        return await runner.store.observations(run_id)
+
+    @api.get("/calibrations/{run_id}/events", response_class=StreamingResponse,
+             responses={200: {"content": {"text/event-stream": {}},
+                              "description": "state, progress, observation, end"}})
+    async def events(run_id: str, who: Who, runner: R) -> StreamingResponse:
+        row = await runner.get(run_id)
+        run = runner.recent.get(run_id)
+        q: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
+        live = run is not None and run.state in ACTIVE
+        if live:
+            assert run is not None
+            run.subscribers.append(q)
+
+        async def stream() -> AsyncIterator[str]:
+            try:
+                yield _sse("state", _run_out(row).model_dump(exclude={"result"}))
+                while live:
+                    try:
+                        item = await asyncio.wait_for(q.get(), 15.0)
+                    except TimeoutError:
+                        yield ": keep-alive\n\n"
+                        continue
+                    if item is None:
+                        break
+                    yield _sse(item["event"], item["data"])
+                yield _sse("end", _run_out(await runner.get(run_id)).model_dump())
+            finally:
+                if run is not None and q in run.subscribers:
+                    run.subscribers.remove(q)
+
+        return StreamingResponse(stream(), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-cache"})
+
+    @api.post("/calibrations/{run_id}/cancel", response_model=RunOut)
+    async def cancel(run_id: str, request: Request, who: Who, runner: R) -> RunOut:
+        await runner.cancel(run_id, who)
+        return _run_out(await runner.get(run_id))
+
+    @api.post("/calibrations/{run_id}/apply", response_model=RunOut)
+    async def apply(run_id: str, request: Request, who: Who, runner: R,
+                    body: ApplyRequest | None = None) -> RunOut:
+        why = (body.why if body else None) or "applied through the API"
+        request.state.audit = {"why": why}
+        row = await runner.get(run_id)
+        if row["options"].get("dry_run"):
+            raise ServiceError(f"run {run_id} was a dry run: it is never applied",
+                               state="dry_run")
+        await runner.apply(run_id, who, why)
+        return _run_out(await runner.get(run_id))
+
+    @api.get("/offsets", response_model=CorrectionOut)
+    async def offsets(who: Who, runner: R) -> CorrectionOut:
+        c = await runner.read_correction()
+        seen = await runner.store.corrections()
+        return CorrectionOut(version=c.version, values_deg=list(c.values_deg),
+                             checksum=c.checksum & 0xFFFFFFFF,
+                             persisted_version=c.persisted_version,
+                             recorded_versions=[s["version"] for s in seen],
+                             writes=await runner.store.offset_writes())
+
+    @api.post("/offsets/rollback", response_model=CorrectionOut)
+    async def rollback(body: RollbackRequest, request: Request, who: Who,
+                       runner: R) -> CorrectionOut:
+        request.state.audit = body.model_dump()
+        await runner.rollback(body.version, who, body.why or "rollback through the API")
+        return await offsets(who, runner)
+
+    app.include_router(api)
+
+    @app.exception_handler(_UnauthorizedError)
+    async def _unauth(_r: Request, exc: _UnauthorizedError) -> JSONResponse:
+        return JSONResponse({"message": str(exc), "field": "Authorization"}, status_code=401,
+                            headers={"WWW-Authenticate": "Bearer"})
+
+    return app
+
+
+class _UnauthorizedError(Exception):
+    pass
+
+
+_CHANGING = ("POST", "PUT", "PATCH", "DELETE")
+
+
+class _Audit:
+    """Every API call that may change anything, in the audit log: who, what, the status
+    and the request's options (pure ASGI, so event streams pass untouched)."""
+
+    def __init__(self, app: Any, app_of: FastAPI) -> None:
+        self.app = app
+        self.app_of = app_of
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["method"] not in _CHANGING:
+            await self.app(scope, receive, send)
+            return
+        status = [500]
+
+        async def send_(m: Any) -> None:
+            if m["type"] == "http.response.start":
+                status[0] = m["status"]
+            await send(m)
+
+        try:
+            await self.app(scope, receive, send_)
+        finally:
+            runner: Runner | None = self.app_of.state.runner
+            state = scope.get("state") or {}
+            if runner is not None:
+                detail = state.get("audit")
+                with contextlib.suppress(Exception):
+                    await runner.store.audit(
+                        state.get("who") or "unauthenticated", scope["method"], scope["path"],
+                        status[0], None if detail is None else json.dumps(detail))

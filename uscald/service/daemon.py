@@ -1,0 +1,88 @@
+"""`uscald serve`: uvicorn in the same asyncio loop as the device tasks, and systemd's
+notify protocol: READY=1 once the devices answered (the lifespan) and the HTTP socket
+listens, WATCHDOG=1 from a loop that proves the device links alive, STOPPING=1 on
+SIGTERM/SIGINT, which also ends a running calibration as cancelled (the arm stopped)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import types
+from typing import Any
+
+import uvicorn
+
+from uscald.service.app import create_app
+from uscald.service.runner import Runner
+from uscald.service.sdnotify import notify, watchdog_interval_s
+from uscald.service.settings import ServiceSettings
+
+log = logging.getLogger("uscald.service.daemon")
+
+
+class _Server(uvicorn.Server):
+    def __init__(self, config: uvicorn.Config, app: Any) -> None:
+        super().__init__(config)
+        self.app = app
+        self.watchdog: asyncio.Task[None] | None = None
+        self.stopping: asyncio.Task[None] | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
+
+    def runner(self) -> Runner | None:
+        r: Runner | None = self.app.state.runner
+        return r
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        self.loop = asyncio.get_running_loop()
+        await super().startup(sockets)
+        if self.started and not self.should_exit:
+            port = self.servers[0].sockets[0].getsockname()[1] if self.servers else None
+            log.info("listening on %s:%s", self.config.host, port)
+            notify(f"READY=1\nSTATUS=serving on {self.config.host}:{port}")
+            self.watchdog = asyncio.create_task(self._watchdog(), name="watchdog")
+
+    async def _watchdog(self) -> None:
+        interval = watchdog_interval_s()
+        settings: ServiceSettings = self.app.state.settings
+        every = interval if interval is not None else settings.devices.check_interval_s
+        while not self.should_exit:
+            r = self.runner()
+            alive = r is not None and await r.check_links(timeout_s=max(min(every, 2.0), 0.5))
+            if alive and interval is not None:
+                notify("WATCHDOG=1")
+            await asyncio.sleep(every)
+
+    def handle_exit(self, sig: int, frame: types.FrameType | None) -> None:
+        # Not recorded for re-raising after the shutdown: a stop by signal is a clean exit.
+        if self.should_exit:
+            self.force_exit = True
+            return
+        notify("STOPPING=1")
+        log.info("signal %d: stopping (any motion stopped, a running calibration "
+                 "cancelled)", sig)
+        self.should_exit = True
+        r = self.runner()
+        if r is not None and self.loop is not None:
+            self.loop.call_soon_threadsafe(self._stop_runner, r)
+
+    def _stop_runner(self, r: Runner) -> None:
+        self.stopping = asyncio.create_task(r.shutdown(), name="stop-runner")
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        if self.watchdog is not None:
+            self.watchdog.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self.watchdog
+        await super().shutdown(sockets)
+
+
+async def serve(settings: ServiceSettings) -> int:
+    app = create_app(settings)
+    config = uvicorn.Config(app, host=settings.server.host, port=settings.server.port,
+                            log_config=None, lifespan="on", access_log=False,
+                            timeout_graceful_shutdown=int(settings.server.graceful_shutdown_s))
+    server = _Server(config, app)
+    await server.serve()
+    return 0 if server.started else 1

@@ -1,0 +1,499 @@
+"""One calibration at a time, as an asyncio task, and the safe write-back.
+
+A run is `run_calibration` with RunOptions(dry_run=True): it measures, solves, validates
+and predicts the verification, and writes nothing. The correction is written only by
+`apply` (POST .../apply, or apply="auto" within the configured bounds): the run must
+have succeeded (validated, predicted verification within the limit), the controller
+must still hold the correction the run measured on top of; then write, read back,
+compare, record; on any mismatch the previous version is restored and the apply fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import contextvars
+import dataclasses
+import logging
+import time
+import uuid
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from uscald.calibration import (
+    CalibrationFailedError,
+    CalibrationRun,
+    CellDevices,
+    MeasuredObservation,
+    Phase,
+    ProgressEvent,
+    RunOptions,
+    run_calibration,
+)
+from uscald.config import CellConfig
+from uscald.devices.controller import Correction
+from uscald.errors import DeviceError, RobotRejectedError
+from uscald.identification.observations import JOINT_NAMES
+from uscald.kinematics import RobotModel
+from uscald.procedure import FINE
+from uscald.protocols.digitizer_can import GateConfig
+from uscald.service.settings import ServiceSettings
+from uscald.service.store import Store
+
+log = logging.getLogger("uscald.service.runner")
+
+# The run id of the task a log record comes from (uscald.service.logs prints it).
+current_run: contextvars.ContextVar[str] = contextvars.ContextVar("uscald_run", default="-")
+
+
+class RunState(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+    INTERRUPTED = "interrupted"
+
+
+ACTIVE = (RunState.QUEUED, RunState.RUNNING)
+
+
+class ServiceError(Exception):
+    """An API-level refusal: `status` is the HTTP status, the message names the state or
+    field at fault."""
+
+    status = 400
+
+    def __init__(self, message: str, **context: Any) -> None:
+        super().__init__(message)
+        self.message = message
+        self.context = context
+
+
+class InvalidError(ServiceError):
+    status = 422
+
+
+class NotFoundError(ServiceError):
+    status = 404
+
+
+class ConflictError(ServiceError):
+    status = 409
+
+
+class WriteBackError(ServiceError):
+    """The controller did not end up holding what was written (restored where possible)."""
+
+    status = 502
+
+
+class DeviceUnavailableError(ServiceError):
+    status = 503
+
+
+@dataclass
+class ActiveRun:
+    id: str
+    options: dict[str, Any]
+    requested_by: str
+    created_at: float
+    state: RunState = RunState.QUEUED
+    phase: str | None = None
+    progress: float = 0.0
+    message: str | None = None
+    observations: int = 0
+    subscribers: list[asyncio.Queue[dict[str, Any] | None]] = field(default_factory=list)
+    task: asyncio.Task[None] | None = None
+    cancelled_by: str | None = None
+
+    def live(self) -> dict[str, Any]:
+        return {"state": self.state.value, "phase": self.phase, "progress": self.progress,
+                "message": self.message, "observations": self.observations}
+
+    def publish(self, event: str, data: dict[str, Any]) -> None:
+        for q in self.subscribers:
+            q.put_nowait({"event": event, "data": data})
+
+
+def _floats(a: Any) -> list[float]:
+    return [float(v) for v in np.asarray(a, dtype=float)]
+
+
+def _correction(c: Correction) -> dict[str, Any]:
+    return {"version": c.version, "values_deg": list(c.values_deg),
+            "checksum": c.checksum & 0xFFFFFFFF, "persisted_version": c.persisted_version}
+
+
+def summarize(run: CalibrationRun) -> dict[str, Any]:
+    r = run.result
+    res = r.residuals
+    ver = run.verification
+    before = run.correction_before
+    return {
+        "offsets_deg": dict(zip(JOINT_NAMES, _floats(r.offsets_deg), strict=True)),
+        "offset_sigma_deg": dict(zip(JOINT_NAMES, _floats(r.offset_sigma_deg), strict=True)),
+        "n_observations": r.n_observations,
+        "missed_poses": run.missed,
+        "residuals": {
+            "rms_angle_deg": float(np.sqrt(np.mean(res[:, :2] ** 2))) if len(res) else None,
+            "rms_water_path_mm": float(np.sqrt(np.mean(res[:, 2] ** 2))) if len(res) else None,
+            "per_observation": [[float(x) for x in row] for row in res],
+            "units": list(r.residual_units),
+        },
+        "variance_factor": float(r.variance_factor),
+        "condition_number": float(r.condition_number),
+        "checks": [{"name": k.name, "value": k.value, "limit": k.limit, "passed": k.passed}
+                   for k in run.checks],
+        "verification": None if ver is None else {
+            "measured": ver.measured, "points": ver.points,
+            "max_abs_height_error_mm": ver.max_abs_height_error_mm, "passed": ver.passed},
+        "correction_before": _correction(before),
+        "proposed_correction_deg": _floats(np.array(before.values_deg) + r.offsets_deg),
+        "water_temperature_c": run.water_temperature_c,
+        "robot_time_s": run.budget.robot_time_s,
+        "warnings": list(r.warnings),
+        "notes": list(run.notes),
+    }
+
+
+class Runner:
+    def __init__(self, settings: ServiceSettings, robot: RobotModel, cell: CellConfig,
+                 devices: CellDevices, store: Store) -> None:
+        self.settings = settings
+        self.robot = robot
+        self.cell = cell
+        self.devices = devices
+        self.store = store
+        self.active: ActiveRun | None = None
+        self.recent: dict[str, ActiveRun] = {}  # this session's runs, for their streams
+        self._offsets_lock = asyncio.Lock()
+        self.links_ok: bool | None = None
+        self.links_checked_at: float | None = None
+        self.links_problem: str | None = None
+
+    # ------------------------------------------------------------ runs
+    def run_options(self, dry_run: bool) -> RunOptions:
+        c = self.settings.calibration
+        fine = FINE if c.fine_poses is None else dataclasses.replace(FINE, n_poses=c.fine_poses)
+        return RunOptions(dry_run=True, seed=c.seed, fine=fine)
+
+    async def start(self, options: dict[str, Any], who: str) -> ActiveRun:
+        """Reserve the one run slot (before any await: no two requests can both get it),
+        record the run, start its task."""
+        if self.active is not None:
+            raise ConflictError(f"run {self.active.id} is {self.active.state.value}: one run at a "
+                           "time; cancel it or wait for it to end",
+                           state=self.active.state.value, run_id=self.active.id)
+        run = ActiveRun(uuid.uuid4().hex[:12], options, who, time.time())
+        self.active = run
+        try:
+            await self.store.insert_run({"id": run.id, "state": run.state.value,
+                                         "options": options, "requested_by": who,
+                                         "created_at": run.created_at})
+        except BaseException:
+            self.active = None
+            raise
+        self.recent[run.id] = run
+        run.task = asyncio.create_task(self._run(run), name=f"calibration-{run.id}")
+        return run
+
+    def _sink(self, run: ActiveRun) -> Any:
+        loop = asyncio.get_running_loop()
+
+        def sink(m: MeasuredObservation) -> None:
+            p = m.peak
+            obs = {"index": m.index, "phase": m.phase.value, "face": p.face,
+                   "joints_deg": _floats(p.joints_deg), "water_path_mm": p.water_path_mm,
+                   "water_path_sigma_mm": p.water_path_sigma_mm,
+                   "amplitude_pct": p.amplitude_pct, "precision_deg": p.precision_deg,
+                   "moves": p.moves, "pulses": p.pulses, "taken_at": time.time()}
+            fut = self.store.submit(self.store.add_observation, run.id, obs)
+
+            def stored(f: Any) -> None:
+                # announced once committed: what a client has seen is in the database
+                if f.exception() is not None:
+                    log.error("observation %d not stored: %s", m.index, f.exception())
+                    return
+                loop.call_soon_threadsafe(self._stored, run, obs)
+
+            fut.add_done_callback(stored)
+
+        return sink
+
+    def _stored(self, run: ActiveRun, obs: dict[str, Any]) -> None:
+        run.observations += 1
+        run.publish("observation", {"index": obs["index"], "phase": obs["phase"],
+                                    "face": obs["face"], "joints_deg": obs["joints_deg"],
+                                    "water_path_mm": obs["water_path_mm"]})
+
+    def _progress(self, run: ActiveRun) -> Any:
+        def progress(e: ProgressEvent) -> None:
+            changed = e.phase.value != run.phase
+            run.phase, run.progress, run.message = e.phase.value, e.fraction, e.message
+            run.publish("progress", {"phase": run.phase, "progress": run.progress,
+                                     "message": run.message})
+            if changed:
+                log.info("phase %s: %s", run.phase, e.message)
+                self.store.submit(self.store._update_run, run.id,
+                                  {"phase": run.phase, "progress": run.progress,
+                                   "message": run.message})
+        return progress
+
+    async def _run(self, run: ActiveRun) -> None:
+        current_run.set(run.id)
+        fields: dict[str, Any] = {}
+        try:
+            run.state = RunState.RUNNING
+            await self.store.update_run(run.id, state=run.state.value, started_at=time.time())
+            run.publish("state", run.live())
+            log.info("calibration started by %s, options %s", run.requested_by, run.options)
+            try:
+                result = await run_calibration(
+                    self.robot, self.cell, self.devices, self.run_options(True),
+                    sink=self._sink(run), progress=self._progress(run))
+            except asyncio.CancelledError:
+                run.state = RunState.CANCELLED
+                fields["failure"] = f"cancelled by {run.cancelled_by or 'the daemon'}"
+                log.warning("calibration cancelled by %s", run.cancelled_by or "the daemon")
+            except CalibrationFailedError as exc:
+                run.state, run.phase = RunState.FAILED, exc.phase.value
+                fields["failure"] = str(exc)
+                log.error("calibration failed: %s", exc)
+            except Exception as exc:
+                run.state = RunState.FAILED
+                fields["failure"] = f"internal error: {type(exc).__name__}: {exc}"
+                log.exception("calibration failed with an internal error")
+            else:
+                summary = summarize(result)
+                fields["result"] = summary
+                ver = result.verification
+                if ver is not None and not ver.passed:
+                    run.state, run.phase = RunState.FAILED, Phase.VERIFY.value
+                    fields["failure"] = (
+                        f"verify: the predicted height error at the verification points "
+                        f"reaches {ver.max_abs_height_error_mm:.3f} mm (limit "
+                        f"{self.cell.checks.max_verification_height_mm} mm): not applicable")
+                else:
+                    run.state = RunState.SUCCEEDED
+                    run.progress = 1.0
+                    log.info("calibration succeeded: offsets %s deg",
+                             summary["proposed_correction_deg"])
+            fields.update(state=run.state.value, phase=run.phase, progress=run.progress,
+                          message=run.message, finished_at=time.time())
+            # the run's slot frees only once its end is recorded
+            await asyncio.shield(self.store.update_run(run.id, **fields))
+            if run.state is RunState.SUCCEEDED and run.options.get("apply") == "auto":
+                await self._auto_apply(run)
+        finally:
+            if self.active is run:
+                self.active = None
+            with contextlib.suppress(Exception):
+                run.publish("end", {"id": run.id, **run.live()})
+            for q in run.subscribers:
+                q.put_nowait(None)
+
+    async def _auto_apply(self, run: ActiveRun) -> None:
+        try:
+            await self.apply(run.id, who="auto", why="apply=auto within the configured bounds",
+                             auto=True)
+        except ServiceError as exc:
+            log.warning("auto apply not done: %s", exc.message)
+            row = await self.store.get_run(run.id)
+            if row is not None and row["applied"] is None:
+                await self.store.update_run(run.id, applied={"auto_refused": exc.message})
+
+    async def cancel(self, run_id: str, who: str) -> ActiveRun:
+        run = self.active
+        if run is None or run.id != run_id:
+            row = await self.store.get_run(run_id)
+            if row is None:
+                raise NotFoundError(f"run {run_id}: no such run")
+            raise ConflictError(f"run {run_id} is {row['state']}: only a queued or running run can "
+                           "be cancelled", state=row["state"])
+        run.cancelled_by = who
+        assert run.task is not None
+        run.task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.shield(run.task)
+        return run
+
+    async def shutdown(self) -> None:
+        """SIGTERM: end a running calibration as cancelled (the arm stopped)."""
+        run = self.active
+        if run is not None and run.task is not None:
+            run.cancelled_by = run.cancelled_by or "shutdown (SIGTERM)"
+            run.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await run.task
+        else:
+            with contextlib.suppress(DeviceError, OSError):
+                await self.devices.controller.stop()
+
+    async def get(self, run_id: str) -> dict[str, Any]:
+        row = await self.store.get_run(run_id)
+        if row is None:
+            raise NotFoundError(f"run {run_id}: no such run")
+        if self.active is not None and self.active.id == run_id:
+            row.update(self.active.live())
+        return row
+
+    # ------------------------------------------------------------ offsets
+    async def read_correction(self) -> Correction:
+        try:
+            c = await self.devices.controller.read_correction()
+        except DeviceError as exc:
+            raise DeviceUnavailableError(f"controller: {exc}") from None
+        await self.store.saw_correction(c.version, list(c.values_deg))
+        return c
+
+    async def apply(self, run_id: str, who: str, why: str, auto: bool = False) -> dict[str, Any]:
+        row = await self.store.get_run(run_id)
+        if row is None:
+            raise NotFoundError(f"run {run_id}: no such run")
+        if row["state"] != RunState.SUCCEEDED:
+            raise ConflictError(f"run {run_id} is {row['state']}: only a succeeded, validated run "
+                           "can be applied", state=row["state"])
+        if row["applied"] and "version" in row["applied"]:
+            raise ConflictError(f"run {run_id} was already applied as version "
+                           f"{row['applied']['version']}", state="applied")
+        if self.active is not None:
+            raise ConflictError(f"run {self.active.id} is {self.active.state.value}: no correction "
+                           "is written while a run measures", state=self.active.state.value)
+        result = row["result"]
+        offsets = np.array(list(result["offsets_deg"].values()))
+        if auto:
+            a = self.settings.apply
+            sig = np.array(list(result["offset_sigma_deg"].values()))
+            over = [f"{j} offset {o:+.4f} deg beyond +-{a.auto_max_offset_deg:g}"
+                    for j, o in zip(JOINT_NAMES, offsets, strict=True)
+                    if abs(o) > a.auto_max_offset_deg]
+            over += [f"{j} sigma {s:.4g} deg beyond {a.auto_max_sigma_deg:g}"
+                     for j, s in zip(JOINT_NAMES, sig, strict=True) if s > a.auto_max_sigma_deg]
+            if over:
+                raise ConflictError("apply=auto refused, outside the configured bounds "
+                               "(apply.auto_max_offset_deg, apply.auto_max_sigma_deg): "
+                               + "; ".join(over) + "; apply it by hand if intended",
+                               state="out_of_bounds")
+        measured_on = result["correction_before"]
+        async with self._offsets_lock:
+            before = await self.read_correction()
+            if before.version != measured_on["version"]:
+                raise ConflictError(
+                    f"the controller holds correction version {before.version}; run {run_id} "
+                    f"measured on top of version {measured_on['version']}: run again",
+                    state="stale")
+            new = [float(v) for v in np.array(before.values_deg) + offsets]
+            after = await self._write_verified(before, new, kind="apply", run_id=run_id,
+                                               who=who, why=why)
+            applied = {"version": after.version, "values_deg": list(after.values_deg),
+                       "at": time.time(), "by": who}
+            await self.store.update_run(run_id, applied=applied)
+            log.info("run %s applied by %s: correction version %d %s", run_id, who,
+                     after.version, list(after.values_deg))
+            return applied
+
+    async def _write_verified(self, before: Correction, new: list[float], *, kind: str,
+                              run_id: str | None, who: str, why: str,
+                              rollback_to: int | None = None) -> Correction:
+        """Write (or roll back to a version holding `new`), read back, compare, record; on
+        any mismatch restore `before` and raise WriteBackError."""
+        ctl = self.devices.controller
+        problem: str | None = None
+        after: Correction | None = None
+        try:
+            if rollback_to is not None:
+                try:
+                    await ctl.rollback_correction(to_version=rollback_to)
+                except RobotRejectedError:
+                    # the controller no longer holds it (it keeps the last 32): write values
+                    await ctl.write_correction(np.array(new))
+            else:
+                await ctl.write_correction(np.array(new))
+            after = await ctl.read_correction()
+            if list(after.values_deg) != new:
+                problem = (f"read back version {after.version} {list(after.values_deg)}, "
+                           f"wrote {new}")
+        except DeviceError as exc:
+            problem = str(exc)
+        if problem is None and after is not None:
+            await self.store.saw_correction(after.version, list(after.values_deg))
+            await self.store.offset_write(kind=kind, run_id=run_id,
+                                          before_version=before.version,
+                                          before_deg=list(before.values_deg),
+                                          after_version=after.version,
+                                          after_deg=list(after.values_deg), ok=True, who=who,
+                                          why=why)
+            return after
+        # fail loudly, and put the previous correction back
+        log.error("%s: the controller's correction does not match what was written: %s",
+                  kind, problem)
+        restored = "not restored"
+        try:
+            now = await ctl.read_correction()
+            if now.values_deg != before.values_deg:
+                back = await ctl.rollback_correction(to_version=before.version)
+                if back.values_deg != before.values_deg:
+                    back = (await ctl.write_correction(np.array(before.values_deg))).written
+                restored = f"restored as version {back.version}"
+                await self.store.saw_correction(back.version, list(back.values_deg))
+            else:
+                restored = f"the controller still holds version {now.version}'s values"
+        except DeviceError as exc:
+            restored = f"NOT restored ({exc})"
+        await self.store.offset_write(kind=kind, run_id=run_id, before_version=before.version,
+                                      before_deg=list(before.values_deg),
+                                      after_version=None if after is None else after.version,
+                                      after_deg=None if after is None else list(after.values_deg),
+                                      ok=False, who=who, why=f"{why}; FAILED: {problem}; "
+                                      f"version {before.version} {restored}")
+        raise WriteBackError(f"{kind} failed: {problem}; previous correction (version "
+                             f"{before.version}) {restored}", state="write_back_failed")
+
+    async def rollback(self, version: int, who: str, why: str) -> Correction:
+        async with self._offsets_lock:
+            if self.active is not None:
+                raise ConflictError(f"run {self.active.id} is {self.active.state.value}: no "
+                               "correction is written while a run measures",
+                               state=self.active.state.value)
+            before = await self.read_correction()
+            if version >= before.version:
+                raise InvalidError(f"version: {version} is not an earlier version (the "
+                                   f"controller holds version {before.version})",
+                                   field="version")
+            values = await self.store.correction(version)
+            if values is None and version == 0:
+                values = [0.0] * 6  # factory: zeros
+            if values is None:
+                raise NotFoundError(f"version: {version} is not a recorded version",
+                                    field="version")
+            after = await self._write_verified(before, values, kind="rollback", run_id=None,
+                                               who=who, why=why, rollback_to=version)
+            log.info("rolled back by %s to version %d's values as version %d", who, version,
+                     after.version)
+            return after
+
+    # ------------------------------------------------------------ links
+    async def check_links(self, timeout_s: float = 2.0) -> bool:
+        """The device links alive: the controller answers (always); when no run is
+        using them, the pulser answers and the digitizer acknowledges a gate. During a
+        run, its own traffic exercises them; the controller's status is asked anyway."""
+        d = self.devices
+        try:
+            async with asyncio.timeout(timeout_s):
+                await d.controller.get_status()
+                if self.active is None:
+                    await d.pulser.query("WT")
+                    await d.digitizer.configure_gate(GateConfig(20_000.0, 190_000.0, 10.0, 1))
+            ok, problem = True, None
+        except (DeviceError, OSError, TimeoutError) as exc:
+            ok, problem = False, str(exc) or type(exc).__name__
+        if ok != self.links_ok:
+            (log.info if ok else log.error)("device links %s%s", "alive" if ok else "DOWN",
+                                            "" if ok else f": {problem}")
+        self.links_ok, self.links_problem = ok, problem
+        self.links_checked_at = time.time()
+        return ok

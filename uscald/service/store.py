@@ -1,0 +1,329 @@
+"""The history in SQLite (WAL) in the state directory: runs, every observation as it is
+taken, results, every offset write, the correction versions seen, and an audit log of
+the API calls that change anything.
+
+All access goes through one dedicated thread (a single-worker executor), so the event
+loop never waits on the disk and the writes keep their order: an observation submitted
+before the next one is committed before it. Each write is its own transaction; in WAL
+mode a committed transaction survives the process being killed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sqlite3
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, TypeVar
+
+SCHEMA_VERSION = 1
+DB_NAME = "uscald.sqlite3"
+
+T = TypeVar("T")
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE runs (
+    id TEXT PRIMARY KEY,
+    seq INTEGER NOT NULL UNIQUE,
+    state TEXT NOT NULL,
+    phase TEXT,
+    progress REAL NOT NULL DEFAULT 0,
+    message TEXT,
+    options TEXT NOT NULL,
+    requested_by TEXT,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL,
+    result TEXT,
+    failure TEXT,
+    applied TEXT
+);
+CREATE TABLE observations (
+    run_id TEXT NOT NULL REFERENCES runs(id),
+    idx INTEGER NOT NULL,
+    phase TEXT NOT NULL,
+    face INTEGER NOT NULL,
+    joints_deg TEXT NOT NULL,
+    water_path_mm REAL NOT NULL,
+    water_path_sigma_mm REAL NOT NULL,
+    amplitude_pct REAL NOT NULL,
+    precision_deg REAL NOT NULL,
+    moves INTEGER NOT NULL,
+    pulses INTEGER NOT NULL,
+    taken_at REAL NOT NULL,
+    PRIMARY KEY (run_id, idx)
+);
+CREATE TABLE corrections (
+    version INTEGER PRIMARY KEY,
+    values_deg TEXT NOT NULL,
+    seen_at REAL NOT NULL
+);
+CREATE TABLE offset_writes (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    at REAL NOT NULL,
+    kind TEXT NOT NULL,
+    run_id TEXT,
+    before_version INTEGER NOT NULL,
+    before_deg TEXT NOT NULL,
+    after_version INTEGER,
+    after_deg TEXT,
+    ok INTEGER NOT NULL,
+    who TEXT NOT NULL,
+    why TEXT NOT NULL
+);
+CREATE TABLE audit (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    at REAL NOT NULL,
+    who TEXT NOT NULL,
+    method TEXT NOT NULL,
+    path TEXT NOT NULL,
+    status INTEGER NOT NULL,
+    detail TEXT
+);
+"""
+
+_RUN_COLUMNS = ("id", "seq", "state", "phase", "progress", "message", "options",
+                "requested_by", "created_at", "started_at", "finished_at", "result",
+                "failure", "applied")
+_JSON_COLUMNS = ("options", "result", "applied")
+
+
+class StoreError(RuntimeError):
+    pass
+
+
+def _row_to_run(row: tuple[Any, ...]) -> dict[str, Any]:
+    d = dict(zip(_RUN_COLUMNS, row, strict=True))
+    for c in _JSON_COLUMNS:
+        if d[c] is not None:
+            d[c] = json.loads(d[c])
+    return d
+
+
+class Store:
+    def __init__(self, directory: Path) -> None:
+        self.path = directory / DB_NAME
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="uscald-store")
+        self._db: sqlite3.Connection | None = None
+
+    # ------------------------------------------------------------ plumbing
+    async def _do(self, fn: Callable[..., T], *args: Any) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        """Queue a write from synchronous code (the run's observation sink)."""
+        return self._pool.submit(fn, *args)
+
+    @property
+    def db(self) -> sqlite3.Connection:
+        if self._db is None:
+            raise StoreError("store not open")
+        return self._db
+
+    def _open(self) -> list[str]:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=NORMAL")
+        db.execute("PRAGMA foreign_keys=ON")
+        db.execute("PRAGMA busy_timeout=5000")
+        self._db = db
+        have = db.execute("SELECT name FROM sqlite_master WHERE name='meta'").fetchone()
+        if have is None:
+            with db:
+                db.execute("BEGIN")
+                for stmt in _SCHEMA.split(";"):
+                    if stmt.strip():
+                        db.execute(stmt)
+                db.execute("INSERT INTO meta VALUES ('schema_version', ?)",
+                           (str(SCHEMA_VERSION),))
+        version = int(db.execute(
+            "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0])
+        if version != SCHEMA_VERSION:
+            raise StoreError(f"{self.path}: schema version {version}, this daemon knows "
+                             f"version {SCHEMA_VERSION}")
+        # A run left queued or running was cut short (a crash, kill -9, power loss).
+        cut = [r[0] for r in db.execute(
+            "SELECT id FROM runs WHERE state IN ('queued', 'running')")]
+        if cut:
+            with db:
+                db.execute("BEGIN")
+                db.executemany(
+                    "UPDATE runs SET state='interrupted', finished_at=?, failure=? WHERE id=?",
+                    [(time.time(), "the daemon stopped during the run (crash or kill); "
+                      "its observations are kept", i) for i in cut])
+        return cut
+
+    async def open(self) -> list[str]:
+        """Create or check the schema; returns the runs marked interrupted."""
+        return await self._do(self._open)
+
+    def _close(self) -> None:
+        if self._db is not None:
+            self._db.close()
+            self._db = None
+
+    async def close(self) -> None:
+        await self._do(self._close)
+        self._pool.shutdown(wait=True)
+
+    def schema_version(self) -> int:
+        return int(self.db.execute(
+            "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0])
+
+    # ------------------------------------------------------------ runs
+    def _insert_run(self, run: dict[str, Any]) -> int:
+        with self.db:
+            self.db.execute("BEGIN")
+            seq = self.db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM runs").fetchone()[0]
+            self.db.execute(
+                "INSERT INTO runs (id, seq, state, phase, progress, message, options, "
+                "requested_by, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (run["id"], seq, run["state"], run.get("phase"), run.get("progress", 0.0),
+                 run.get("message"), json.dumps(run["options"]), run.get("requested_by"),
+                 run["created_at"]))
+        return int(seq)
+
+    async def insert_run(self, run: dict[str, Any]) -> int:
+        return await self._do(self._insert_run, run)
+
+    def _update_run(self, run_id: str, fields: dict[str, Any]) -> None:
+        cols = [c for c in fields if c in _RUN_COLUMNS and c not in ("id", "seq")]
+        vals = [json.dumps(fields[c]) if c in _JSON_COLUMNS and fields[c] is not None
+                else fields[c] for c in cols]
+        with self.db:
+            self.db.execute(f"UPDATE runs SET {', '.join(f'{c}=?' for c in cols)} WHERE id=?",
+                            (*vals, run_id))
+
+    async def update_run(self, run_id: str, **fields: Any) -> None:
+        await self._do(self._update_run, run_id, fields)
+
+    def _get_run(self, run_id: str) -> dict[str, Any] | None:
+        row = self.db.execute(f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs WHERE id=?",
+                              (run_id,)).fetchone()
+        if row is None:
+            return None
+        d = _row_to_run(row)
+        d["observations"] = self.db.execute(
+            "SELECT COUNT(*) FROM observations WHERE run_id=?", (run_id,)).fetchone()[0]
+        return d
+
+    async def get_run(self, run_id: str) -> dict[str, Any] | None:
+        return await self._do(self._get_run, run_id)
+
+    def _list_runs(self, limit: int) -> list[dict[str, Any]]:
+        rows = self.db.execute(
+            f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs ORDER BY seq DESC LIMIT ?", (limit,))
+        out = [_row_to_run(r) for r in rows]
+        counts = dict(self.db.execute(
+            "SELECT run_id, COUNT(*) FROM observations GROUP BY run_id").fetchall())
+        for d in out:
+            d["observations"] = counts.get(d["id"], 0)
+        return out
+
+    async def list_runs(self, limit: int = 100) -> list[dict[str, Any]]:
+        return await self._do(self._list_runs, limit)
+
+    # ------------------------------------------------------------ observations
+    def add_observation(self, run_id: str, obs: dict[str, Any]) -> None:
+        """Blocking: call on the store's thread (through `submit`)."""
+        with self.db:
+            self.db.execute(
+                "INSERT INTO observations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (run_id, obs["index"], obs["phase"], obs["face"], json.dumps(obs["joints_deg"]),
+                 obs["water_path_mm"], obs["water_path_sigma_mm"], obs["amplitude_pct"],
+                 obs["precision_deg"], obs["moves"], obs["pulses"], obs["taken_at"]))
+
+    def _observations(self, run_id: str) -> list[dict[str, Any]]:
+        rows = self.db.execute(
+            "SELECT idx, phase, face, joints_deg, water_path_mm, water_path_sigma_mm, "
+            "amplitude_pct, precision_deg, moves, pulses, taken_at FROM observations "
+            "WHERE run_id=? ORDER BY idx", (run_id,))
+        keys = ("index", "phase", "face", "joints_deg", "water_path_mm",
+                "water_path_sigma_mm", "amplitude_pct", "precision_deg", "moves", "pulses",
+                "taken_at")
+        out = []
+        for r in rows:
+            d = dict(zip(keys, r, strict=True))
+            d["joints_deg"] = json.loads(d["joints_deg"])
+            out.append(d)
+        return out
+
+    async def observations(self, run_id: str) -> list[dict[str, Any]]:
+        return await self._do(self._observations, run_id)
+
+    # ------------------------------------------------------------ corrections
+    def _saw_correction(self, version: int, values: list[float]) -> None:
+        with self.db:
+            self.db.execute("INSERT OR REPLACE INTO corrections VALUES (?, ?, ?)",
+                            (version, json.dumps(values), time.time()))
+
+    async def saw_correction(self, version: int, values: list[float]) -> None:
+        await self._do(self._saw_correction, version, values)
+
+    def _correction(self, version: int) -> list[float] | None:
+        row = self.db.execute("SELECT values_deg FROM corrections WHERE version=?",
+                              (version,)).fetchone()
+        return None if row is None else list(json.loads(row[0]))
+
+    async def correction(self, version: int) -> list[float] | None:
+        return await self._do(self._correction, version)
+
+    def _corrections(self) -> list[dict[str, Any]]:
+        return [{"version": v, "values_deg": json.loads(x), "seen_at": t} for v, x, t in
+                self.db.execute("SELECT version, values_deg, seen_at FROM corrections "
+                                "ORDER BY version")]
+
+    async def corrections(self) -> list[dict[str, Any]]:
+        return await self._do(self._corrections)
+
+    def _offset_write(self, w: dict[str, Any]) -> None:
+        with self.db:
+            self.db.execute(
+                "INSERT INTO offset_writes (at, kind, run_id, before_version, before_deg, "
+                "after_version, after_deg, ok, who, why) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (time.time(), w["kind"], w.get("run_id"), w["before_version"],
+                 json.dumps(w["before_deg"]), w.get("after_version"),
+                 None if w.get("after_deg") is None else json.dumps(w["after_deg"]),
+                 int(bool(w["ok"])), w["who"], w["why"]))
+
+    async def offset_write(self, **w: Any) -> None:
+        await self._do(self._offset_write, w)
+
+    def _offset_writes(self) -> list[dict[str, Any]]:
+        keys = ("id", "at", "kind", "run_id", "before_version", "before_deg",
+                "after_version", "after_deg", "ok", "who", "why")
+        out = []
+        for r in self.db.execute(f"SELECT {', '.join(keys)} FROM offset_writes ORDER BY id"):
+            d = dict(zip(keys, r, strict=True))
+            for k in ("before_deg", "after_deg"):
+                d[k] = None if d[k] is None else json.loads(d[k])
+            d["ok"] = bool(d["ok"])
+            out.append(d)
+        return out
+
+    async def offset_writes(self) -> list[dict[str, Any]]:
+        return await self._do(self._offset_writes)
+
+    # ------------------------------------------------------------ audit
+    def _audit(self, who: str, method: str, path: str, status: int, detail: str | None) -> None:
+        with self.db:
+            self.db.execute(
+                "INSERT INTO audit (at, who, method, path, status, detail) "
+                "VALUES (?, ?, ?, ?, ?, ?)", (time.time(), who, method, path, status, detail))
+
+    async def audit(self, who: str, method: str, path: str, status: int,
+                    detail: str | None = None) -> None:
+        await self._do(self._audit, who, method, path, status, detail)
+
+    def _audit_log(self) -> list[dict[str, Any]]:
+        keys = ("id", "at", "who", "method", "path", "status", "detail")
+        return [dict(zip(keys, r, strict=True)) for r in self.db.execute(
+            f"SELECT {', '.join(keys)} FROM audit ORDER BY id")]
+
+    async def audit_log(self) -> list[dict[str, Any]]:
+        return await self._do(self._audit_log)
