@@ -265,13 +265,20 @@ def create_app(settings: ServiceSettings) -> FastAPI:
              responses={200: {"content": {"text/event-stream": {}},
                               "description": "state, progress, observation, end"}})
     async def events(run_id: str, who: Who, runner: R) -> StreamingResponse:
-        row = await runner.get(run_id)
+        # subscribe first, then read the snapshot: an observation stored in between is
+        # in both (the snapshot counts them, the events carry their index), never in none
         run = runner.recent.get(run_id)
         q: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
         live = run is not None and run.state in ACTIVE
         if live:
             assert run is not None
             run.subscribers.append(q)
+        try:
+            row = await runner.get(run_id)
+        except ServiceError:
+            if run is not None and q in run.subscribers:
+                run.subscribers.remove(q)
+            raise
 
         async def stream() -> AsyncIterator[str]:
             try:

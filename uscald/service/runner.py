@@ -171,6 +171,8 @@ class Runner:
         self.active: ActiveRun | None = None
         self.recent: dict[str, ActiveRun] = {}  # this session's runs, for their streams
         self._offsets_lock = asyncio.Lock()
+        # the link check's pulser and digitizer traffic, never during a run's own
+        self._idle_devices = asyncio.Lock()
         self.links_ok: bool | None = None
         self.links_checked_at: float | None = None
         self.links_problem: str | None = None
@@ -251,6 +253,8 @@ class Runner:
             await self.store.update_run(run.id, state=run.state.value, started_at=time.time())
             run.publish("state", run.live())
             log.info("calibration started by %s, options %s", run.requested_by, run.options)
+            async with self._idle_devices:
+                pass  # a link check that began before the run ends first
             try:
                 result = await run_calibration(
                     self.robot, self.cell, self.devices, self.run_options(True),
@@ -291,8 +295,6 @@ class Runner:
         finally:
             if self.active is run:
                 self.active = None
-            with contextlib.suppress(Exception):
-                run.publish("end", {"id": run.id, **run.live()})
             for q in run.subscribers:
                 q.put_nowait(None)
 
@@ -485,9 +487,11 @@ class Runner:
         try:
             async with asyncio.timeout(timeout_s):
                 await d.controller.get_status()
-                if self.active is None:
-                    await d.pulser.query("WT")
-                    await d.digitizer.configure_gate(GateConfig(20_000.0, 190_000.0, 10.0, 1))
+                async with self._idle_devices:
+                    if self.active is None:
+                        await d.pulser.query("WT")
+                        await d.digitizer.configure_gate(
+                            GateConfig(20_000.0, 190_000.0, 10.0, 1))
             ok, problem = True, None
         except (DeviceError, OSError, TimeoutError) as exc:
             ok, problem = False, str(exc) or type(exc).__name__

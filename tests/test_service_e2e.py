@@ -1,0 +1,349 @@
+"""`uscald serve` as a subprocess, through real HTTP: each emulated config (the embedded
+cell; a `uscald sim` subprocess reached over TCP, the serial URL and udp_multicast), a
+run followed over server-sent events to success, applied, read back, rolled back;
+systemd's notify protocol against a datagram socket of the test's own; kill -9 in the
+middle of a run; the bearer token; one run at a time."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+TOKEN = "test-token-5f2c"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+API = "/api/v1"
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 8,
+                 devices: str = 'mode = "embedded"\n') -> Path:
+    fine = "" if fine_poses is None else f"[calibration]\nfine_poses = {fine_poses}\n"
+    path.write_text(f'[server]\nhost = "127.0.0.1"\nport = {port}\n[state]\n'
+                    f'directory = "{state}"\n{fine}[devices]\n{devices}')
+    return path
+
+
+class Daemon:
+    def __init__(self, config: Path, port: int, env: dict[str, str] | None = None,
+                 log: Path | None = None) -> None:
+        self.port = port
+        self.base = f"http://127.0.0.1:{port}"
+        e = {k: v for k, v in os.environ.items()
+             if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "STATE_DIRECTORY")}
+        e.update({"USCALD_API_TOKEN": TOKEN, **(env or {})})
+        self.log = log or config.with_suffix(".log")
+        self._logf = self.log.open("ab")
+        self.p = subprocess.Popen([sys.executable, "-m", "uscald", "serve", "--config",
+                                   str(config)], env=e, stdout=self._logf,
+                                  stderr=subprocess.STDOUT, cwd=ROOT)
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.p.poll() is not None:
+                raise AssertionError(f"serve exited {self.p.returncode}: {self.log.read_text()}")
+            try:
+                if httpx.get(self.base + API + "/health", timeout=1.0).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"serve not up in {timeout} s: {self.log.read_text()}")
+
+    def stop(self) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+            try:
+                self.p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self._logf.close()
+        return self.p.returncode
+
+
+@pytest.fixture
+def daemons() -> Iterator[list[Daemon]]:
+    started: list[Daemon] = []
+    yield started
+    for d in started:
+        d.stop()
+
+
+def events(base: str, run_id: str, until: Any = None, timeout: float = 120.0
+           ) -> list[tuple[str, Any]]:
+    """Server-sent events of a run, to its `end` (or until `until(event, data)`)."""
+    out: list[tuple[str, Any]] = []
+    with httpx.stream("GET", f"{base}{API}/calibrations/{run_id}/events", headers=AUTH,
+                      timeout=httpx.Timeout(timeout)) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("text/event-stream")
+        name = None
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                name = line[7:]
+            elif line.startswith("data: "):
+                assert name is not None
+                out.append((name, json.loads(line[6:])))
+                if name == "end" or (until is not None and until(name, out[-1][1])):
+                    break
+    return out
+
+
+def calibrate_apply_rollback(base: str, full: bool) -> None:
+    """The must-show sequence: trigger, follow to success, apply, read back, roll back."""
+    c = httpx.Client(base_url=base + API, headers=AUTH, timeout=30.0)
+    before = c.get("/offsets").json()
+    r = c.post("/calibrations", json={"apply": "manual"})
+    assert r.status_code == 202, r.text
+    run_id = r.json()["id"]
+    assert r.headers["location"] == f"{API}/calibrations/{run_id}"
+
+    seen = events(base, run_id)
+    names = [n for n, _ in seen]
+    assert names[0] == "state" and names[-1] == "end"
+    progress = [d["progress"] for n, d in seen if n == "progress"]
+    assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
+    phases = {d["phase"] for n, d in seen if n == "progress"}
+    assert {"coarse", "fine", "solve", "validate", "verify"} <= phases  # joined after 202
+    end = seen[-1][1]
+    assert end["state"] == "succeeded", end["failure"]
+    # the snapshot counts those stored before the stream began, the events carry the rest
+    indices = set(range(seen[0][1]["observations"])) | {
+        d["index"] for n, d in seen if n == "observation"}
+    n_obs = end["observations"]
+    assert indices == set(range(n_obs)) and n_obs == end["result"]["n_observations"]
+    if full:
+        assert n_obs >= 45  # 3 taught + 9 coarse + 45 fine, a few may be skipped
+
+    run = c.get(f"/calibrations/{run_id}").json()
+    res = run["result"]
+    assert res["verification"]["passed"] and not res["verification"]["measured"]
+    assert all(k["passed"] for k in res["checks"])
+    assert all(s < 0.01 for s in res["offset_sigma_deg"].values())
+    # a dry run: nothing written yet
+    assert c.get("/offsets").json()["version"] == before["version"]
+
+    r = c.post(f"/calibrations/{run_id}/apply", json={"why": "e2e"})
+    assert r.status_code == 200, r.text
+    applied = r.json()["applied"]
+    after = c.get("/offsets").json()
+    assert after["version"] == before["version"] + 1 == applied["version"]
+    want = [b + o for b, o in zip(before["values_deg"], res["offsets_deg"].values(),
+                                  strict=True)]
+    assert after["values_deg"] == pytest.approx(want, abs=1e-12)
+    assert after["values_deg"] != before["values_deg"]
+    assert c.post(f"/calibrations/{run_id}/apply").status_code == 409  # once only
+
+    r = c.post("/offsets/rollback", json={"version": before["version"]})
+    assert r.status_code == 200, r.text
+    back = c.get("/offsets").json()
+    assert back["values_deg"] == before["values_deg"]
+    assert back["version"] == after["version"] + 1
+    kinds = [(w["kind"], w["ok"]) for w in back["writes"]]
+    assert kinds[-2:] == [("apply", True), ("rollback", True)]
+    assert c.post("/offsets/rollback", json={"version": 999}).status_code == 422
+
+
+def test_embedded_config_full_run_apply_rollback(tmp_path: Path, daemons: list[Daemon]) -> None:
+    """config/emulated.toml as shipped (the embedded cell), a whole run (45 fine poses)."""
+    port = free_port()
+    d = Daemon(ROOT / "config" / "emulated.toml", port,
+               env={"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path)},
+               log=tmp_path / "serve.log")
+    daemons.append(d)
+    d.wait_ready()
+    calibrate_apply_rollback(d.base, full=True)
+    assert d.stop() == 0
+    db = sqlite3.connect(tmp_path / "uscald.sqlite3")
+    assert db.execute("SELECT state FROM runs").fetchall() == [("succeeded",)]
+    assert db.execute("SELECT COUNT(*) FROM observations").fetchone()[0] >= 45
+    audited = db.execute("SELECT method, path, status FROM audit ORDER BY id").fetchall()
+    assert ("POST", f"{API}/offsets/rollback", 200) in audited
+    assert [a for a in audited if a[1] == f"{API}/calibrations"] == [
+        ("POST", f"{API}/calibrations", 202)]
+
+
+@pytest.fixture
+def sim() -> Iterator[dict[str, Any]]:
+    can_port = 43113 + 300 + os.getpid() % 1000  # a bus of this test's own
+    p = subprocess.Popen(
+        [sys.executable, "-m", "uscald", "sim", "--seed", "5", "--can-port", str(can_port)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        assert line, p.stderr.read() if p.stderr else ""
+        yield json.loads(line)
+    finally:
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daemon],
+                                              sim: dict[str, Any]) -> None:
+    """The second config's kind: the daemon reaches a separate `uscald sim` only through
+    the endpoints in its config."""
+    c, pu, g = sim["controller"], sim["pulser"], sim["digitizer"]
+    devices = (f'mode = "external"\n[devices.controller]\nhost = "{c["host"]}"\n'
+               f'motion_port = {c["motion_port"]}\nstate_port = {c["state_port"]}\n'
+               f'[devices.pulser]\nurl = "{pu["url"]}"\n[devices.digitizer]\n'
+               f'interface = "{g["interface"]}"\nchannel = "{g["channel"]}"\n'
+               f'port = {g["port"]}\n')
+    port = free_port()
+    cfg = write_config(tmp_path / "ext.toml", tmp_path / "state", port, devices=devices)
+    d = Daemon(cfg, port)
+    daemons.append(d)
+    d.wait_ready()
+    calibrate_apply_rollback(d.base, full=False)
+    # the external sim's controller holds what the daemon wrote last (the rollback); it
+    # serves one client per port: the daemon holds it, so stop the daemon first
+    assert d.stop() == 0
+    out = subprocess.run(
+        [sys.executable, "-m", "uscald", "correction", "--motion-port", str(c["motion_port"]),
+         "--state-port", str(c["state_port"]), "--json"],
+        capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    corr = json.loads(out.stdout)
+    assert corr["version"] == 2 and corr["correction_deg"] == [0.0] * 6
+
+
+def test_sd_notify_ready_watchdog_stopping_and_sigterm_cancels(
+        tmp_path: Path, daemons: list[Daemon]) -> None:
+    sock_path = tmp_path / "notify.sock"
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(str(sock_path))
+    ns.settimeout(30.0)
+    port = free_port()
+    cfg = write_config(tmp_path / "n.toml", tmp_path / "state", port, fine_poses=None)
+    d = Daemon(cfg, port, env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "400000"})
+    daemons.append(d)
+    try:
+        msg = ns.recv(4096).decode()
+        # READY first, and the HTTP socket already listens when it arrives
+        assert msg.startswith("READY=1"), msg
+        assert httpx.get(d.base + API + "/health", timeout=2.0).json()["devices_ok"] is True
+        pings = 0
+        t0 = time.monotonic()
+        while pings < 3:
+            m = ns.recv(4096).decode()
+            assert m == "WATCHDOG=1", m
+            pings += 1
+        assert time.monotonic() - t0 < 5.0  # every 0.2 s, half of WatchdogSec
+
+        c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=10.0)
+        run_id = c.post("/calibrations", json={}).json()["id"]
+        # the run going (coarse round): SIGTERM
+        events(d.base, run_id, until=lambda n, data: n == "progress"
+               and data["phase"] == "coarse")
+        d.p.send_signal(signal.SIGTERM)
+        got = []
+        while "STOPPING=1" not in got:
+            got.append(ns.recv(4096).decode())
+        assert d.p.wait(timeout=20) == 0
+    finally:
+        ns.close()
+    db = sqlite3.connect(tmp_path / "state" / "uscald.sqlite3")
+    state, failure = db.execute("SELECT state, failure FROM runs WHERE id=?",
+                                (run_id,)).fetchone()
+    assert state == "cancelled" and "SIGTERM" in failure
+    assert "calibration cancelled" in d.log.read_text()
+
+
+def test_token_and_one_run_at_a_time(tmp_path: Path, daemons: list[Daemon]) -> None:
+    port = free_port()
+    cfg = write_config(tmp_path / "a.toml", tmp_path / "state", port)
+    d = Daemon(cfg, port)
+    daemons.append(d)
+    d.wait_ready()
+    base = d.base + API
+    assert httpx.get(base + "/health").status_code == 200  # open
+    for method, path in (("POST", "/calibrations"), ("GET", "/calibrations"),
+                         ("GET", "/offsets"), ("POST", "/offsets/rollback")):
+        r = httpx.request(method, base + path, json={})
+        assert r.status_code == 401, (path, r.text)
+        assert "Authorization" in r.json()["message"]
+        r = httpx.request(method, base + path, json={}, headers={"Authorization": "Bearer x"})
+        assert r.status_code == 401
+
+    async def ten() -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=base, headers=AUTH, timeout=30.0) as ac:
+            return list(await asyncio.gather(
+                *(ac.post("/calibrations", json={"apply": "manual"}) for _ in range(10))))
+
+    rs = asyncio.run(ten())
+    codes = sorted(r.status_code for r in rs)
+    assert codes == [202] + [409] * 9, [r.text for r in rs]
+    winner = next(r.json()["id"] for r in rs if r.status_code == 202)
+    for r in rs:
+        if r.status_code == 409:
+            assert winner in r.json()["message"] and r.json()["state"] in ("queued", "running")
+
+    c = httpx.Client(base_url=base, headers=AUTH, timeout=30.0)
+    # a field at fault is named
+    r = c.post("/calibrations", json={"apply": "sometimes"})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "apply"
+    # not appliable while running, cancellable
+    assert c.post(f"/calibrations/{winner}/apply").status_code == 409
+    r = c.post(f"/calibrations/{winner}/cancel")
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    assert c.post(f"/calibrations/{winner}/cancel").status_code == 409
+    r = c.post(f"/calibrations/{winner}/apply")
+    assert r.status_code == 409 and "cancelled" in r.json()["message"]
+    assert c.get("/calibrations/nope").status_code == 404
+    assert c.post("/calibrations", json={}).status_code == 202  # the slot is free again
+
+
+def test_kill_9_mid_run_leaves_it_interrupted_with_its_observations(
+        tmp_path: Path, daemons: list[Daemon]) -> None:
+    port = free_port()
+    cfg = write_config(tmp_path / "k.toml", tmp_path / "state", port, fine_poses=None)
+    d = Daemon(cfg, port)
+    daemons.append(d)
+    d.wait_ready()
+    c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=10.0)
+    run_id = c.post("/calibrations", json={}).json()["id"]
+    seen = events(d.base, run_id,
+                  until=lambda n, data: n == "observation" and data["index"] >= 9)
+    d.p.kill()  # SIGKILL: no shutdown at all
+    d.p.wait()
+    taken = {data["index"]: data for n, data in seen if n == "observation"}
+    assert len(taken) >= 10
+
+    d2 = Daemon(cfg, port)
+    daemons.append(d2)
+    d2.wait_ready()
+    c = httpx.Client(base_url=d2.base + API, headers=AUTH, timeout=10.0)
+    run = c.get(f"/calibrations/{run_id}").json()
+    assert run["state"] == "interrupted", run
+    assert "kept" in run["failure"]
+    stored = {o["index"]: o for o in c.get(f"/calibrations/{run_id}/observations").json()}
+    assert set(taken) <= set(stored)
+    for i, o in taken.items():
+        assert stored[i]["joints_deg"] == o["joints_deg"]
+        assert stored[i]["water_path_mm"] == o["water_path_mm"]
+    # an interrupted run is never applied; a new one can start
+    assert c.post(f"/calibrations/{run_id}/apply").status_code == 409
+    assert c.post("/calibrations", json={}).status_code == 202
