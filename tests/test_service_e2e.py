@@ -14,6 +14,7 @@ import socket
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -172,7 +173,29 @@ def test_embedded_config_full_run_apply_rollback(tmp_path: Path, daemons: list[D
                log=tmp_path / "serve.log")
     daemons.append(d)
     d.wait_ready()
-    calibrate_apply_rollback(d.base, full=True)
+    # the event loop stays responsive during the run: /health answered all along
+    lat: list[float] = []
+    done = threading.Event()
+
+    def poll() -> None:
+        with httpx.Client(timeout=10.0) as h:
+            while not done.is_set():
+                t = time.perf_counter()
+                assert h.get(d.base + API + "/health").status_code == 200
+                lat.append(time.perf_counter() - t)
+                time.sleep(0.05)
+
+    th = threading.Thread(target=poll, daemon=True)
+    th.start()
+    try:
+        calibrate_apply_rollback(d.base, full=True)
+    finally:
+        done.set()
+        th.join()
+    lat.sort()
+    print(f"/health during a full run: {len(lat)} requests, median "
+          f"{lat[len(lat) // 2] * 1e3:.1f} ms, max {lat[-1] * 1e3:.0f} ms")
+    assert len(lat) > 20 and lat[len(lat) // 2] < 0.1
     assert d.stop() == 0
     db = sqlite3.connect(tmp_path / "uscald.sqlite3")
     assert db.execute("SELECT state FROM runs").fetchall() == [("succeeded",)]
@@ -347,3 +370,39 @@ def test_kill_9_mid_run_leaves_it_interrupted_with_its_observations(
     # an interrupted run is never applied; a new one can start
     assert c.post(f"/calibrations/{run_id}/apply").status_code == 409
     assert c.post("/calibrations", json={}).status_code == 202
+
+
+def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) -> None:
+    port = free_port()
+    cfg = write_config(tmp_path / "auto.toml", tmp_path / "state", port)
+    with cfg.open("a") as fh:
+        fh.write("[apply]\nauto_max_offset_deg = 6.0\n")
+    d = Daemon(cfg, port)
+    daemons.append(d)
+    d.wait_ready()
+    c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=30.0)
+    assert c.post("/calibrations", json={"apply": "auto", "dry_run": True}).status_code == 422
+    run_id = c.post("/calibrations", json={"apply": "auto"}).json()["id"]
+    end = events(d.base, run_id)[-1][1]
+    assert end["state"] == "succeeded", end["failure"]
+    assert end["applied"]["by"] == "auto" and end["applied"]["version"] == 1
+    now = c.get("/offsets").json()
+    assert now["version"] == 1
+    assert now["values_deg"] == pytest.approx(list(end["result"]["offsets_deg"].values()),
+                                              abs=1e-12)
+    assert now["writes"][-1]["who"] == "auto"
+
+
+def test_devices_that_do_not_answer_fail_the_start(tmp_path: Path) -> None:
+    port, dead = free_port(), free_port()
+    devices = (f'mode = "external"\n[devices.controller]\nmotion_port = {dead}\n'
+               f'state_port = {dead}\n')
+    cfg = write_config(tmp_path / "dead.toml", tmp_path / "state", port, devices=devices)
+    d = Daemon(cfg, port)
+    code = d.p.wait(timeout=60)
+    d.stop()
+    assert code != 0
+    log = d.log.read_text()
+    assert f"controller 127.0.0.1:{dead}: cannot connect" in log
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(d.base + API + "/health", timeout=1.0)

@@ -22,7 +22,7 @@ from uscald.calibration import (
     open_devices,
 )
 from uscald.config import load_cell, load_robot
-from uscald.service.runner import ACTIVE, Runner, ServiceError
+from uscald.service.runner import ACTIVE, InvalidError, Runner, ServiceError
 from uscald.service.settings import ServiceSettings
 from uscald.service.store import Store
 
@@ -236,7 +236,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                       who: Who, runner: R) -> Accepted:
         request.state.audit = body.model_dump()
         if body.dry_run and body.apply == "auto":
-            raise ServiceError("apply: 'auto' contradicts dry_run: true", field="apply")
+            raise InvalidError("apply: 'auto' contradicts dry_run: true", field="apply")
         run = await runner.start(body.model_dump(), who)
         loc = f"{API}/calibrations/{run.id}"
         response.headers["Location"] = loc

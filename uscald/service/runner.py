@@ -187,9 +187,12 @@ class Runner:
         """Reserve the one run slot (before any await: no two requests can both get it),
         record the run, start its task."""
         if self.active is not None:
-            raise ConflictError(f"run {self.active.id} is {self.active.state.value}: one run at a "
-                           "time; cancel it or wait for it to end",
-                           state=self.active.state.value, run_id=self.active.id)
+            raise ConflictError(f"run {self.active.id} is {self.active.state.value}: one run at "
+                                "a time; cancel it or wait for it to end",
+                                state=self.active.state.value, run_id=self.active.id)
+        if self._offsets_lock.locked():
+            raise ConflictError("a correction write (apply or rollback) is in progress: try "
+                                "again when it has ended", state="writing")
         run = ActiveRun(uuid.uuid4().hex[:12], options, who, time.time())
         self.active = run
         try:
@@ -362,9 +365,6 @@ class Runner:
         if row["applied"] and "version" in row["applied"]:
             raise ConflictError(f"run {run_id} was already applied as version "
                            f"{row['applied']['version']}", state="applied")
-        if self.active is not None:
-            raise ConflictError(f"run {self.active.id} is {self.active.state.value}: no correction "
-                           "is written while a run measures", state=self.active.state.value)
         result = row["result"]
         offsets = np.array(list(result["offsets_deg"].values()))
         if auto:
@@ -382,6 +382,11 @@ class Runner:
                                state="out_of_bounds")
         measured_on = result["correction_before"]
         async with self._offsets_lock:
+            # (its own run, at its end, for apply="auto")
+            if self.active is not None and not (auto and self.active.id == run_id):
+                raise ConflictError(f"run {self.active.id} is {self.active.state.value}: no "
+                                    "correction is written while a run measures",
+                                    state=self.active.state.value)
             before = await self.read_correction()
             if before.version != measured_on["version"]:
                 raise ConflictError(
@@ -459,8 +464,8 @@ class Runner:
         async with self._offsets_lock:
             if self.active is not None:
                 raise ConflictError(f"run {self.active.id} is {self.active.state.value}: no "
-                               "correction is written while a run measures",
-                               state=self.active.state.value)
+                                    "correction is written while a run measures",
+                                    state=self.active.state.value)
             before = await self.read_correction()
             if version >= before.version:
                 raise InvalidError(f"version: {version} is not an earlier version (the "
