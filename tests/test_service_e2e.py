@@ -325,6 +325,14 @@ def test_token_and_one_run_at_a_time(tmp_path: Path, daemons: list[Daemon]) -> N
             assert winner in r.json()["message"] and r.json()["state"] in ("queued", "running")
 
     c = httpx.Client(base_url=base, headers=AUTH, timeout=30.0)
+    spec = httpx.get(d.base + "/openapi.json").json()
+    assert {"/api/v1/calibrations", "/api/v1/calibrations/{run_id}/events",
+            "/api/v1/calibrations/{run_id}/apply", "/api/v1/offsets/rollback",
+            "/api/v1/health"} <= set(spec["paths"])
+    assert httpx.get(d.base + "/docs").status_code == 200
+    r = c.get("/calibrations", params={"limit": 0})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "query.limit"
+    assert c.get("/nowhere").json() == {"message": "Not Found"}
     # a field at fault is named
     r = c.post("/calibrations", json={"apply": "sometimes"})
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "apply"
@@ -403,6 +411,7 @@ def test_devices_that_do_not_answer_fail_the_start(tmp_path: Path) -> None:
     d.stop()
     assert code != 0
     log = d.log.read_text()
-    assert f"controller 127.0.0.1:{dead}: cannot connect" in log
+    assert f"cannot start: preflight: controller 127.0.0.1:{dead}: cannot connect" in log
+    assert "Traceback" not in log
     with pytest.raises(httpx.ConnectError):
         httpx.get(d.base + API + "/health", timeout=1.0)

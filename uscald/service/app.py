@@ -9,10 +9,11 @@ import secrets
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from uscald import __version__
 from uscald.calibration import (
@@ -22,6 +23,7 @@ from uscald.calibration import (
     open_devices,
 )
 from uscald.config import load_cell, load_robot
+from uscald.errors import UscaldError
 from uscald.service.runner import ACTIVE, InvalidError, Runner, ServiceError
 from uscald.service.settings import ServiceSettings
 from uscald.service.store import Store
@@ -150,18 +152,8 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             log.warning("run %s was cut short at the last stop: marked interrupted", run_id)
         emu = None
         devices: CellDevices | None = None
-        try:
-            ends, emu = await _start_devices(settings, app)
-            devices = await open_devices(robot, ends)
-            runner = Runner(settings, robot, cell, devices, store)
-            if not await runner.check_links():
-                raise ServiceError(f"the devices do not answer: {runner.links_problem}")
-            c = await runner.read_correction()
-            log.info("devices answer; the controller holds correction version %d %s",
-                     c.version, list(c.values_deg))
-            app.state.runner = runner
-            yield
-        finally:
+
+        async def close() -> None:
             runner_ = getattr(app.state, "runner", None)
             if runner_ is not None:
                 await runner_.shutdown()
@@ -172,16 +164,41 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             await store.close()
             log.info("stopped")
 
+        try:
+            ends, emu = await _start_devices(settings, app)
+            devices = await open_devices(robot, ends)
+            runner = Runner(settings, robot, cell, devices, store)
+            if not await runner.check_links():
+                raise ServiceError(f"the devices do not answer: {runner.links_problem}")
+            c = await runner.read_correction()
+            log.info("devices answer; the controller holds correction version %d %s",
+                     c.version, list(c.values_deg))
+            app.state.runner = runner
+        except (UscaldError, ServiceError, ValueError, OSError) as exc:
+            app.state.startup_error = str(exc)
+            log.error("cannot start: %s", exc)
+            await close()
+            raise
+        try:
+            yield
+        finally:
+            await close()
+
     app = FastAPI(title="uscald", version=__version__, lifespan=lifespan,
                   description="Calibration daemon of robotic ultrasonic testing cells.")
     app.state.settings = settings
     app.state.cell = cell
     app.state.robot = robot
     app.state.runner = None
+    app.state.startup_error = None
 
     @app.exception_handler(ServiceError)
     async def _service_error(_r: Request, exc: ServiceError) -> JSONResponse:
         return _error(exc.status, exc.message, **exc.context)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_r: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _error(exc.status_code, str(exc.detail))
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_r: Request, exc: RequestValidationError) -> JSONResponse:
@@ -243,7 +260,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return Accepted(id=run.id, state=run.state.value, location=loc)
 
     @api.get("/calibrations", response_model=list[RunOut])
-    async def list_runs(who: Who, runner: R, limit: Annotated[int, Field(ge=1, le=1000)] = 100
+    async def list_runs(who: Who, runner: R, limit: Annotated[int, Query(ge=1, le=1000)] = 100
                         ) -> list[RunOut]:
         rows = await runner.store.list_runs(limit)
         if runner.active is not None:

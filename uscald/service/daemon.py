@@ -84,5 +84,11 @@ async def serve(settings: ServiceSettings) -> int:
                             log_config=None, lifespan="on", access_log=False,
                             timeout_graceful_shutdown=int(settings.server.graceful_shutdown_s))
     server = _Server(config, app)
+
+    def one_line(record: logging.LogRecord) -> bool:
+        # a start that failed was said in one line (the lifespan); not again as a trace
+        return not (app.state.startup_error and str(record.msg).startswith("Traceback"))
+
+    logging.getLogger("uvicorn.error").addFilter(one_line)
     await server.serve()
     return 0 if server.started else 1
