@@ -7,6 +7,7 @@ middle of a run; the bearer token; one run at a time."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -216,7 +217,7 @@ def sim() -> Iterator[dict[str, Any]]:
         assert p.stdout is not None
         line = p.stdout.readline()
         assert line, p.stderr.read() if p.stderr else ""
-        yield json.loads(line)
+        yield {**json.loads(line), "_pid": p.pid}
     finally:
         p.send_signal(signal.SIGINT)
         try:
@@ -251,6 +252,38 @@ def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daem
     assert out.returncode == 0, out.stderr
     corr = json.loads(out.stdout)
     assert corr["version"] == 2 and corr["correction_deg"] == [0.0] * 6
+
+
+def test_watchdog_pings_stop_when_the_device_links_die(tmp_path: Path, daemons: list[Daemon],
+                                                      sim: dict[str, Any]) -> None:
+    c, pu, g = sim["controller"], sim["pulser"], sim["digitizer"]
+    devices = (f'mode = "external"\n[devices.controller]\nmotion_port = {c["motion_port"]}\n'
+               f'state_port = {c["state_port"]}\n[devices.pulser]\nurl = "{pu["url"]}"\n'
+               f'[devices.digitizer]\ninterface = "udp_multicast"\n'
+               f'channel = "{g["channel"]}"\nport = {g["port"]}\n')
+    port = free_port()
+    cfg = write_config(tmp_path / "w.toml", tmp_path / "state", port, devices=devices)
+    sock_path = tmp_path / "notify.sock"
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(str(sock_path))
+    ns.settimeout(30.0)
+    d = Daemon(cfg, port, env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "400000"})
+    daemons.append(d)
+    try:
+        assert ns.recv(4096).decode().startswith("READY=1")
+        assert [ns.recv(4096).decode() for _ in range(2)] == ["WATCHDOG=1"] * 2
+        os.kill(sim["_pid"], signal.SIGKILL)  # the cell goes away
+        ns.settimeout(3.0)
+        got = []
+        with contextlib.suppress(TimeoutError):
+            while True:  # at most the ping of a check already past the controller
+                got.append(ns.recv(4096).decode())
+        assert got.count("WATCHDOG=1") <= 1, got
+        h = httpx.get(d.base + API + "/health", timeout=5.0).json()
+        assert h["status"] == "degraded" and h["devices_ok"] is False
+        assert "controller" in h["devices_problem"]
+    finally:
+        ns.close()
 
 
 def test_sd_notify_ready_watchdog_stopping_and_sigterm_cancels(

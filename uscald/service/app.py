@@ -249,8 +249,9 @@ def create_app(settings: ServiceSettings) -> FastAPI:
 
     @api.post("/calibrations", status_code=202, response_model=Accepted,
               responses={409: {"description": "another run is active"}})
-    async def trigger(body: CalibrationRequest, request: Request, response: Response,
-                      who: Who, runner: R) -> Accepted:
+    async def trigger(request: Request, response: Response, who: Who, runner: R,
+                      body: CalibrationRequest | None = None) -> Accepted:
+        body = body or CalibrationRequest()
         request.state.audit = body.model_dump()
         if body.dry_run and body.apply == "auto":
             raise InvalidError("apply: 'auto' contradicts dry_run: true", field="apply")

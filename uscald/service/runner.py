@@ -489,17 +489,22 @@ class Runner:
         using them, the pulser answers and the digitizer acknowledges a gate. During a
         run, its own traffic exercises them; the controller's status is asked anyway."""
         d = self.devices
+        where = d.controller.where
         try:
             async with asyncio.timeout(timeout_s):
                 await d.controller.get_status()
                 async with self._idle_devices:
                     if self.active is None:
+                        where = d.pulser.where
                         await d.pulser.query("WT")
+                        where = d.digitizer.where
                         await d.digitizer.configure_gate(
                             GateConfig(20_000.0, 190_000.0, 10.0, 1))
             ok, problem = True, None
-        except (DeviceError, OSError, TimeoutError) as exc:
-            ok, problem = False, str(exc) or type(exc).__name__
+        except TimeoutError:
+            ok, problem = False, f"{where}: no answer within {timeout_s:g} s"
+        except (DeviceError, OSError) as exc:
+            ok, problem = False, str(exc) or f"{where}: {type(exc).__name__}"
         if ok != self.links_ok:
             (log.info if ok else log.error)("device links %s%s", "alive" if ok else "DOWN",
                                             "" if ok else f": {problem}")
