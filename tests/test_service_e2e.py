@@ -111,7 +111,7 @@ def events(base: str, run_id: str, until: Any = None, timeout: float = 120.0
     return out
 
 
-def calibrate_apply_rollback(base: str, full: bool) -> None:
+def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     """The must-show sequence: trigger, follow to success, apply, read back, roll back."""
     c = httpx.Client(base_url=base + API, headers=AUTH, timeout=30.0)
     before = c.get("/offsets").json()
@@ -164,6 +164,12 @@ def calibrate_apply_rollback(base: str, full: bool) -> None:
     kinds = [(w["kind"], w["ok"]) for w in back["writes"]]
     assert kinds[-2:] == [("apply", True), ("rollback", True)]
     assert c.post("/offsets/rollback", json={"version": 999}).status_code == 422
+    # any recorded earlier version: the applied one again
+    r = c.post("/offsets/rollback", json={"version": after["version"]})
+    assert r.status_code == 200, r.text
+    again = r.json()
+    assert again["values_deg"] == after["values_deg"] and again["version"] == back["version"] + 1
+    return again  # type: ignore[no-any-return]
 
 
 def test_embedded_config_full_run_apply_rollback(tmp_path: Path, daemons: list[Daemon]) -> None:
@@ -241,7 +247,7 @@ def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daem
     d = Daemon(cfg, port)
     daemons.append(d)
     d.wait_ready()
-    calibrate_apply_rollback(d.base, full=False)
+    last = calibrate_apply_rollback(d.base, full=False)
     # the external sim's controller holds what the daemon wrote last (the rollback); it
     # serves one client per port: the daemon holds it, so stop the daemon first
     assert d.stop() == 0
@@ -251,7 +257,8 @@ def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daem
         capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     corr = json.loads(out.stdout)
-    assert corr["version"] == 2 and corr["correction_deg"] == [0.0] * 6
+    assert corr["version"] == last["version"] == 3
+    assert corr["correction_deg"] == last["values_deg"] != [0.0] * 6
 
 
 def test_watchdog_pings_stop_when_the_device_links_die(tmp_path: Path, daemons: list[Daemon],
