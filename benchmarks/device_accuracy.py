@@ -21,26 +21,15 @@ Usage: python benchmarks/device_accuracy.py [--seeds N] [--no-paper] [--noise re
 from __future__ import annotations
 
 import argparse
-import csv
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from paper_protocol import paper_table  # one reader of the paper's tables
 
 from uscald.config import load_cell, load_robot
 from uscald.demo import DemoRequest, run_demo
 from uscald.sim.paper import PAPER_OFFSETS_DEG
-
-REF = Path(__file__).resolve().parents[2] / "shared" / "reference"
-
-
-def paper_table(name: str) -> dict[float, list[float]]:
-    p = REF / name
-    if not p.exists():
-        return {}
-    with p.open() as fh:
-        return {float(r[0]): [float(v) for v in r[1:]] for r in list(csv.reader(fh))[1:]}
 
 
 def tool_deviation(out: dict[str, Any], offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
