@@ -129,7 +129,8 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
         extra.update(calibration_pose_deg=calib.tolist())
         searches = twin.searches
 
-    say("verifying at 20 poses on a plane 30 mm above the top face")
+    if req.method != "exact":  # the run through the devices reports its own verification
+        say("verifying at 20 poses on a plane 30 mm above the top face")
     plan = verification_plan(robot, mount, block, np.array(cell.verification_reference_deg))
     before = _deviation(twin, plan.targets_mm, commanded(robot, plan, np.zeros(6)), mount)
     after = _deviation(twin, plan.targets_mm, commanded(robot, plan, result.offsets_deg), mount)
