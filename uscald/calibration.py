@@ -137,7 +137,10 @@ class Check:
     name: str
     value: float
     limit: float
-    passed: bool
+
+    @property
+    def passed(self) -> bool:
+        return bool(math.isfinite(self.value) and self.value <= self.limit)
 
     def describe(self) -> str:
         return f"{self.name} {self.value:.4g} {'<=' if self.passed else '>'} {self.limit:.4g}"
@@ -389,20 +392,18 @@ class _Run:
         new = np.array(before.values_deg) + result.offsets_deg
         checks = [
             Check("residual RMS of the angles (deg)",
-                  float(np.sqrt(np.mean(res[:, :2] ** 2))), c.max_residual_rms_deg, True),
+                  float(np.sqrt(np.mean(res[:, :2] ** 2))), c.max_residual_rms_deg),
             Check("residual RMS of the water paths (mm)",
-                  float(np.sqrt(np.mean(res[:, 2] ** 2))), c.max_residual_rms_mm, True),
-            Check("variance factor", result.variance_factor, c.max_variance_factor, True),
-            Check("condition number", result.condition_number, c.max_condition_number, True),
+                  float(np.sqrt(np.mean(res[:, 2] ** 2))), c.max_residual_rms_mm),
+            Check("variance factor", result.variance_factor, c.max_variance_factor),
+            Check("condition number", result.condition_number, c.max_condition_number),
         ]
         for j, name in enumerate(JOINT_NAMES):
             checks.append(Check(f"{name} offset sigma (deg)", float(result.offset_sigma_deg[j]),
-                                c.max_offset_sigma_deg, True))
+                                c.max_offset_sigma_deg))
         for j, name in enumerate(JOINT_NAMES):
             checks.append(Check(f"{name} new correction (deg)", float(abs(new[j])),
-                                c.max_correction_deg, True))
-        checks = [replace(k, passed=bool(np.isfinite(k.value) and k.value <= k.limit))
-                  for k in checks]
+                                c.max_correction_deg))
         failed = [k for k in checks if not k.passed]
         if failed:
             raise CalibrationFailedError(
@@ -437,10 +438,9 @@ class _Run:
         assert self.search is not None
         k = top_face(self.block)
         nk = self.block.face_normals[k]
-        ck = result.parameter(f"face_{k}_offset").value if any(
-            p.name == f"face_{k}_offset" for p in result.parameters) else float(
-            self.block.face_offsets_mm[k])
-        scale = next((p.value for p in result.parameters if p.name == "sound_speed_scale"), 1.0)
+        values = {p.name: p.value for p in result.parameters}
+        ck = values.get(f"face_{k}_offset", float(self.block.face_offsets_mm[k]))
+        scale = values.get("sound_speed_scale", 1.0)
         heights = np.empty(n)
         ratios = np.empty(n)
         ref = self.search.reference_amplitude_pct or self.cell.pulser.expected_echo_pct
