@@ -182,7 +182,7 @@ def test_a_silent_pulser_fails_the_preflight(robot, cell, seed: int) -> None:  #
 @pytest.mark.parametrize("seed", SEEDS)
 def test_a_controller_lost_mid_run_fails_that_step(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
     def cut(emu: EmulatedCell, devices: CellDevices, m: MeasuredObservation) -> None:
-        if m.index == 4 + seed:
+        if m.index == 4 + seed % 5:  # inside the coarse round (observations 3-11)
             asyncio.get_running_loop().create_task(emu.controller.close())
 
     _failing(robot, cell, seed, Phase.COARSE, "controller", during=cut)
@@ -191,7 +191,7 @@ def test_a_controller_lost_mid_run_fails_that_step(robot, cell, seed: int) -> No
 @pytest.mark.parametrize("seed", SEEDS)
 def test_a_digitizer_lost_mid_run_fails_and_the_arm_is_stopped(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
     def cut(emu: EmulatedCell, devices: CellDevices, m: MeasuredObservation) -> None:
-        if m.index == 2 + seed:
+        if m.index == 2 + seed % 6:  # the last taught face or inside the coarse round
             assert emu.digitizer is not None
             asyncio.get_running_loop().create_task(emu.digitizer.close())
 
