@@ -15,6 +15,10 @@ encoder resolution, the echo's noise); the run never sees it. Scored against it:
 Truth and fit share the robot's D-H model (the emulated arm is the nominal one): the
 figures are those of the zero alone; model errors in the truth are issue 8's work.
 
+The `1st-ord` column is the paper's first-order idea on the same observations: one
+linear step of the measurement model about the nominal zero
+(identification.first_order.taylor_step_offsets), its largest joint error.
+
 Usage: python benchmarks/device_accuracy.py [--seeds N] [--no-paper] [--noise realistic|none]
 """
 
@@ -61,14 +65,14 @@ def line(tag: str, out: dict[str, Any]) -> str:
             f"{out['moves']:5d} {out['moves_per_observation']['median']:5.1f} "
             f"{out['moves_per_observation']['median_refine_only']:5.1f} "
             f"{out['search_error_deg']['max']:7.4f} {out['robot_time_s']:7.1f} "
-            f"{out['wall_time_s']:6.1f}")
+            f"{out['wall_time_s']:6.1f} {out['first_order']['max_abs_error_deg']:8.4f}")
 
 
 HEAD = (f"{'run':>7} {'max|err|':>9} {'max sig':>8} {'2sig':>5} {'before':>8} {'after':>8} "
         f"{'height':>8} {'obs':>4} {'moves':>5} {'med':>5} {'medR':>5} {'inc max':>7} "
-        f"{'robot s':>7} {'wall s':>6}\n"
+        f"{'robot s':>7} {'wall s':>6} {'1st-ord':>8}\n"
         f"{'':>7} {'deg':>9} {'deg':>8} {'':>5} {'mm':>8} {'mm':>8} {'mm':>8} {'':>4} "
-        f"{'':>5} {'/obs':>5} {'/obs':>5} {'deg':>7}")
+        f"{'':>5} {'/obs':>5} {'/obs':>5} {'deg':>7} {'':>7} {'':>6} {'deg':>8}")
 
 
 def summary(name: str, runs: list[dict[str, Any]]) -> None:
@@ -86,6 +90,9 @@ def summary(name: str, runs: list[dict[str, Any]]) -> None:
     within = float(np.mean(np.abs(err) <= 2 * sig))
     print(f"\n{name}: {len(runs)} runs")
     print(f"  max joint error              {np.abs(err).max():.5f} deg   (requirement <= 0.01)")
+    fo = np.array([r["first_order"]["offset_error_deg"] for r in runs])
+    print(f"  first-order step beside it   max {np.abs(fo).max():.4f} deg, median of runs "
+          f"{np.median(np.abs(fo).max(axis=1)):.4f} deg (the paper's Taylor step, same data)")
     print(f"  max deviation, 20 poses      {after.max():.4f} mm    (requirement <= 0.1; "
           "3-D, real tool point, from the truth)")
     print(f"  max measured height error    {height.max():.4f} mm    (through the devices)")

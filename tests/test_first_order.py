@@ -53,3 +53,29 @@ def test_first_order_refuses_other_structures(robot, setup) -> None:  # type: ig
     m = paper_measurements(twin, PAPER_POSE_DEG, placement.wrist_deg, step_deg=0.5)
     with pytest.raises(IdentificationError, match="derived for the D-H structure"):
         first_order_offsets(other, m)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_one_taylor_step_errs_to_second_order(robot, block, mount, cell, seed) -> None:  # type: ignore[no-untyped-def]
+    """The paper's first-order step on uscald's own observations: exact to first order,
+    so its error shrinks with the square of the offsets (a tenth of the offsets, a
+    hundredth of the error), while the iterated exact fit recovers them all."""
+    from conftest import make_twin, teach_poses
+
+    from uscald.identification.first_order import taylor_step_offsets
+    from uscald.identification.model import IdentificationOptions
+    from uscald.procedure import calibrate
+
+    direction = np.random.default_rng(seed).uniform(-1.0, 1.0, 6)
+    errs = []
+    for scale in (5.0, 0.5):
+        offsets = scale * direction
+        twin = make_twin(robot, block, mount, seed, "none", "none", offsets_deg=offsets)
+        report = calibrate(robot, mount, block, teach_poses(cell), twin)
+        assert np.max(np.abs(report.result.offsets_deg - offsets)) < 1e-6
+        step = taylor_step_offsets(robot, mount, block, report.observations,
+                                   IdentificationOptions())
+        errs.append(float(np.max(np.abs(step - offsets))))
+    big, small = errs
+    assert big > 0.01  # the linearisation error is real at 5 deg ...
+    assert 30.0 < big / small < 300.0  # ... and second order: about 100 for 10x

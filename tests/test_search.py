@@ -14,7 +14,7 @@ from uscald.calibration import DeviceEndpoints, close_devices, open_devices
 from uscald.config import CellConfig
 from uscald.identification.sequential import Prior, predict_normal_incidence, provisional_zero
 from uscald.kinematics import RobotModel
-from uscald.search import EchoSearch, SearchSettings, hex_rings
+from uscald.search import EchoSearch, SearchSettings, conditional_water_path, hex_rings
 from uscald.sim.cell import EmulatedCell
 from uscald.sim.echo import echo_geometry
 
@@ -135,3 +135,47 @@ async def test_a_side_lobe_start_ends_in_the_main_lobe(robot, cell, seed: int) -
         assert 0.85 < start < 1.5
         await search.find_peak(2, side, exact.offsets_deg)
         assert true_incidence_deg(emu)[1] < 0.01
+
+
+def test_where_the_echo_is_says_how_far_the_face_is(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The first face, no observation yet: zero errors drawn in the cell's +-5 deg put
+    normal incidence at some tilt and the face at some water path. Conditioned on the
+    tilt, the water path is known to well under half its marginal sigma, and the truth
+    lies within the 2.2 sigma the acquisition's windows cover (the linearisation holds
+    out to 10 deg of tilt)."""
+    from scipy.optimize import fsolve
+
+    mount, block = cell.transducer.to_mount(), cell.block.to_block()
+    z = provisional_zero(robot, mount, block, [], prior=Prior(offset_deg=5 / math.sqrt(3)))
+    search = EchoSearch(robot, mount, block, None, None, None,  # type: ignore[arg-type]
+                        settings=SearchSettings(), water_temperature_c=20.0, gain_db=20.0,
+                        prf_hz=1000.0)
+    rng = np.random.default_rng(5)
+    for t in cell.teach:
+        pred = predict_normal_incidence(robot, mount, block, z, np.array(t.joints_deg), t.face)
+        assert pred is not None
+        n = block.face_normals[t.face]
+        t1, t2 = block.tangents(t.face)
+        c = float(block.face_offsets_mm[t.face])
+        inside, drawn = 0, 0
+        for _ in range(60):
+            off = np.radians(rng.uniform(-5.0, 5.0, 6))
+
+            def true_beam(w: np.ndarray, off: np.ndarray = off) -> tuple[np.ndarray, np.ndarray]:
+                q, _ = search.tilt_targets(pred, z.offsets_deg, np.array([w]))
+                F = robot.flange(np.radians(q[0]) + off)
+                return F[:3, :3] @ mount.beam, F[:3, 3] + F[:3, :3] @ mount.face_mm
+
+            w, _, ier, _ = fsolve(lambda w: [t1 @ true_beam(w)[0], t2 @ true_beam(w)[0]],
+                                  np.zeros(2), full_output=True)
+            if ier != 1 or np.hypot(*w) > 10.0:
+                continue
+            drawn += 1
+            L_true = float(n @ true_beam(w)[1]) - c
+            cond = conditional_water_path(block, pred, np.array([w]))
+            assert cond is not None
+            mean, sigma = cond
+            inside += abs(L_true - mean[0]) <= 2.2 * sigma
+        assert sigma < 0.6 * pred.water_path_sigma_mm, (sigma, pred.water_path_sigma_mm)
+        assert drawn >= 40
+        assert inside >= 0.95 * drawn, (t.face, inside, drawn)

@@ -55,6 +55,7 @@ from uscald.devices.pulser import PulserReceiver
 from uscald.errors import DeviceError, NoEchoError, UscaldError
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.exact import identify
+from uscald.identification.first_order import taylor_step_offsets
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import (
     JOINT_NAMES,
@@ -169,6 +170,9 @@ class CalibrationRun:
     weights: IdentificationOptions  # with the sigmas estimated from the residuals
     missed: int = 0
     notes: list[str] = field(default_factory=list)
+    # The paper's first-order step on the same observations, beside the exact result
+    # (identification.first_order.taylor_step_offsets); for comparison, never applied.
+    first_order_offsets_deg: Array | None = None
 
     @property
     def observations(self) -> list[Observation]:
@@ -199,6 +203,9 @@ class _Run:
         self.correction_before: Correction | None = None
         self.weights: IdentificationOptions = options.identification
         self.notes: list[str] = []
+
+    def observations(self) -> list[Observation]:
+        return [p.observation() for p in self.peaks]
 
     # ---------------------------------------------------------- reporting
     def progress(self, message: str, fraction_of_phase: float = 0.0) -> None:
@@ -296,8 +303,7 @@ class _Run:
                     "cell config and the taught poses")
 
     def zero(self) -> ProvisionalZero:
-        return provisional_zero(self.robot, self.mount, self.block,
-                                [p.observation() for p in self.peaks],
+        return provisional_zero(self.robot, self.mount, self.block, self.observations(),
                                 self.opt.identification, self.prior)
 
     async def measure(self, q_deg: Array, face: int, *, required: bool,
@@ -379,7 +385,7 @@ class _Run:
             # the search's precision and the arm's repeatability, not assumed ones.
             result, self.weights = await asyncio.to_thread(
                 identify_weighted, self.robot, self.mount, self.block,
-                [p.observation() for p in self.peaks], self.opt.identification)
+                self.observations(), self.opt.identification)
             return result
         except IdentificationError as exc:
             raise CalibrationFailedError(Phase.SOLVE, str(exc)) from None
@@ -492,6 +498,8 @@ async def run_calibration(
         await run.round(Phase.FINE, replace(opt.fine, seed=opt.seed + 1), taught, coarse_obs,
                         coarse)
         result = await run.solve()
+        first_order = await asyncio.to_thread(
+            taylor_step_offsets, robot, run.mount, run.block, run.observations(), run.weights)
         checks = run.validate(result, before)
         if not opt.dry_run:
             written = await run.apply(result, before)
@@ -521,7 +529,7 @@ async def run_calibration(
     if run.missed:
         run.notes.append(f"{run.missed} planned poses found no echo and were skipped")
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
-                          verification, temp, run.weights, run.missed, run.notes)
+                          verification, temp, run.weights, run.missed, run.notes, first_order)
 
 
 async def _restore(controller: StaubliController, run: _Run) -> None:

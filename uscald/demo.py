@@ -107,6 +107,7 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
                         else list(run.correction_written.values_deg)},
             checks=[{"name": k.name, "value": k.value, "limit": k.limit, "passed": k.passed}
                     for k in run.checks],
+            first_order=_first_order(run, truth),
             measured_verification=None if ver is None else {
                 "measured": ver.measured,
                 "max_abs_height_error_mm": ver.max_abs_height_error_mm,
@@ -195,6 +196,16 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
                           emu.controller.modelled_motion_s + pulses / prf)
     finally:
         await emu.close()
+
+
+def _first_order(run: CalibrationRun, truth: HiddenTruth) -> dict[str, Any] | None:
+    """The paper's one Taylor step on the run's own observations, scored beside the
+    exact result (the JSON's `offset_error_deg`)."""
+    if run.first_order_offsets_deg is None:
+        return None
+    err = run.first_order_offsets_deg - truth.offsets_deg
+    return {"estimated_offsets_deg": _floats(run.first_order_offsets_deg),
+            "offset_error_deg": _floats(err), "max_abs_error_deg": float(np.abs(err).max())}
 
 
 def _reteach(robot: RobotModel, cell: CellConfig, emu: EmulatedCell, seed: int) -> CellConfig:

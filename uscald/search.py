@@ -299,31 +299,36 @@ class EchoSearch:
     def _reachable(self, centre: Prediction, zero_deg: Array, tilt: Tilt) -> bool:
         return bool(self.tilt_targets(centre, zero_deg, np.array([tilt]))[1][0])
 
-    def tilt_targets(self, centre: Prediction, zero_deg: Array,
-                     tilts_deg: Array) -> tuple[Array, np.ndarray]:
+    def tilt_targets(self, centre: Prediction, zero_deg: Array, tilts_deg: Array,
+                     back_mm: Array | None = None) -> tuple[Array, np.ndarray]:
         """Encoder targets that turn the tool by tilts (k, 2) deg about the face centre,
-        about two axes normal to the predicted beam; and which of them are reachable."""
+        about two axes normal to the predicted beam, the tool first moved back along the
+        beam by `back_mm` (k,) where given; and which of them are reachable."""
         u = centre.beam
-        t1, _ = self.block.tangents(_face_of(self.block, u))
-        e1 = unit(t1 - (t1 @ u) * u)
-        e2 = np.cross(u, e1)
+        e1, e2 = tilt_axes(self.block, u)
         dq = np.radians(zero_deg)
         q0 = np.radians(centre.joints_deg) + dq
         F0 = self.robot.flange(q0)
-        p = centre.face_point_mm
         tilts = np.radians(np.atleast_2d(tilts_deg))
-        T = np.repeat(F0[None], len(tilts), axis=0)
+        back = np.zeros(len(tilts)) if back_mm is None else np.asarray(back_mm, dtype=float)
+        p = centre.face_point_mm[None, :] - back[:, None] * u  # the face centre, moved back
+        k = len(tilts)
         R = rotvec_to_matrix(tilts[:, :1] * e1 + tilts[:, 1:] * e2)
-        T[:, :3, :3] = R @ F0[:3, :3]
-        T[:, :3, 3] = p + np.einsum("kij,j->ki", R, F0[:3, 3] - p)
-        q, ok = self.robot.inverse(T, np.repeat(q0[None], len(tilts), axis=0))
-        q_enc = np.degrees(q - dq)
+        # The tilted targets, and the untilted ones at the same standoffs to judge the
+        # wrist's turn against: one batch of inverse kinematics.
+        T = np.repeat(F0[None], 2 * k, axis=0)
+        T[:k, :3, :3] = R @ F0[:3, :3]
+        T[:k, :3, 3] = p + np.einsum("kij,kj->ki", R, F0[:3, 3] - back[:, None] * u - p)
+        T[k:, :3, 3] = F0[:3, 3] - back[:, None] * u
+        q, ok = self.robot.inverse(T, np.repeat(q0[None], 2 * k, axis=0))
+        q_all = np.degrees(q - dq)
+        q_enc, q_ref = q_all[:k], q_all[k:]
         # Near the wrist singularity a small tilt takes large, opposite turns of J4 and J6,
         # which the real arm (its zero not yet known) would not follow as the model does:
         # such a target is refused, as one outside the limits is.
-        turn = np.max(np.abs(q_enc - centre.joints_deg), axis=1)
+        turn = np.max(np.abs(q_enc - q_ref), axis=1)
         sane = turn <= MAX_TURN_PER_TILT * np.degrees(np.linalg.norm(tilts, axis=1)) + 1.0
-        ok = ok & self.robot.within_limits(q_enc) & sane
+        ok = ok[:k] & ok[k:] & self.robot.within_limits(q_enc) & sane
         return q_enc, ok
 
     # ----------------------------------------------------------- the search
@@ -453,15 +458,18 @@ class EchoSearch:
     async def _locate(self, centre: Prediction, zero_deg: Array, cone_deg: float,
                       tried: list[str]) -> tuple[Prediction, Tilt, float] | None:
         """Where along the beam and in which direction the echo is: a shot at each
-        standoff's centre, then the cone in shells (inner third, middle, outer), each
-        shell at every standoff before the next, so that a face far along the beam does
-        not wait for a whole cone at the near standoff. The pose, tilt and water path of
-        the first echo, or None (and `tried` says where it looked)."""
+        standoff's centre, then the cone in shells (inner third, middle, outer). Each
+        point of the cone is looked at from the standoff whose water-path window covers
+        where the face must be if normal incidence lies there (the direction and the
+        distance errors come from one zero: `conditional_water_path`), from two when
+        one window is not enough, so that a far face costs no second pass over the cone.
+        The pose, tilt and water path of the first echo, or None (and `tried` says where
+        it looked)."""
         s = self.settings
         # Any echo within the transducer's range counts here; the refinement gates the
         # one found closely.
         await self.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
-        poses: list[Prediction] = []
+        backs: list[float] = []
         for back in self.standoffs(centre):
             at_pose = self.standoff(centre, zero_deg, back)
             if at_pose is None:
@@ -472,38 +480,64 @@ class EchoSearch:
             first = await self.shoot(s.refine_pulses)
             if first.has_echo:
                 return at_pose, (0.0, 0.0), first.water_path_mm(self.temperature_c)
-            poses.append(at_pose)
+            backs.append(back)
         pts = hex_rings(s.acquire_spacing_deg, cone_deg)[1:]
-        if not pts or not poses:
+        if not pts or not backs:
             return None
-        r = np.hypot(*np.array(pts).T)
-        edges = [0.0, cone_deg] if len(poses) == 1 else [0.0, cone_deg / 3,
+        P = np.array(pts)
+        r = np.hypot(*P.T)
+        edges = [0.0, cone_deg] if len(backs) == 1 else [0.0, cone_deg / 3,
                                                          2 * cone_deg / 3, cone_deg]
-        targets = [self.tilt_targets(p, zero_deg, np.array(pts)) for p in poses]
+        passes = self._passes(centre, P, backs)
+        targets = [(idx, bk, *self.tilt_targets(centre, zero_deg, P[idx], bk))
+                   for idx, bk in passes]
         await self._set_gain(min(self.gain_db + s.acquire_gain_boost_db, 60.0))
         try:
             for lo, hi in itertools.pairwise(edges):
-                shell = np.flatnonzero((r > lo) & (r <= hi))
-                for pose, (q, ok) in zip(poses, targets, strict=True):
-                    hit = await self._acquire(pts, q, ok, shell)
-                    if hit is not None:
-                        return pose, hit[0], hit[1]
+                for idx, bk, q, ok in targets:
+                    shell = np.flatnonzero((r[idx] > lo) & (r[idx] <= hi) & ok)
+                    hit = await self._acquire(q, shell)
+                    if hit is None:
+                        continue
+                    j, L = hit
+                    pose = self.standoff(centre, zero_deg, float(bk[j]))
+                    if pose is not None:
+                        return pose, pts[idx[j]], L
             return None
         finally:
             await self._set_gain(self.gain_db)
 
-    async def _acquire(self, pts: list[Tilt], q: Array, ok: np.ndarray,
-                       shell: np.ndarray) -> tuple[Tilt, float] | None:
-        """Step and shoot over the points `shell` of the cone (at the raised gain); the
-        first tilt with an echo and the water path it gave, or None."""
+    def _passes(self, centre: Prediction, P: Array,
+                backs: list[float]) -> list[tuple[np.ndarray, Array]]:
+        """Which cone points (indices) to look at from which standoff (mm back along the
+        beam, per point): without a joint covariance, every point from every standoff
+        window; with one, each point from the farthest standoff whose window reaches
+        the nearest face the conditional water path allows (2.2 sigma), and from the
+        next window too where one does not cover it. Never nearer nor farther than the
+        marginal standoffs go."""
+        everyone = np.arange(len(P))
+        cond = conditional_water_path(self.block, centre, P) if len(backs) > 1 else None
+        if cond is None:
+            return [(everyone, np.full(len(P), b)) for b in backs]
+        mean, sig = cond
+        m = self.mount
+        w_lo, w_hi = m.water_path_min_mm + 5.0, m.water_path_max_mm - 5.0
+        width = w_hi - w_lo
+        k = 2.2 * sig
+        first = w_lo - (mean - k)
+        windows = 1 + math.ceil(max(0.0, 2 * k - width) / (width - 10.0))
+        return [(everyone, np.clip(first - j * (width - 10.0), min(backs), max(backs)))
+                for j in range(windows)]
+
+    async def _acquire(self, q: Array, points: np.ndarray) -> tuple[int, float] | None:
+        """Step and shoot over the targets `q[points]` (at the raised gain); the first
+        index with an echo and the water path it gave, or None."""
         s = self.settings
-        for i in shell:
-            if not ok[i]:
-                continue
+        for i in points:
             await self.move(q[i])
             shot = await self.shoot(s.acquire_pulses)
             if shot.has_echo:
-                return pts[i], shot.water_path_mm(self.temperature_c)
+                return int(i), shot.water_path_mm(self.temperature_c)
         return None
 
     async def _climb(self, c: tuple[float, float], at: _At) -> tuple[float, float]:
@@ -579,6 +613,35 @@ class EchoSearch:
         if self.reference_echo is None:
             self.reference_echo = ReferenceEcho.from_ascan(samples, t0_ns * 1e-9, dt)
         return tof_from_ascan(samples, t0_ns * 1e-9, dt, self.reference_echo)
+
+
+def tilt_axes(block: CalibrationBlock, u: Array) -> tuple[Array, Array]:
+    """The search's two tilt axes normal to the beam `u`: the face's first tangent made
+    normal to the beam, and the beam cross it."""
+    t1, _ = block.tangents(_face_of(block, u))
+    e1 = unit(t1 - (t1 @ u) * u)
+    return e1, np.cross(u, e1)
+
+
+def conditional_water_path(block: CalibrationBlock, centre: Prediction,
+                           tilts_deg: Array) -> tuple[Array, float] | None:
+    """Where the face is if normal incidence lies at each tilt (k, 2) deg from `centre`:
+    the water path's mean (k,) and sigma (mm), conditioned on the beam's direction
+    error, from the prediction's joint covariance (both errors come from one zero: a
+    Gaussian's conditional, mean = L + C_Ld C_dd^-1 z_d). None without a covariance."""
+    C = centre.covariance
+    if C is None or np.linalg.cond(C[:2, :2]) > 1e12:
+        return None
+    u = centre.beam
+    e1, e2 = tilt_axes(block, u)
+    t1, t2 = block.tangents(_face_of(block, u))
+    # A tilt w (rad) turns the beam by w x u; normal incidence at w means the beam's
+    # error along the face's tangents is -M w.
+    M = np.array([[t @ np.cross(e, u) for e in (e1, e2)] for t in (t1, t2)])
+    zd = -np.radians(np.atleast_2d(tilts_deg)) @ M.T
+    K = np.linalg.solve(C[:2, :2], C[:2, 2])
+    mean: Array = centre.water_path_mm + zd @ K
+    return mean, math.sqrt(max(float(C[2, 2] - C[2, :2] @ K), 0.0))
 
 
 def _key(tilt: Tilt) -> Tilt:

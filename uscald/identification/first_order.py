@@ -38,7 +38,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uscald.identification.observations import CalibrationResult, IdentificationError
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.exact import build_model
+from uscald.identification.model import IdentificationOptions
+from uscald.identification.observations import (
+    CalibrationResult,
+    IdentificationError,
+    Observation,
+)
 from uscald.kinematics import Array, RobotModel
 
 _TABLE1_ALPHA_DEG = (-90.0, 0.0, 90.0, 90.0, 90.0, 0.0)
@@ -145,3 +152,27 @@ def first_order_offsets(robot: RobotModel, m: PaperMeasurements) -> CalibrationR
         n_observations=9,
         warnings=["first-order method: no uncertainty, no observability check (paper method)"],
     )
+
+
+def taylor_step_offsets(
+    robot: RobotModel,
+    mount: TransducerMount,
+    block: CalibrationBlock,
+    observations: list[Observation],
+    options: IdentificationOptions,
+) -> Array:
+    """The paper's first-order idea applied to uscald's own observations: the joint
+    offsets from one linear least-squares step of the measurement model about the
+    nominal zero (the first-order deviation model of eqs. 8-11: residual ~ J delta),
+    with the faces started on the data (MeasurementModel.initial_guess) and the same
+    weights as the exact fit. The exact method iterates this step to convergence; the
+    difference between the two is the linearisation error that the paper's Table 2
+    shows growing with the offsets (second order in them). Unlike `first_order_offsets`
+    it needs no posture R60, so it is measurable through the devices."""
+    model = build_model(robot, mount, block, observations, options)
+    x0 = model.initial_guess()
+    r, J = model.evaluate(x0)
+    assert J is not None
+    step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+    out: Array = _wrap_deg(np.degrees(x0[:6] + step[:6]))
+    return out

@@ -139,6 +139,10 @@ class Prediction:
     face_point_mm: Array  # transducer face centre (base frame)
     water_path_sigma_mm: float = 0.0  # 1 sigma, from the provisional zero's covariance
     direction_sigma_deg: float = 0.0  # 1 sigma of the beam's tilt, per tangent
+    # Joint covariance of the beam's components along the face's two tangents (rad) and
+    # the water path (mm) at normal incidence: the direction and the distance errors come
+    # from the same zero, so where the echo turns up says how far the face is.
+    covariance: Array | None = None
 
 
 def predict_normal_incidence(
@@ -175,11 +179,15 @@ def predict_normal_incidence(
     _, J = model.evaluate(zero.x)
     assert J is not None
     Jp = J / model.w[:, None]  # unwhitened: rad, rad, mm
-    var = np.einsum("ij,jk,ik->i", Jp, zero.covariance, Jp)
+    C = Jp @ zero.covariance @ Jp.T
+    C[2, :] /= scale  # the water-path row in mm of water path
+    C[:, 2] /= scale
+    var = np.diag(C)
     return Prediction(
         q_enc, L, u, p,
-        water_path_sigma_mm=float(np.sqrt(max(var[2], 0.0))) / scale,
+        water_path_sigma_mm=float(np.sqrt(max(var[2], 0.0))),
         direction_sigma_deg=float(np.degrees(np.sqrt(max(0.5 * (var[0] + var[1]), 0.0)))),
+        covariance=C,
     )
 
 
