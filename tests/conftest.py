@@ -1,7 +1,10 @@
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
+from service_daemon import Daemon
 
 from uscald.config import CellConfig, load_cell, load_robot
 from uscald.geometry import CalibrationBlock, TransducerMount
@@ -48,3 +51,13 @@ def make_twin(
 
 def teach_poses(cell: CellConfig) -> list[tuple[np.ndarray, int]]:
     return [(np.array(t.joints_deg), t.face) for t in cell.teach]
+
+
+@pytest.fixture
+def daemons() -> Iterator[list[Daemon]]:
+    """`uscald serve` subprocesses the test starts (tests/service_daemon.py), stopped
+    after it."""
+    started: list[Daemon] = []
+    yield started
+    for d in started:
+        d.stop()

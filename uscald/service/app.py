@@ -11,7 +11,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -24,7 +24,10 @@ from uscald.calibration import (
 )
 from uscald.config import load_cell, load_robot
 from uscald.errors import UscaldError
-from uscald.service.runner import ACTIVE, InvalidError, Runner, ServiceError
+from uscald.service.metrics import MeasureRequests, Metrics
+from uscald.service.page import render_page
+from uscald.service.report import offsets_history_svg, render_report
+from uscald.service.runner import ACTIVE, DEVICES, InvalidError, Runner, ServiceError
 from uscald.service.settings import ServiceSettings
 from uscald.service.store import Store
 
@@ -87,6 +90,21 @@ class CorrectionOut(BaseModel):
     writes: list[dict[str, Any]]
 
 
+class DeviceOut(BaseModel):
+    name: str
+    up: bool | None = Field(description="the last link check's word; None: not checked yet")
+    where: str
+    reports: dict[str, Any] = Field(description="what the device said at that check")
+
+
+class DevicesOut(BaseModel):
+    devices: list[DeviceOut]
+    links_ok: bool | None
+    links_checked_at: float | None
+    links_ok_at: float | None
+    links_problem: str | None
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded", "starting"]
     version: str
@@ -102,6 +120,11 @@ def _run_out(row: dict[str, Any]) -> RunOut:
 
 def _error(status: int, message: str, **context: Any) -> JSONResponse:
     return JSONResponse({"message": message, **context}, status_code=status)
+
+
+# The report loads nothing and runs nothing: its own policy says so to the browser.
+REPORT_CSP = ("default-src 'none'; style-src 'unsafe-inline'; img-src data:; "
+              "base-uri 'none'; form-action 'none'")
 
 
 def _sse(event: str, data: Any) -> str:
@@ -173,6 +196,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             c = await runner.read_correction()
             log.info("devices answer; the controller holds correction version %d %s",
                      c.version, list(c.values_deg))
+            runner.ended["interrupted"] += len(cut)
             app.state.runner = runner
         except (UscaldError, ServiceError, ValueError, OSError) as exc:
             app.state.startup_error = str(exc)
@@ -210,6 +234,13 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return _error(422, msg, errors=errors)
 
     app.add_middleware(_Audit, app_of=app)
+    metrics = Metrics(lambda: app.state.runner)
+    app.state.metrics = metrics
+    app.add_middleware(MeasureRequests, metrics=metrics)
+    # one figure rendered at a time: a burst of report requests queues, it does not
+    # take both cores from the device links and the solver
+    renders = asyncio.Semaphore(1)
+    history_cache: dict[str, Any] = {"key": None, "svg": ""}
 
     def authorized(request: Request) -> str:
         client = request.client.host if request.client else "?"
@@ -352,7 +383,69 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         await runner.rollback(body.version, who, body.why or "rollback through the API")
         return await offsets(who, runner)
 
+    @api.get("/devices", response_model=DevicesOut)
+    async def devices(who: Who, runner: R) -> DevicesOut:
+        """What the last link check saw (the watchdog's, every few seconds): no device
+        is asked on a caller's behalf."""
+        d = runner.devices
+        where = {"controller": d.controller.where, "pulser": d.pulser.where,
+                 "digitizer": d.digitizer.where}
+        return DevicesOut(
+            devices=[DeviceOut(name=k, up=runner.device_up[k], where=where[k],
+                               reports=runner.device_report[k]) for k in DEVICES],
+            links_ok=runner.links_ok, links_checked_at=runner.links_checked_at,
+            links_ok_at=runner.links_ok_at, links_problem=runner.links_problem)
+
+    @api.get("/calibrations/{run_id}/report", response_class=HTMLResponse,
+             responses={200: {"content": {"text/html": {}},
+                              "description": "the run's self-contained HTML report"},
+                        404: {"description": "no such run"}})
+    async def report(run_id: str, who: Who, runner: R) -> Response:
+        row = await runner.get(run_id)
+        obs = await runner.store.observations(run_id)
+        try:
+            async with renders:
+                page = await asyncio.to_thread(render_report, row, obs)
+        except Exception as exc:
+            log.exception("report of run %s failed", run_id)
+            return _error(500, f"report of run {run_id}: internal error: "
+                          f"{type(exc).__name__}: {exc}", run_id=run_id)
+        return HTMLResponse(page, headers={
+            "Content-Security-Policy": REPORT_CSP,
+            "Content-Disposition": f'inline; filename="uscald-run-{row["id"]}.html"'})
+
+    @api.get("/offsets/history.svg", response_class=Response,
+             responses={200: {"content": {"image/svg+xml": {}},
+                              "description": "each succeeded run's offsets over time, and "
+                              "the controller's correction by version"}})
+    async def offsets_history(who: Who, runner: R) -> Response:
+        rows = await runner.store.list_runs(200)
+        seen = await runner.store.corrections()
+        # drawn again only when a run ended or a version was seen since
+        key = json.dumps([[r["id"], r["state"]] for r in rows] + [s["version"] for s in seen])
+        if history_cache["key"] != key:
+            async with renders:
+                history_cache["svg"] = await asyncio.to_thread(offsets_history_svg, rows, seen)
+            history_cache["key"] = key
+        return Response(history_cache["svg"], media_type="image/svg+xml",
+                        headers={"Cache-Control": "no-store"})
+
     app.include_router(api)
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def status_page() -> HTMLResponse:
+        # open: the shell holds no data and no token (uscald.service.page)
+        page, csp = render_page()
+        return HTMLResponse(page, headers={"Content-Security-Policy": csp,
+                                           "Cache-Control": "no-store",
+                                           "X-Content-Type-Options": "nosniff"})
+
+    @app.get("/metrics", response_class=Response,
+             responses={200: {"content": {"text/plain": {}},
+                              "description": "Prometheus text exposition"}})
+    async def prometheus() -> Response:
+        """Open, like /health: read-only figures, no secret (docs/deploy.md)."""
+        return Response(metrics.exposition(), media_type=metrics.content_type)
 
     @app.exception_handler(_UnauthorizedError)
     async def _unauth(_r: Request, exc: _UnauthorizedError) -> JSONResponse:

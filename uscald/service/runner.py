@@ -11,6 +11,7 @@ compare, record; on any mismatch the previous version is restored and the apply 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import contextvars
 import dataclasses
@@ -34,14 +35,16 @@ from uscald.calibration import (
     run_calibration,
 )
 from uscald.config import CellConfig
-from uscald.devices.controller import Correction
+from uscald.devices.controller import Correction, zero_adjustment_lines
 from uscald.errors import DeviceError, RobotRejectedError
 from uscald.identification.observations import JOINT_NAMES
 from uscald.kinematics import RobotModel
 from uscald.procedure import FINE
 from uscald.protocols.digitizer_can import GateConfig
+from uscald.protocols.simple_message import checksum
 from uscald.service.settings import ServiceSettings
 from uscald.service.store import Store
+from uscald.verification import top_face, verification_plan
 
 log = logging.getLogger("uscald.service.runner")
 
@@ -59,6 +62,7 @@ class RunState(StrEnum):
 
 
 ACTIVE = (RunState.QUEUED, RunState.RUNNING)
+DEVICES = ("controller", "pulser", "digitizer")
 
 
 class ServiceError(Exception):
@@ -123,16 +127,43 @@ def _floats(a: Any) -> list[float]:
     return [float(v) for v in np.asarray(a, dtype=float)]
 
 
+def _number(text: str) -> float | str:
+    try:
+        return float(text)
+    except ValueError:
+        return text  # shown as the device said it
+
+
 def _correction(c: Correction) -> dict[str, Any]:
     return {"version": c.version, "values_deg": list(c.values_deg),
             "checksum": c.checksum & 0xFFFFFFFF, "persisted_version": c.persisted_version}
 
 
-def summarize(run: CalibrationRun) -> dict[str, Any]:
+def verification_points(robot: RobotModel, cell: CellConfig, offsets_deg: Any,
+                        height_error_mm: Any) -> dict[str, Any]:
+    """The verification poses as the report's 3-D figure needs them (the paper's Fig. 6):
+    each target, the tool point's deviation before the correction as this run's offsets
+    say (where the arm really went with the old zero: true = reading + offset), and the
+    deviation after it along the top face's normal (measured, or 2 sigma predicted)."""
+    mount = cell.transducer.to_mount()
+    block = cell.block.to_block()
+    plan = verification_plan(robot, mount, block, np.array(cell.verification_reference_deg))
+    F = robot.flange(np.radians(plan.joints_deg + np.asarray(offsets_deg)))
+    went = F[..., :3, 3] + F[..., :3, :3] @ mount.face_mm
+    normal = block.face_normals[top_face(block)]
+    return {"targets_mm": [_floats(t) for t in plan.targets_mm],
+            "before_mm": [_floats(d) for d in went - plan.targets_mm],
+            "after_mm": [_floats(h * normal) for h in np.asarray(height_error_mm)],
+            "normal": _floats(normal)}
+
+
+def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[str, Any]:
+    """The run's result as stored (runs.result) and served: everything the report draws."""
     r = run.result
     res = r.residuals
     ver = run.verification
     before = run.correction_before
+    new = np.array(before.values_deg) + r.offsets_deg
     return {
         "offsets_deg": dict(zip(JOINT_NAMES, _floats(r.offsets_deg), strict=True)),
         "offset_sigma_deg": dict(zip(JOINT_NAMES, _floats(r.offset_sigma_deg), strict=True)),
@@ -146,13 +177,33 @@ def summarize(run: CalibrationRun) -> dict[str, Any]:
         },
         "variance_factor": float(r.variance_factor),
         "condition_number": float(r.condition_number),
+        "parameters": [{"name": p.name, "value": p.value, "sigma": p.sigma, "unit": p.unit}
+                       for p in r.parameters],
+        "observability": {
+            "condition_number": float(r.condition_number),
+            "prior_condition_number": float(r.prior_condition_number),
+            "singular_values": _floats(r.singular_values),
+            "correlations": [[a, b, float(c)] for a, b, c in r.correlations],
+            "weak": [w for w in r.warnings if w.startswith("weakly observed")],
+            "degrees_of_freedom": r.degrees_of_freedom,
+            "iterations": r.iterations,
+        },
         "checks": [{"name": k.name, "value": k.value, "limit": k.limit, "passed": k.passed}
                    for k in run.checks],
         "verification": None if ver is None else {
             "measured": ver.measured, "points": ver.points,
-            "max_abs_height_error_mm": ver.max_abs_height_error_mm, "passed": ver.passed},
+            "max_abs_height_error_mm": ver.max_abs_height_error_mm, "passed": ver.passed,
+            "limit_mm": cell.checks.max_verification_height_mm,
+            "height_error_mm": _floats(ver.height_error_mm),
+            "amplitude_ratio": _floats(ver.amplitude_ratio),
+            **verification_points(robot, cell, r.offsets_deg, ver.height_error_mm)},
         "correction_before": _correction(before),
-        "proposed_correction_deg": _floats(np.array(before.values_deg) + r.offsets_deg),
+        "proposed_correction_deg": _floats(new),
+        # what the controller's own zero adjustment takes for the correction to live in
+        # the arm's calibration instead of the VAL3 application (devices.controller)
+        "zero_adjustment": zero_adjustment_lines(
+            Correction(before.version + 1, checksum(tuple(float(v) for v in new)),
+                       before.persisted_version, tuple(float(v) for v in new))),
         "water_temperature_c": run.water_temperature_c,
         "robot_time_s": run.budget.robot_time_s,
         "warnings": list(r.warnings),
@@ -176,6 +227,14 @@ class Runner:
         self.links_ok: bool | None = None
         self.links_checked_at: float | None = None
         self.links_problem: str | None = None
+        # for /metrics and the status page: the last check's word per device, and what
+        # the devices last reported (no device is asked on a page's or a scrape's behalf)
+        self.links_ok_at: float | None = None
+        self.device_up: dict[str, bool | None] = dict.fromkeys(DEVICES)
+        self.device_report: dict[str, dict[str, Any]] = {k: {} for k in DEVICES}
+        self.last_correction: Correction | None = None
+        self.ended: collections.Counter[str] = collections.Counter()  # this process's runs
+        self.last_ended_at: dict[str, float] = {}
 
     # ------------------------------------------------------------ runs
     def run_options(self, dry_run: bool) -> RunOptions:
@@ -215,7 +274,10 @@ class Runner:
                    "joints_deg": _floats(p.joints_deg), "water_path_mm": p.water_path_mm,
                    "water_path_sigma_mm": p.water_path_sigma_mm,
                    "amplitude_pct": p.amplitude_pct, "precision_deg": p.precision_deg,
-                   "moves": p.moves, "pulses": p.pulses, "taken_at": time.time()}
+                   "moves": p.moves, "pulses": p.pulses, "taken_at": time.time(),
+                   "acquired": p.acquired,
+                   "offset_from_prediction_deg": p.offset_from_prediction_deg,
+                   "amplitude_map": [list(t) for t in p.amplitude_map]}
             fut = self.store.submit(self.store.add_observation, run.id, obs)
 
             def stored(f: Any) -> None:
@@ -275,7 +337,7 @@ class Runner:
                 fields["failure"] = f"internal error: {type(exc).__name__}: {exc}"
                 log.exception("calibration failed with an internal error")
             else:
-                summary = summarize(result)
+                summary = await asyncio.to_thread(summarize, result, self.robot, self.cell)
                 fields["result"] = summary
                 ver = result.verification
                 if ver is not None and not ver.passed:
@@ -298,6 +360,9 @@ class Runner:
         finally:
             if self.active is run:
                 self.active = None
+            if run.state not in ACTIVE:
+                self.ended[run.state.value] += 1
+                self.last_ended_at[run.state.value] = time.time()
             for q in run.subscribers:
                 q.put_nowait(None)
 
@@ -352,6 +417,7 @@ class Runner:
             c = await self.devices.controller.read_correction()
         except DeviceError as exc:
             raise DeviceUnavailableError(f"controller: {exc}") from None
+        self.last_correction = c
         await self.store.saw_correction(c.version, list(c.values_deg))
         return c
 
@@ -489,25 +555,48 @@ class Runner:
         using them, the pulser answers and the digitizer acknowledges a gate. During a
         run, its own traffic exercises them; the controller's status is asked anyway."""
         d = self.devices
-        where = d.controller.where
+        where, which = d.controller.where, "controller"
+        checked: list[str] = []
         try:
             async with asyncio.timeout(timeout_s):
-                await d.controller.get_status()
+                st = await d.controller.get_status()
+                checked.append(which)
+                self.device_report["controller"] = {
+                    "where": d.controller.where, "drives_powered": st.drives_powered,
+                    "e_stopped": st.e_stopped, "in_error": st.in_error,
+                    "error_code": st.error_code, "in_motion": st.in_motion,
+                    "mode": {1: "manual", 2: "remote (auto)"}.get(st.mode, str(st.mode)),
+                    "motion_possible": st.motion_possible}
+                if self.last_correction is not None:
+                    self.device_report["controller"]["correction_version"] = (
+                        self.last_correction.version)
                 async with self._idle_devices:
                     if self.active is None:
-                        where = d.pulser.where
-                        await d.pulser.query("WT")
-                        where = d.digitizer.where
+                        where, which = d.pulser.where, "pulser"
+                        temp = await d.pulser.query("WT")
+                        checked.append(which)
+                        self.device_report["pulser"] = {"where": d.pulser.where,
+                                                        "water_temperature_c": _number(temp)}
+                        where, which = d.digitizer.where, "digitizer"
                         await d.digitizer.configure_gate(
                             GateConfig(20_000.0, 190_000.0, 10.0, 1))
+                        checked.append(which)
+                        self.device_report["digitizer"] = {"where": d.digitizer.where,
+                                                           "gate": "acknowledged"}
             ok, problem = True, None
         except TimeoutError:
             ok, problem = False, f"{where}: no answer within {timeout_s:g} s"
         except (DeviceError, OSError) as exc:
             ok, problem = False, str(exc) or f"{where}: {type(exc).__name__}"
+        for k in checked:  # a device not checked this time (a run uses it) keeps its word
+            self.device_up[k] = True
+        if not ok:
+            self.device_up[which] = False
         if ok != self.links_ok:
             (log.info if ok else log.error)("device links %s%s", "alive" if ok else "DOWN",
                                             "" if ok else f": {problem}")
         self.links_ok, self.links_problem = ok, problem
+        if ok:
+            self.links_ok_at = time.time()
         self.links_checked_at = time.time()
         return ok

@@ -19,7 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 DB_NAME = "uscald.sqlite3"
 
 T = TypeVar("T")
@@ -55,6 +55,9 @@ CREATE TABLE observations (
     moves INTEGER NOT NULL,
     pulses INTEGER NOT NULL,
     taken_at REAL NOT NULL,
+    acquired INTEGER,
+    offset_from_prediction_deg REAL,
+    amplitude_map TEXT,
     PRIMARY KEY (run_id, idx)
 );
 CREATE TABLE corrections (
@@ -85,6 +88,20 @@ CREATE TABLE audit (
     detail TEXT
 );
 """
+
+# From version N to N+1 (each its own transaction); a database newer than this daemon
+# is refused. 2: the echo search's amplitude samples and whether it had to acquire, for
+# the run's report.
+_MIGRATIONS: dict[int, tuple[str, ...]] = {
+    1: ("ALTER TABLE observations ADD COLUMN acquired INTEGER",
+        "ALTER TABLE observations ADD COLUMN offset_from_prediction_deg REAL",
+        "ALTER TABLE observations ADD COLUMN amplitude_map TEXT"),
+}
+
+_OBS_COLUMNS = ("idx", "phase", "face", "joints_deg", "water_path_mm", "water_path_sigma_mm",
+                "amplitude_pct", "precision_deg", "moves", "pulses", "taken_at", "acquired",
+                "offset_from_prediction_deg", "amplitude_map")
+_OBS_KEYS = ("index", *_OBS_COLUMNS[1:])
 
 _RUN_COLUMNS = ("id", "seq", "state", "phase", "progress", "message", "options",
                 "requested_by", "created_at", "started_at", "finished_at", "result",
@@ -141,8 +158,15 @@ class Store:
                         db.execute(stmt)
                 db.execute("INSERT INTO meta VALUES ('schema_version', ?)",
                            (str(SCHEMA_VERSION),))
-        version = int(db.execute(
-            "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0])
+        version = self.schema_version()
+        while version in _MIGRATIONS and version < SCHEMA_VERSION:
+            with db:
+                db.execute("BEGIN")
+                for stmt in _MIGRATIONS[version]:
+                    db.execute(stmt)
+                version += 1
+                db.execute("UPDATE meta SET value=? WHERE key='schema_version'",
+                           (str(version),))
         if version != SCHEMA_VERSION:
             raise StoreError(f"{self.path}: schema version {version}, this daemon knows "
                              f"version {SCHEMA_VERSION}")
@@ -157,6 +181,33 @@ class Store:
                     [(time.time(), "the daemon stopped during the run (crash or kill); "
                       "its observations are kept", i) for i in cut])
         return cut
+
+    @classmethod
+    def read_only(cls, directory: Path) -> Store:
+        """The history opened for reading only, beside a running daemon (nothing marked
+        interrupted, no schema created or migrated): call `_get_run`, `_observations`, ...
+        directly (blocking), then `close_read_only`. Raises StoreError when there is no
+        history there or its schema is not this daemon's."""
+        s = cls(directory)
+        if not s.path.is_file():
+            raise StoreError(f"{s.path}: no history there (is it the daemon's state "
+                             "directory?)")
+        s._db = sqlite3.connect(f"{s.path.resolve().as_uri()}?mode=ro", uri=True,
+                                check_same_thread=False)
+        try:
+            version = s.schema_version()
+        except sqlite3.Error as exc:
+            s.close_read_only()
+            raise StoreError(f"{s.path}: not a uscald history: {exc}") from None
+        if version != SCHEMA_VERSION:
+            s.close_read_only()
+            raise StoreError(f"{s.path}: schema version {version}, this uscald reads version "
+                             f"{SCHEMA_VERSION} (the daemon migrates it when it starts)")
+        return s
+
+    def close_read_only(self) -> None:
+        self._close()
+        self._pool.shutdown(wait=False)
 
     async def open(self) -> list[str]:
         """Create or check the schema; returns the runs marked interrupted."""
@@ -231,25 +282,33 @@ class Store:
     # ------------------------------------------------------------ observations
     def add_observation(self, run_id: str, obs: dict[str, Any]) -> None:
         """Blocking: call on the store's thread (through `submit`)."""
+        amap = obs.get("amplitude_map")
+        acquired = obs.get("acquired")
         with self.db:
             self.db.execute(
-                "INSERT INTO observations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                f"INSERT INTO observations (run_id, {', '.join(_OBS_COLUMNS)}) "
+                f"VALUES ({', '.join('?' * (1 + len(_OBS_COLUMNS)))})",
                 (run_id, obs["index"], obs["phase"], obs["face"], json.dumps(obs["joints_deg"]),
                  obs["water_path_mm"], obs["water_path_sigma_mm"], obs["amplitude_pct"],
-                 obs["precision_deg"], obs["moves"], obs["pulses"], obs["taken_at"]))
+                 obs["precision_deg"], obs["moves"], obs["pulses"], obs["taken_at"],
+                 None if acquired is None else int(bool(acquired)),
+                 obs.get("offset_from_prediction_deg"),
+                 None if amap is None else json.dumps(amap)))
 
     def _observations(self, run_id: str) -> list[dict[str, Any]]:
+        """Every observation of the run in order; `amplitude_map` is the echo search's
+        samples [[tilt_x_deg, tilt_y_deg, amplitude_pct], ...] (None before schema 2)."""
         rows = self.db.execute(
-            "SELECT idx, phase, face, joints_deg, water_path_mm, water_path_sigma_mm, "
-            "amplitude_pct, precision_deg, moves, pulses, taken_at FROM observations "
-            "WHERE run_id=? ORDER BY idx", (run_id,))
-        keys = ("index", "phase", "face", "joints_deg", "water_path_mm",
-                "water_path_sigma_mm", "amplitude_pct", "precision_deg", "moves", "pulses",
-                "taken_at")
+            f"SELECT {', '.join(_OBS_COLUMNS)} FROM observations WHERE run_id=? ORDER BY idx",
+            (run_id,))
         out = []
         for r in rows:
-            d = dict(zip(keys, r, strict=True))
+            d = dict(zip(_OBS_KEYS, r, strict=True))
             d["joints_deg"] = json.loads(d["joints_deg"])
+            if d["amplitude_map"] is not None:
+                d["amplitude_map"] = json.loads(d["amplitude_map"])
+            if d["acquired"] is not None:
+                d["acquired"] = bool(d["acquired"])
             out.append(d)
         return out
 

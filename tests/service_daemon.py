@@ -1,0 +1,94 @@
+"""`uscald serve` as a subprocess for the service tests: a config of the test's own, the
+daemon started with a known token, waited for, stopped; a run's server-sent events."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+TOKEN = "test-token-5f2c"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+API = "/api/v1"
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 8,
+                 devices: str = 'mode = "embedded"\n') -> Path:
+    fine = "" if fine_poses is None else f"[calibration]\nfine_poses = {fine_poses}\n"
+    path.write_text(f'[server]\nhost = "127.0.0.1"\nport = {port}\n[state]\n'
+                    f'directory = "{state}"\n{fine}[devices]\n{devices}')
+    return path
+
+
+class Daemon:
+    def __init__(self, config: Path, port: int, env: dict[str, str] | None = None,
+                 log: Path | None = None) -> None:
+        self.port = port
+        self.base = f"http://127.0.0.1:{port}"
+        e = {k: v for k, v in os.environ.items()
+             if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "STATE_DIRECTORY")}
+        e.update({"USCALD_API_TOKEN": TOKEN, **(env or {})})
+        self.log = log or config.with_suffix(".log")
+        self._logf = self.log.open("ab")
+        self.p = subprocess.Popen([sys.executable, "-m", "uscald", "serve", "--config",
+                                   str(config)], env=e, stdout=self._logf,
+                                  stderr=subprocess.STDOUT, cwd=ROOT)
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.p.poll() is not None:
+                raise AssertionError(f"serve exited {self.p.returncode}: {self.log.read_text()}")
+            try:
+                if httpx.get(self.base + API + "/health", timeout=1.0).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"serve not up in {timeout} s: {self.log.read_text()}")
+
+    def stop(self) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+            try:
+                self.p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self._logf.close()
+        return self.p.returncode
+
+
+def events(base: str, run_id: str, until: Any = None, timeout: float = 120.0
+           ) -> list[tuple[str, Any]]:
+    """Server-sent events of a run, to its `end` (or until `until(event, data)`)."""
+    out: list[tuple[str, Any]] = []
+    with httpx.stream("GET", f"{base}{API}/calibrations/{run_id}/events", headers=AUTH,
+                      timeout=httpx.Timeout(timeout)) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("text/event-stream")
+        name = None
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                name = line[7:]
+            elif line.startswith("data: "):
+                assert name is not None
+                out.append((name, json.loads(line[6:])))
+                if name == "end" or (until is not None and until(name, out[-1][1])):
+                    break
+    return out

@@ -1,0 +1,318 @@
+"""The operator's status page (`GET /`): one server-rendered HTML shell with a little
+inline script, nothing loaded from anywhere else (the cell PC has no internet).
+
+The shell itself holds no data and no secret, so it is served to anyone who can reach
+the daemon. Its script asks the API for everything, with the bearer token the operator
+enters once: the token is kept in the tab's sessionStorage (gone when the tab closes,
+never in a cookie, so no other site can make the browser use it) and sent as
+`Authorization: Bearer`. Without a configured token (loopback only) it needs none.
+
+Live progress comes from the run's server-sent events, read with fetch() (EventSource
+cannot send the Authorization header); a report opens from a fetched blob for the same
+reason. Every value goes into the page as text (textContent), never as markup.
+"""
+
+from __future__ import annotations
+
+import secrets
+
+# The page's own policy: its one inline script (by nonce), the API, blob images; the
+# report opened from a blob inherits it (it has no script, only inline styles).
+CSP = ("default-src 'none'; script-src 'nonce-{nonce}'; style-src 'unsafe-inline'; "
+       "img-src 'self' blob: data:; connect-src 'self'; base-uri 'none'; "
+       "form-action 'none'; frame-ancestors 'none'")
+
+_PAGE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>uscald: cell status</title>
+<style>
+body{font-family:system-ui,sans-serif;margin:0;color:#222;background:#fafafa}
+header{background:#234;color:#fff;padding:.6em 1em;display:flex;gap:1em;align-items:center;
+flex-wrap:wrap}
+header h1{font-size:1.2em;margin:0}
+main{display:grid;grid-template-columns:repeat(auto-fit,minmax(30em,1fr));gap:1em;
+padding:1em}
+section{background:#fff;border:1px solid #ddd;border-radius:.4em;padding:.6em 1em}
+h2{font-size:1.05em;margin:.2em 0 .6em}
+table{border-collapse:collapse;width:100%;font-size:.9em}
+td,th{border-bottom:1px solid #eee;padding:.25em .4em;text-align:left;vertical-align:top}
+.badge{padding:.1em .6em;border-radius:.8em;background:#777;color:#fff;font-size:.9em}
+.ok,.succeeded{background:#2a7d2a}.degraded,.failed,.interrupted,.down{background:#b22}
+.starting,.queued,.running{background:#247}.cancelled{background:#a60}
+progress{width:100%;height:1.2em}
+#message{color:#b22}
+button{cursor:pointer}
+#history img{max-width:100%}
+.muted{color:#777}
+</style></head>
+<body>
+<header>
+  <h1>uscald: cell status</h1>
+  <span id="health" class="badge">...</span>
+  <span id="version" class="muted"></span>
+  <form id="token-form" autocomplete="off">
+    <label>API token <input id="token" type="password" size="24"></label>
+    <button id="token-use" type="submit">Use</button>
+    <button id="token-forget" type="button">Forget</button>
+  </form>
+  <span id="message" role="status"></span>
+</header>
+<main>
+<section id="devices-section"><h2>Devices</h2>
+  <table><thead><tr><th>device</th><th>link</th><th>where</th><th>reports</th></tr></thead>
+  <tbody id="devices"><tr><td colspan="4" class="muted">enter the token</td></tr></tbody>
+  </table>
+  <p id="links" class="muted"></p>
+</section>
+<section id="run-section"><h2>Calibration</h2>
+  <p><button id="start" type="button">Start a calibration</button>
+     <button id="cancel" type="button" disabled>Cancel</button></p>
+  <table><tbody>
+    <tr><th>run</th><td id="run-id">-</td></tr>
+    <tr><th>state</th><td><span id="run-state" class="badge">-</span></td></tr>
+    <tr><th>phase</th><td id="run-phase">-</td></tr>
+    <tr><th>progress</th><td><progress id="run-progress" max="1" value="0"></progress>
+      <span id="run-progress-text">0 %</span></td></tr>
+    <tr><th>now</th><td id="run-message">-</td></tr>
+    <tr><th>observations</th><td id="run-observations">-</td></tr>
+    <tr><th>failure</th><td id="run-failure">-</td></tr>
+  </tbody></table>
+</section>
+<section id="runs-section"><h2>Last runs</h2>
+  <table><thead><tr><th>run</th><th>state</th><th>created</th><th>finished</th>
+  <th>largest offset</th><th></th></tr></thead><tbody id="runs"></tbody></table>
+</section>
+<section id="history-section"><h2>Offsets history</h2>
+  <div id="history" class="muted">enter the token</div>
+</section>
+</main>
+<script nonce="{nonce}">
+"use strict";
+const API = "/api/v1";
+const KEY = "uscald-api-token";
+const $ = (id) => document.getElementById(id);
+let token = sessionStorage.getItem(KEY) || "";
+let following = null;      // the run whose events are being read
+let historyKey = null;
+let historyUrl = null;
+
+function say(text) { $("message").textContent = text || ""; }
+function utc(t) {
+  return t ? new Date(t * 1000).toISOString().replace("T", " ").slice(0, 19) + " UTC" : "-";
+}
+function badge(el, word) { el.textContent = word; el.className = "badge " + word; }
+
+class NeedToken extends Error {}
+
+async function api(path, opts) {
+  opts = opts || {};
+  const headers = Object.assign({}, opts.headers || {});
+  if (token) headers["Authorization"] = "Bearer " + token;
+  const r = await fetch(API + path, Object.assign({}, opts, {headers: headers}));
+  if (r.status === 401) {
+    say(token ? "the token was refused" : "enter the API token");
+    throw new NeedToken();
+  }
+  return r;
+}
+
+async function message(r) {
+  try { return (await r.json()).message; } catch (e) { return r.statusText; }
+}
+
+async function health() {
+  try {
+    const h = await (await fetch(API + "/health")).json();
+    badge($("health"), h.status);
+    $("version").textContent = "uscald " + h.version;
+    $("links").textContent = h.devices_ok === null ? "" :
+      (h.devices_ok ? "links alive" : "links DOWN: " + h.devices_problem) +
+      ", checked " + utc(h.devices_checked_at);
+    if (h.active_run && following !== h.active_run) follow(h.active_run);
+  } catch (e) { badge($("health"), "unreachable"); }
+}
+
+function cell(tr, text) {
+  const td = document.createElement("td"); td.textContent = text; tr.appendChild(td);
+  return td;
+}
+
+async function devices() {
+  const d = await (await api("/devices")).json();
+  const body = $("devices");
+  body.replaceChildren();
+  for (const dev of d.devices) {
+    const tr = document.createElement("tr");
+    tr.dataset.device = dev.name;
+    cell(tr, dev.name);
+    const up = cell(tr, "");
+    const b = document.createElement("span");
+    badge(b, dev.up === null ? "unknown" : (dev.up ? "ok" : "down"));
+    b.textContent = dev.up === null ? "not checked" : (dev.up ? "connected" : "no answer");
+    up.appendChild(b);
+    cell(tr, dev.where);
+    cell(tr, Object.entries(dev.reports).filter(([k]) => k !== "where")
+      .map(([k, v]) => k.replaceAll("_", " ") + ": " + v).join(", ") || "-");
+    body.appendChild(tr);
+  }
+}
+
+function showRun(r) {
+  $("run-id").textContent = r.id;
+  badge($("run-state"), r.state);
+  $("run-phase").textContent = r.phase || "-";
+  $("run-progress").value = r.progress || 0;
+  $("run-progress-text").textContent = Math.round(100 * (r.progress || 0)) + " %";
+  $("run-message").textContent = r.message || "-";
+  $("run-observations").textContent = String(r.observations || 0);
+  $("run-failure").textContent = r.failure || "-";
+  $("cancel").disabled = !(r.state === "queued" || r.state === "running");
+}
+
+function largest(r) {
+  if (!r.result) return "-";
+  const v = Object.entries(r.result.offsets_deg).reduce(
+    (a, b) => Math.abs(b[1]) > Math.abs(a[1]) ? b : a);
+  return v[0] + " " + (v[1] >= 0 ? "+" : "") + v[1].toFixed(4) + " deg";
+}
+
+async function openReport(id) {
+  const w = window.open("", "_blank");   // in the click, so that it is not blocked
+  try {
+    const r = await api("/calibrations/" + encodeURIComponent(id) + "/report");
+    if (!r.ok) { say(await message(r)); if (w) w.close(); return; }
+    const url = URL.createObjectURL(new Blob([await r.text()], {type: "text/html"}));
+    if (w) w.location = url; else window.location = url;
+  } catch (e) { if (w) w.close(); }
+}
+
+async function runs() {
+  const list = await (await api("/calibrations?limit=20")).json();
+  const body = $("runs");
+  body.replaceChildren();
+  for (const r of list) {
+    const tr = document.createElement("tr");
+    tr.dataset.run = r.id;
+    cell(tr, r.id);
+    const s = document.createElement("span"); badge(s, r.state);
+    cell(tr, "").appendChild(s);
+    cell(tr, utc(r.created_at));
+    cell(tr, utc(r.finished_at));
+    cell(tr, largest(r));
+    const b = document.createElement("button");
+    b.type = "button"; b.textContent = "report"; b.className = "report";
+    b.addEventListener("click", () => openReport(r.id));
+    cell(tr, "").appendChild(b);
+    body.appendChild(tr);
+  }
+  if (list.length && following === null) showRun(list[0]);
+  const key = list.map((r) => r.id + r.state + (r.applied ? "a" : "")).join();
+  if (key !== historyKey) { historyKey = key; history(); }
+}
+
+async function history() {
+  const r = await api("/offsets/history.svg");
+  if (!r.ok) return;
+  const url = URL.createObjectURL(await r.blob());
+  const img = document.createElement("img");
+  img.alt = "offsets found by each run, and the controller's correction by version";
+  img.src = url;
+  $("history").replaceChildren(img);
+  if (historyUrl) URL.revokeObjectURL(historyUrl);
+  historyUrl = url;
+}
+
+async function follow(id) {
+  following = id;
+  let run = null;
+  try {
+    const r = await api("/calibrations/" + encodeURIComponent(id) + "/events",
+                        {headers: {"Accept": "text/event-stream"}});
+    const reader = r.body.getReader();
+    const dec = new TextDecoder();
+    let buf = "";
+    for (;;) {
+      const {value, done} = await reader.read();
+      if (done) break;
+      buf += dec.decode(value, {stream: true});
+      let cut;
+      while ((cut = buf.indexOf("\\n\\n")) >= 0) {
+        const chunk = buf.slice(0, cut); buf = buf.slice(cut + 2);
+        let ev = null, data = null;
+        for (const line of chunk.split("\\n")) {
+          if (line.startsWith("event: ")) ev = line.slice(7);
+          else if (line.startsWith("data: ")) data = JSON.parse(line.slice(6));
+        }
+        if (ev === null || data === null) continue;
+        if (ev === "state" || ev === "end") { run = Object.assign(run || {}, data); }
+        else if (ev === "progress") { run = Object.assign(run || {id: id}, data); }
+        else if (ev === "observation") {
+          run = run || {id: id};
+          run.observations = Math.max(run.observations || 0, data.index + 1);
+        }
+        if (run) showRun(run);
+      }
+    }
+  } catch (e) {
+    if (!(e instanceof NeedToken)) say("the progress stream broke: " + e.message);
+  } finally {
+    following = null;
+    refresh();
+  }
+}
+
+async function refresh() {
+  try { await Promise.all([devices(), runs()]); say(""); }
+  catch (e) { if (!(e instanceof NeedToken)) say(String(e.message || e)); }
+}
+
+$("start").addEventListener("click", async () => {
+  try {
+    const r = await api("/calibrations", {method: "POST",
+      headers: {"Content-Type": "application/json"},
+      body: JSON.stringify({apply: "manual", why: "started from the status page"})});
+    if (r.status !== 202) { say(await message(r)); return; }
+    const a = await r.json();
+    say("");
+    showRun({id: a.id, state: a.state, progress: 0});
+    follow(a.id);
+  } catch (e) { if (!(e instanceof NeedToken)) say(String(e)); }
+});
+
+$("cancel").addEventListener("click", async () => {
+  const id = $("run-id").textContent;
+  try {
+    const r = await api("/calibrations/" + encodeURIComponent(id) + "/cancel",
+                        {method: "POST"});
+    if (!r.ok) say(await message(r));
+  } catch (e) { if (!(e instanceof NeedToken)) say(String(e)); }
+});
+
+$("token-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  token = $("token").value.trim();
+  $("token").value = "";
+  if (token) sessionStorage.setItem(KEY, token); else sessionStorage.removeItem(KEY);
+  refresh(); health();
+});
+$("token-forget").addEventListener("click", () => {
+  token = ""; sessionStorage.removeItem(KEY);
+  $("devices").replaceChildren(); $("runs").replaceChildren();
+  $("history").textContent = "enter the token";
+  say("token forgotten");
+});
+
+health(); refresh();
+setInterval(health, 2000);
+setInterval(() => { if (following === null) refresh(); else devices().catch(() => {}); },
+            5000);
+</script>
+</body></html>
+"""
+
+
+def render_page() -> tuple[str, str]:
+    """The page and its Content-Security-Policy, with a fresh script nonce."""
+    nonce = secrets.token_urlsafe(16)
+    return _PAGE.replace("{nonce}", nonce), CSP.replace("{nonce}", nonce)
