@@ -29,7 +29,7 @@ import time
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from uscald import __version__
 
@@ -40,7 +40,7 @@ JOINTS = ("J1", "J2", "J3", "J4", "J5", "J6")
 # Text stays text in the SVG (a third faster, a third smaller than glyph outlines): set
 # through matplotlib's global rcParams, so one render at a time in this process.
 _RENDERING = threading.Lock()
-_RC = {"svg.fonttype": "none"}
+_RC: Any = {"svg.fonttype": "none"}
 PHASE_COLOURS = {"preflight": "#7f7f7f", "teach": "#9467bd", "coarse": "#1f77b4",
                  "fine": "#2ca02c", "solve": "#ff7f0e", "validate": "#d62728",
                  "verify": "#8c564b"}
@@ -88,7 +88,8 @@ class _Figures:
     def __init__(self) -> None:
         self.n = 0
 
-    def new(self, w_in: float, h_in: float, layout: str | None = "constrained") -> Figure:
+    def new(self, w_in: float, h_in: float,
+            layout: Literal["constrained"] | None = "constrained") -> Figure:
         from matplotlib.figure import Figure
 
         return Figure(figsize=(w_in, h_in), layout=layout)
@@ -229,6 +230,17 @@ def _verification_figure(f: _Figures, ver: Mapping[str, Any]) -> str:
         scale = 40.0 / top if top > 0 else 1.0  # the longest arrow 40 mm on the plot
         xs, ys, zs = ([float(p[i]) for p in t] for i in range(3))
         u, v, w = ([float(d[i]) * scale for d in vec] for i in range(3))
+        # one scale on all three axes, the arrows' tips inside
+        pts = [*zip(xs, ys, zs, strict=True),
+               *zip(*(map(sum, zip(a, b, strict=True)) for a, b in
+                      ((xs, u), (ys, v), (zs, w))), strict=True)]
+        lo = [min(p[i] for p in pts) for i in range(3)]
+        hi = [max(p[i] for p in pts) for i in range(3)]
+        half = max(h - low for h, low in zip(hi, lo, strict=True)) / 2 or 1.0
+        for i, setlim in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+            mid = (lo[i] + hi[i]) / 2
+            setlim(mid - half, mid + half)
+        ax.set_box_aspect((1.0, 1.0, 1.0))
         ax.scatter(xs, ys, zs, s=8, color="k")
         ax.quiver(xs, ys, zs, u, v, w, color="#d62728" if k == 0 else "#2ca02c",
                   arrow_length_ratio=0.25, linewidth=1.0)
