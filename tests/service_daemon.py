@@ -92,3 +92,19 @@ def events(base: str, run_id: str, until: Any = None, timeout: float = 120.0
                 if name == "end" or (until is not None and until(name, out[-1][1])):
                     break
     return out
+
+
+def strict_cell(path: Path, **checks: float) -> Path:
+    """The demo cell with some of its checks replaced (to make a run fail on purpose)."""
+    text = (ROOT / "config" / "cells" / "demo_cell.toml").read_text()
+    lines = "".join(f"{k} = {v}\n" for k, v in checks.items())
+    path.write_text(f"{text}\n[checks]\n{lines}")
+    return path
+
+
+def artifacts_dir() -> Path:
+    """Where tests keep what a person looks at (screenshots, reports):
+    $USCALD_TEST_ARTIFACTS, else test-artifacts/ in the checkout (ignored by git)."""
+    d = Path(os.environ.get("USCALD_TEST_ARTIFACTS") or ROOT / "test-artifacts")
+    d.mkdir(parents=True, exist_ok=True)
+    return d
