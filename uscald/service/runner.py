@@ -487,6 +487,7 @@ class Runner:
             else:
                 await ctl.write_correction(np.array(new))
             after = await ctl.read_correction()
+            self.last_correction = after
             if list(after.values_deg) != new:
                 problem = (f"read back version {after.version} {list(after.values_deg)}, "
                            f"wrote {new}")
@@ -512,6 +513,7 @@ class Runner:
                 if back.values_deg != before.values_deg:
                     back = (await ctl.write_correction(np.array(before.values_deg))).written
                 restored = f"restored as version {back.version}"
+                self.last_correction = back
                 await self.store.saw_correction(back.version, list(back.values_deg))
             else:
                 restored = f"the controller still holds version {now.version}'s values"
