@@ -138,6 +138,19 @@ function cell(tr, text) {
   return td;
 }
 
+function describe(name, r) {
+  if (name === "controller" && "mode" in r) {
+    return [r.drives_powered === 1 ? "drives on" : "drives OFF", r.mode,
+            r.e_stopped === 1 ? "EMERGENCY STOP" : "no e-stop",
+            r.in_error === 1 ? "error " + r.error_code : "no error",
+            r.in_motion === 1 ? "moving" : "still",
+            "correction version " + r.correction_version].join(", ");
+  }
+  return Object.entries(r).filter(([k]) => k !== "where")
+    .map(([k, v]) => k.replace(/_c$/, " (degC)").replaceAll("_", " ") + ": " + v)
+    .join(", ") || "-";
+}
+
 async function devices() {
   const d = await (await api("/devices")).json();
   const body = $("devices");
@@ -152,8 +165,7 @@ async function devices() {
     b.textContent = dev.up === null ? "not checked" : (dev.up ? "connected" : "no answer");
     up.appendChild(b);
     cell(tr, dev.where);
-    cell(tr, Object.entries(dev.reports).filter(([k]) => k !== "where")
-      .map(([k, v]) => k.replaceAll("_", " ") + ": " + v).join(", ") || "-");
+    cell(tr, describe(dev.name, dev.reports));
     body.appendChild(tr);
   }
 }
@@ -207,11 +219,11 @@ async function runs() {
     body.appendChild(tr);
   }
   if (list.length && following === null) showRun(list[0]);
-  const key = list.map((r) => r.id + r.state + (r.applied ? "a" : "")).join();
-  if (key !== historyKey) { historyKey = key; history(); }
+  const key = list.map((r) => r.id + ":" + r.state + (r.applied ? ":applied" : "")).join();
+  if (key !== historyKey) { historyKey = key; history(key); }
 }
 
-async function history() {
+async function history(key) {
   const r = await api("/offsets/history.svg");
   if (!r.ok) return;
   const url = URL.createObjectURL(await r.blob());
@@ -219,6 +231,7 @@ async function history() {
   img.alt = "offsets found by each run, and the controller's correction by version";
   img.src = url;
   $("history").replaceChildren(img);
+  $("history").dataset.runs = key;   // what the plot shows, for a test to wait on
   if (historyUrl) URL.revokeObjectURL(historyUrl);
   historyUrl = url;
 }
@@ -277,6 +290,7 @@ $("start").addEventListener("click", async () => {
     say("");
     showRun({id: a.id, state: a.state, progress: 0});
     follow(a.id);
+    refresh();
   } catch (e) { if (!(e instanceof NeedToken)) say(String(e)); }
 });
 
@@ -305,8 +319,7 @@ $("token-forget").addEventListener("click", () => {
 
 health(); refresh();
 setInterval(health, 2000);
-setInterval(() => { if (following === null) refresh(); else devices().catch(() => {}); },
-            5000);
+setInterval(refresh, 5000);
 </script>
 </body></html>
 """

@@ -283,14 +283,13 @@ def _history(runs: Sequence[Mapping[str, Any]], corrections: Sequence[Mapping[st
     a, b = fig.subplots(2, 1, sharex=False)
     done = sorted((r for r in runs if r.get("state") == "succeeded" and r.get("result")),
                   key=lambda r: float(r.get("finished_at") or r["created_at"]))
+    # runs in order along x (evenly: calibrations come in bursts), dated on the ticks
+    xs = list(range(len(done)))
+    vs = [int(c["version"]) for c in corrections]
     for j, name in enumerate(JOINTS):
-        xs = [datetime.fromtimestamp(float(r.get("finished_at") or r["created_at"]), UTC)
-              for r in done]
         ys = [float(r["result"]["offsets_deg"][name]) for r in done]
         es = [2 * float(r["result"]["offset_sigma_deg"][name]) for r in done]
-        a.errorbar(xs, ys, yerr=es, fmt="o-", ms=3, capsize=2, label=name,
-                   color=f"C{j}")
-        vs = [int(c["version"]) for c in corrections]
+        a.errorbar(xs, ys, yerr=es, fmt="o-", ms=3, capsize=2, label=name, color=f"C{j}")
         b.step(vs, [float(c["values_deg"][j]) for c in corrections], where="post",
                marker="o", ms=3, color=f"C{j}", label=name)
     a.set_ylabel("offset (deg)")
@@ -298,16 +297,23 @@ def _history(runs: Sequence[Mapping[str, Any]], corrections: Sequence[Mapping[st
                 "no succeeded run yet", fontsize=9)
     if done:
         a.legend(fontsize=7, ncols=6)
-    import matplotlib.dates as mdates
-
-    a.xaxis.set_major_formatter(mdates.DateFormatter("%m-%d %H:%M"))  # type: ignore[no-untyped-call]
+        step = max(1, math.ceil(len(done) / 8))
+        ticks = xs[::step]
+        a.set_xticks(ticks, [when(done[i].get("finished_at") or done[i]["created_at"])[5:16]
+                             for i in ticks])
+        a.set_xlim(-0.5, len(done) - 0.5)
+    else:
+        a.set_xticks([])
     a.tick_params(labelsize=7)
     b.set_xlabel("correction version")
     b.set_ylabel("correction (deg)")
     b.set_title("the controller's correction by version", fontsize=9)
     b.tick_params(labelsize=7)
-    if corrections:
-        b.xaxis.get_major_locator().set_params(integer=True)
+    if vs:
+        from matplotlib.ticker import MaxNLocator
+
+        b.xaxis.set_major_locator(MaxNLocator(integer=True))
+        b.set_xlim(min(vs) - 0.5, max(vs) + 0.5)
     return f.svg_text(fig, "Offsets history")
 
 
