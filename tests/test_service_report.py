@@ -96,6 +96,12 @@ def test_report_of_a_succeeded_run(tmp_path: Path, daemons: list[Daemon]) -> Non
         report_from_state(state, "nope")
     assert c.get(f"/calibrations/{run_id}").json()["state"] == "succeeded"
 
+    # the page's list: results trimmed to the offsets
+    [brief] = c.get("/calibrations", params={"brief": "true"}).json()
+    assert set(brief["result"]) == {"offsets_deg", "offset_sigma_deg",
+                                    "proposed_correction_deg"}
+    assert brief["result"]["offsets_deg"] == res["offsets_deg"]
+
     r = c.get("/calibrations/nope/report")
     assert r.status_code == 404 and r.json() == {"message": "run nope: no such run"}
 

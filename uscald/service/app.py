@@ -114,6 +114,9 @@ class Health(BaseModel):
     active_run: str | None
 
 
+_BRIEF = ("offsets_deg", "offset_sigma_deg", "proposed_correction_deg")
+
+
 def _run_out(row: dict[str, Any]) -> RunOut:
     return RunOut(**{k: row[k] for k in RunOut.model_fields if k in row})
 
@@ -292,9 +295,15 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return Accepted(id=run.id, state=run.state.value, location=loc)
 
     @api.get("/calibrations", response_model=list[RunOut])
-    async def list_runs(who: Who, runner: R, limit: Annotated[int, Query(ge=1, le=1000)] = 100
-                        ) -> list[RunOut]:
+    async def list_runs(who: Who, runner: R, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                        brief: Annotated[bool, Query(
+                            description="each result trimmed to the offsets and their "
+                            "sigmas (the status page's list)")] = False) -> list[RunOut]:
         rows = await runner.store.list_runs(limit)
+        if brief:
+            for row in rows:
+                if row["result"]:
+                    row["result"] = {k: row["result"][k] for k in _BRIEF if k in row["result"]}
         if runner.active is not None:
             for row in rows:
                 if row["id"] == runner.active.id:

@@ -200,7 +200,7 @@ async function openReport(id) {
 }
 
 async function runs() {
-  const list = await (await api("/calibrations?limit=20")).json();
+  const list = await (await api("/calibrations?limit=20&brief=true")).json();
   const body = $("runs");
   body.replaceChildren();
   for (const r of list) {
