@@ -5,8 +5,12 @@ import asyncio
 import contextlib
 import json
 import logging
+import multiprocessing
+import os
 import secrets
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
@@ -134,6 +138,37 @@ def _sse(event: str, data: Any) -> str:
     return f"event: {event}\ndata: {json.dumps(data)}\n\n"
 
 
+class _Renderer:
+    """The figures (report, history plot) in a worker process of their own, one at a
+    time. Not a thread: matplotlib holds the interpreter's lock for long stretches, and
+    in a thread of the daemon a render delayed its other requests by hundreds of ms
+    (benchmarks/report_render.py). The worker starts at the first render (spawned: the
+    daemon has threads, so no fork) and lives as long as the app."""
+
+    def __init__(self) -> None:
+        self._pool: ProcessPoolExecutor | None = None
+        self._one = asyncio.Semaphore(1)
+
+    async def run(self, fn: Callable[..., str], *args: Any) -> str:
+        async with self._one:
+            if self._pool is None:
+                # niced: on the cell PC's two cores the device links and the solver
+                # come before a picture
+                self._pool = ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                    initializer=os.nice, initargs=(10,))
+            try:
+                return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+            except BrokenProcessPool:
+                self._pool = None  # the worker died (killed, out of memory): a new one next
+                raise
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+
 # ---------------------------------------------------------------- the factory
 async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[DeviceEndpoints, Any]:
     """The device endpoints; in the embedded mode, the emulated cell started here first
@@ -187,6 +222,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                 await close_devices(devices)
             if emu is not None:
                 await emu.close()
+            renderer.close()
             await store.close()
             log.info("stopped")
 
@@ -242,7 +278,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.add_middleware(MeasureRequests, metrics=metrics)
     # one figure rendered at a time: a burst of report requests queues, it does not
     # take both cores from the device links and the solver
-    renders = asyncio.Semaphore(1)
+    renderer = _Renderer()
     history_cache: dict[str, Any] = {"key": None, "svg": ""}
 
     def authorized(request: Request) -> str:
@@ -413,8 +449,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         row = await runner.get(run_id)
         obs = await runner.store.observations(run_id)
         try:
-            async with renders:
-                page = await asyncio.to_thread(render_report, row, obs)
+            page = await renderer.run(render_report, row, obs)
         except Exception as exc:
             log.exception("report of run %s failed", run_id)
             return _error(500, f"report of run {run_id}: internal error: "
@@ -433,8 +468,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         # drawn again only when a run ended or a version was seen since
         key = json.dumps([[r["id"], r["state"]] for r in rows] + [s["version"] for s in seen])
         if history_cache["key"] != key:
-            async with renders:
-                history_cache["svg"] = await asyncio.to_thread(offsets_history_svg, rows, seen)
+            history_cache["svg"] = await renderer.run(offsets_history_svg, rows, seen)
             history_cache["key"] = key
         return Response(history_cache["svg"], media_type="image/svg+xml",
                         headers={"Cache-Control": "no-store"})
