@@ -441,7 +441,7 @@ def _observations_table(observations: Sequence[Mapping[str, Any]]) -> str:
     for o in observations:
         rows.append((num(o["index"], "d"), esc(o["phase"]), num(o["face"], "d"),
                      esc(" ".join(f"{float(q):.3f}" for q in o["joints_deg"])),
-                     num(o["water_path_mm"], ".3f"), num(o["water_path_sigma_mm"], ".3f"),
+                     num(o["water_path_mm"], ".3f"), num(o["water_path_sigma_mm"], ".2g"),
                      num(o["amplitude_pct"], ".1f"), num(o["precision_deg"], ".4f"),
                      num(o["moves"], "d"), num(o["pulses"], "d"),
                      esc("-" if o.get("acquired") is None else
@@ -496,9 +496,8 @@ def _render(run: Mapping[str, Any], observations: Sequence[Mapping[str, Any]],
                      f"{num(result.get('water_temperature_c'), '.2f', ' degC')}; robot time "
                      f"{num(result.get('robot_time_s'), '.0f', ' s')}.</p>")
     else:
-        parts.append(f"<p>No result: the run {esc(run.get('state'))} before its solve "
-                     f"(phase {esc(run.get('phase') or '-')}). What was measured "
-                     "follows.</p>")
+        parts.append(f"<p>No result was kept: the run is {esc(run.get('state'))} (phase "
+                     f"{esc(run.get('phase') or '-')}). What was measured follows.</p>")
     parts.append(f"<h2>Echo searches ({len(observations)} observations)</h2>")
     parts.append(_amplitude_maps_figure(f, observations))
     if observations:
