@@ -76,9 +76,10 @@ def when(t: float | None) -> str:
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]], cls: str = "") -> str:
     """`header` is plain text (escaped here); each cell of `rows` is HTML already."""
     head = "".join(f"<th>{esc(h)}</th>" for h in header)
+    thead = f"<thead><tr>{head}</tr></thead>" if any(header) else ""
     body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
     c = f' class="{esc(cls)}"' if cls else ""
-    return f"<table{c}><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    return f"<table{c}>{thead}<tbody>{body}</tbody></table>"
 
 
 # ------------------------------------------------------------------ figures
