@@ -161,13 +161,16 @@ def test_where_the_echo_is_says_how_far_the_face_is(robot, cell) -> None:  # typ
         for _ in range(60):
             off = np.radians(rng.uniform(-5.0, 5.0, 6))
 
-            def true_beam(w: np.ndarray, off: np.ndarray = off) -> tuple[np.ndarray, np.ndarray]:
+            def true_beam(w: np.ndarray, pred=pred, off=off):  # type: ignore[no-untyped-def]
                 q, _ = search.tilt_targets(pred, z.offsets_deg, np.array([w]))
                 F = robot.flange(np.radians(q[0]) + off)
                 return F[:3, :3] @ mount.beam, F[:3, 3] + F[:3, :3] @ mount.face_mm
 
-            w, _, ier, _ = fsolve(lambda w: [t1 @ true_beam(w)[0], t2 @ true_beam(w)[0]],
-                                  np.zeros(2), full_output=True)
+            def tangential(w, true_beam=true_beam, t1=t1, t2=t2):  # type: ignore[no-untyped-def]
+                u = true_beam(w)[0]
+                return [t1 @ u, t2 @ u]
+
+            w, _, ier, _ = fsolve(tangential, np.zeros(2), full_output=True)
             if ier != 1 or np.hypot(*w) > 10.0:
                 continue
             drawn += 1
