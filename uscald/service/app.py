@@ -7,12 +7,11 @@ import json
 import logging
 import secrets
 from collections.abc import AsyncIterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, StreamingResponse
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from uscald import __version__
@@ -24,6 +23,16 @@ from uscald.calibration import (
 )
 from uscald.config import load_cell, load_robot
 from uscald.errors import UscaldError
+from uscald.service.models import (
+    Accepted,
+    ApplyRequest,
+    CalibrationRequest,
+    CorrectionOut,
+    ErrorOut,
+    Health,
+    RollbackRequest,
+    RunOut,
+)
 from uscald.service.runner import ACTIVE, InvalidError, Runner, ServiceError
 from uscald.service.settings import ServiceSettings
 from uscald.service.store import Store
@@ -31,69 +40,6 @@ from uscald.service.store import Store
 log = logging.getLogger("uscald.service")
 
 API = "/api/v1"
-
-
-# ---------------------------------------------------------------- REST models
-class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class CalibrationRequest(_In):
-    apply: Literal["manual", "auto"] = Field(
-        "manual", description="manual: written only on POST .../apply; auto: written at "
-        "once if the offsets are within the configured bounds")
-    dry_run: bool = Field(False, description="measure and solve only; never applied")
-    why: str | None = Field(None, max_length=500, description="recorded in the audit log")
-
-
-class ApplyRequest(_In):
-    why: str | None = Field(None, max_length=500)
-
-
-class RollbackRequest(_In):
-    version: Annotated[int, Field(ge=0)]
-    why: str | None = Field(None, max_length=500)
-
-
-class RunOut(BaseModel):
-    id: str
-    state: str
-    phase: str | None = None
-    progress: float = 0.0
-    message: str | None = None
-    observations: int = 0
-    options: dict[str, Any]
-    requested_by: str | None = None
-    created_at: float
-    started_at: float | None = None
-    finished_at: float | None = None
-    result: dict[str, Any] | None = None
-    failure: str | None = None
-    applied: dict[str, Any] | None = None
-
-
-class Accepted(BaseModel):
-    id: str
-    state: str
-    location: str
-
-
-class CorrectionOut(BaseModel):
-    version: int
-    values_deg: list[float]
-    checksum: int
-    persisted_version: int
-    recorded_versions: list[int]
-    writes: list[dict[str, Any]]
-
-
-class Health(BaseModel):
-    status: Literal["ok", "degraded", "starting"]
-    version: str
-    devices_ok: bool | None
-    devices_checked_at: float | None
-    devices_problem: str | None
-    active_run: str | None
 
 
 def _run_out(row: dict[str, Any]) -> RunOut:
@@ -191,6 +137,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.state.robot = robot
     app.state.runner = None
     app.state.startup_error = None
+    app.state.loop_lag = None
 
     @app.exception_handler(ServiceError)
     async def _service_error(_r: Request, exc: ServiceError) -> JSONResponse:
@@ -234,18 +181,30 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return r
 
     R = Annotated[Runner, Depends(runner_of)]
-    api = APIRouter(prefix=API)
+    # the errors as the handlers above send them (not FastAPI's default 422 body)
+    errors: dict[int | str, dict[str, Any]] = {
+        s: {"model": ErrorOut, "description": d} for s, d in (
+            (401, "no or a wrong bearer token"), (404, "no such run or version"),
+            (409, "not in this state (another run active, not succeeded, ...)"),
+            (422, "a field at fault"), (400, "the daemon is starting"),
+            (502, "a correction write not read back as written (restored)"),
+            (503, "the controller does not answer"))}
+    api = APIRouter(prefix=API, responses=errors)
 
     @api.get("/health", response_model=Health)
     async def health() -> Health:
         r: Runner | None = app.state.runner
+        lag = app.state.loop_lag  # uscald.service.daemon's monitor, when turned on
+        loop_lag = None if lag is None else lag.snapshot()
         if r is None:
             return Health(status="starting", version=__version__, devices_ok=None,
-                          devices_checked_at=None, devices_problem=None, active_run=None)
+                          devices_checked_at=None, devices_problem=None, active_run=None,
+                          loop_lag=loop_lag)
         return Health(status="ok" if r.links_ok else "degraded", version=__version__,
                       devices_ok=r.links_ok, devices_checked_at=r.links_checked_at,
                       devices_problem=r.links_problem,
-                      active_run=None if r.active is None else r.active.id)
+                      active_run=None if r.active is None else r.active.id,
+                      loop_lag=loop_lag)
 
     @api.post("/calibrations", status_code=202, response_model=Accepted,
               responses={409: {"description": "another run is active"}})

@@ -8,18 +8,53 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import socket
+import time
 import types
 from typing import Any
 
 import uvicorn
 
 from uscald.service.app import create_app
+from uscald.service.models import LoopLag
 from uscald.service.runner import Runner
 from uscald.service.sdnotify import notify, watchdog_interval_s
 from uscald.service.settings import ServiceSettings
 
 log = logging.getLogger("uscald.service.daemon")
+
+
+# USCALD_LOOP_LAG_MONITOR=1: measure how long the event loop is blocked (benchmarks)
+LOOP_LAG_ENV = "USCALD_LOOP_LAG_MONITOR"
+_LAG_INTERVAL_S = 0.010
+_LAG_LOG_S = 0.020  # a stall past this is logged as it happens
+
+
+class LoopLagMonitor:
+    """A task that sleeps 10 ms and records how late it woke: the longest time any
+    callback held the loop (solver, plotting and SQLite belong off it). Seen in
+    /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms."""
+
+    def __init__(self) -> None:
+        self.samples = 0
+        self.max_s = 0.0
+        self.over = 0
+
+    def snapshot(self) -> LoopLag:
+        return LoopLag(interval_ms=_LAG_INTERVAL_S * 1e3, samples=self.samples,
+                       max_ms=self.max_s * 1e3, over_20ms=self.over)
+
+    async def run(self) -> None:
+        while True:
+            t0 = time.perf_counter()
+            await asyncio.sleep(_LAG_INTERVAL_S)
+            lag = time.perf_counter() - t0 - _LAG_INTERVAL_S
+            self.samples += 1
+            self.max_s = max(self.max_s, lag)
+            if lag > _LAG_LOG_S:
+                self.over += 1
+                log.warning("event loop blocked %.1f ms", lag * 1e3)
 
 
 class _Server(uvicorn.Server):
@@ -29,6 +64,7 @@ class _Server(uvicorn.Server):
         self.watchdog: asyncio.Task[None] | None = None
         self.stopping: asyncio.Task[None] | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
+        self.lag_task: asyncio.Task[None] | None = None
 
     def runner(self) -> Runner | None:
         r: Runner | None = self.app.state.runner
@@ -36,6 +72,10 @@ class _Server(uvicorn.Server):
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         self.loop = asyncio.get_running_loop()
+        if os.environ.get(LOOP_LAG_ENV, "") not in ("", "0"):
+            monitor = LoopLagMonitor()
+            self.app.state.loop_lag = monitor
+            self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
         await super().startup(sockets)
         if self.started and not self.should_exit:
             port = self.servers[0].sockets[0].getsockname()[1] if self.servers else None
@@ -71,10 +111,11 @@ class _Server(uvicorn.Server):
         self.stopping = asyncio.create_task(r.shutdown(), name="stop-runner")
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
-        if self.watchdog is not None:
-            self.watchdog.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self.watchdog
+        for task in (self.watchdog, self.lag_task):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         await super().shutdown(sockets)
 
 

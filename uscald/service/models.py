@@ -1,0 +1,90 @@
+"""The REST API's wire models (/api/v1), shared by the daemon (`app`) and its client
+(`client`, the CLI): pydantic only, so the CLI loads them without the daemon's stack."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CalibrationRequest(_In):
+    apply: Literal["manual", "auto"] = Field(
+        "manual", description="manual: written only on POST .../apply; auto: written at "
+        "once if the offsets are within the configured bounds")
+    dry_run: bool = Field(False, description="measure and solve only; never applied")
+    why: str | None = Field(None, max_length=500, description="recorded in the audit log")
+
+
+class ApplyRequest(_In):
+    why: str | None = Field(None, max_length=500)
+
+
+class RollbackRequest(_In):
+    version: Annotated[int, Field(ge=0)]
+    why: str | None = Field(None, max_length=500)
+
+
+class RunOut(BaseModel):
+    id: str
+    state: str
+    phase: str | None = None
+    progress: float = 0.0
+    message: str | None = None
+    observations: int = 0
+    options: dict[str, Any]
+    requested_by: str | None = None
+    created_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+    result: dict[str, Any] | None = None
+    failure: str | None = None
+    applied: dict[str, Any] | None = None
+
+
+class Accepted(BaseModel):
+    id: str
+    state: str
+    location: str
+
+
+class CorrectionOut(BaseModel):
+    version: int
+    values_deg: list[float]
+    checksum: int
+    persisted_version: int
+    recorded_versions: list[int]
+    writes: list[dict[str, Any]]
+
+
+class LoopLag(BaseModel):
+    """The daemon's event-loop lag monitor (on with USCALD_LOOP_LAG_MONITOR=1): how late
+    a 10 ms sleep woke, i.e. how long the loop was blocked."""
+
+    interval_ms: float
+    samples: int
+    max_ms: float
+    over_20ms: int
+
+
+class Health(BaseModel):
+    status: Literal["ok", "degraded", "starting"]
+    version: str
+    devices_ok: bool | None
+    devices_checked_at: float | None
+    devices_problem: str | None
+    active_run: str | None
+    loop_lag: LoopLag | None = None
+
+
+class ErrorOut(BaseModel):
+    """Every error: a message naming the field or the state at fault."""
+
+    message: str
+    field: str | None = None
+    state: str | None = None
+    errors: list[dict[str, Any]] | None = None
