@@ -186,7 +186,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         s: {"model": ErrorOut, "description": d} for s, d in (
             (401, "no or a wrong bearer token"), (404, "no such run or version"),
             (409, "not in this state (another run active, not succeeded, ...)"),
-            (422, "a field at fault"), (400, "the daemon is starting"),
+            (422, "a field at fault"), (400, "a malformed request, or the daemon is starting"),
             (502, "a correction write not read back as written (restored)"),
             (503, "the controller does not answer"))}
     api = APIRouter(prefix=API, responses=errors)
