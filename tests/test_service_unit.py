@@ -1,0 +1,188 @@
+"""The daemon's client (`uscald.service.client`) and the loop-lag monitor, without a
+daemon: where the CLI finds the daemon and its token, how answers and errors are read,
+the event stream, and a blocked event loop measured."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from uscald.config import ConfigError
+from uscald.service.client import (
+    ClientError,
+    DaemonClient,
+    DaemonError,
+    DaemonUnreachableError,
+    resolve_target,
+)
+from uscald.service.daemon import LoopLagMonitor
+from uscald.service.models import CalibrationRequest, RunOut
+
+API = "/api/v1"
+
+
+def test_target_from_flags_environment_and_config(tmp_path: Path) -> None:
+    cfg = tmp_path / "u.toml"
+    tok = tmp_path / "token"
+    tok.write_text("from-file\n")
+    cfg.write_text(f'[server]\nhost = "0.0.0.0"\nport = 8123\ntoken_file = "{tok}"\n')
+    # the config's address (every address -> loopback) and its token file
+    t = resolve_target(None, None, str(cfg), {})
+    assert (t.url, t.token, t.source) == ("http://127.0.0.1:8123", "from-file", str(cfg))
+    # USCALD_API_TOKEN beats the config's, --token beats both; --url beats the config
+    assert resolve_target(None, None, str(cfg), {"USCALD_API_TOKEN": "env"}).token == "env"
+    t = resolve_target("http://h:1/", "flag", str(cfg), {"USCALD_API_TOKEN": "env"})
+    assert (t.url, t.token, t.source) == ("http://h:1", "flag", "--url")
+    # the config's environment overrides, as `uscald serve` reads them
+    t = resolve_target(None, None, str(cfg), {"USCALD_SERVER__PORT": "9001"})
+    assert t.url == "http://127.0.0.1:9001"
+    cfg.write_text('[server]\nhost = "::"\nport = 81\ntoken = "t"\n')
+    assert resolve_target(None, None, str(cfg), {}).url == "http://[::1]:81"
+    cfg.write_text('[server]\nhost = "::1"\nport = 82\n')
+    assert resolve_target(None, None, str(cfg), {}).url == "http://[::1]:82"
+    # --url and a token: no config is read at all (a missing one is no error)
+    t = resolve_target("http://x:2", "k", str(tmp_path / "absent.toml"), {})
+    assert t.url == "http://x:2"
+    with pytest.raises(ConfigError, match=r"absent\.toml: cannot read"):
+        resolve_target("http://x:2", None, str(tmp_path / "absent.toml"), {})
+    cfg.write_text('[server]\nport = "eighty"\n')
+    with pytest.raises(ConfigError, match=r"server\.port"):
+        resolve_target(None, "k", str(cfg), {})
+
+
+def _run(**kw: Any) -> dict[str, Any]:
+    return {"id": "r1", "state": "running", "options": {"apply": "manual"},
+            "created_at": 1.0, **kw}
+
+
+def _client(handler: Any, token: str | None = "tok") -> DaemonClient:
+    return DaemonClient("http://daemon:1", token, source="test",
+                        transport=httpx.MockTransport(handler))
+
+
+def test_requests_carry_the_token_and_answers_parse_into_the_shared_models() -> None:
+    seen: list[httpx.Request] = []
+
+    def handler(req: httpx.Request) -> httpx.Response:
+        seen.append(req)
+        if req.url.path == f"{API}/calibrations" and req.method == "POST":
+            return httpx.Response(202, json={"id": "r1", "state": "queued",
+                                             "location": f"{API}/calibrations/r1"})
+        if req.url.path == f"{API}/calibrations":
+            return httpx.Response(200, json=[_run(), _run(id="r0", state="succeeded")])
+        return httpx.Response(200, json=_run(state="cancelled"))
+
+    with _client(handler) as c:
+        acc = c.trigger(CalibrationRequest(dry_run=True))
+        assert acc.id == "r1" and acc.location.endswith("/r1")
+        assert json.loads(seen[-1].content) == {"apply": "manual", "dry_run": True}
+        rows = c.runs(limit=7)
+        assert [r.id for r in rows] == ["r1", "r0"] and isinstance(rows[0], RunOut)
+        assert seen[-1].url.params["limit"] == "7"
+        assert c.cancel("r1").state == "cancelled"
+        assert seen[-1].method == "POST" and seen[-1].url.path == f"{API}/calibrations/r1/cancel"
+    assert all(r.headers["authorization"] == "Bearer tok" for r in seen)
+    # no token: no Authorization header at all
+    with _client(handler, token=None) as c:
+        c.run("r1")
+    assert "authorization" not in seen[-1].headers
+
+
+@pytest.mark.parametrize(("path", "status", "text"), [
+    ("conflict", 409, "http://daemon:1: 409 Conflict: run r1 is running: one run at a time"),
+    ("plain", 502, "http://daemon:1: 502 Bad Gateway: Bad gateway"),
+    ("empty", 503, "http://daemon:1: 503 Service Unavailable: Service Unavailable"),
+])
+def test_errors_are_one_line_with_the_daemons_message_and_status(path: str, status: int,
+                                                                 text: str) -> None:
+    bodies = {"conflict": httpx.Response(409, json={"message": "run r1 is running: one run "
+                                                    "at a time", "state": "running"}),
+              "plain": httpx.Response(502, text="Bad gateway\nsecond line"),
+              "empty": httpx.Response(503)}
+    with _client(lambda req: bodies[path]) as c, pytest.raises(DaemonError) as e:
+        c.run(path)
+    assert e.value.status == status and str(e.value) == text
+    assert "\n" not in str(e.value)
+    if path == "conflict":
+        assert e.value.body["state"] == "running"
+
+
+def test_an_answer_that_is_not_uscalds_is_named() -> None:
+    with _client(lambda req: httpx.Response(200, json={"not": "a run"})) as c, \
+            pytest.raises(ClientError, match=r"/api/v1/calibrations/x: not a uscald answer"):
+        c.run("x")
+
+
+def test_a_missing_report_route_is_told_from_a_missing_run() -> None:
+    def handler(req: httpx.Request) -> httpx.Response:
+        if "/gone/" in req.url.path:
+            return httpx.Response(404, json={"message": "run gone: no such run"})
+        return httpx.Response(404, json={"message": "Not Found"})  # no such route
+
+    with _client(handler) as c:
+        with pytest.raises(DaemonError, match="run gone: no such run"):
+            c.report("gone")
+        with pytest.raises(DaemonError, match="serves no reports"):
+            c.report("r1")
+
+
+def test_unreachable_says_where_and_how_to_start_it() -> None:
+    def refuse(req: httpx.Request) -> httpx.Response:
+        raise httpx.ConnectError("refused", request=req)
+
+    def slow(req: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("slow", request=req)
+
+    with _client(refuse) as c, pytest.raises(DaemonUnreachableError) as e:
+        c.health()
+    msg = str(e.value)
+    assert msg.startswith("no daemon answers at http://daemon:1 (from test)")
+    assert "systemctl start uscald" in msg and "uscald serve" in msg
+    with _client(slow) as c, pytest.raises(DaemonUnreachableError, match="did not answer"):
+        c.offsets()
+
+
+def test_the_event_stream_is_read_to_its_end() -> None:
+    body = ("event: state\ndata: {\"state\": \"running\"}\n\n"
+            ": keep-alive\n\n"
+            "event: progress\ndata: {\"phase\": \"coarse\", \"progress\": 0.25, "
+            "\"message\": \"pose 1 of 9\"}\n\n"
+            "event: end\ndata: {\"state\": \"succeeded\"}\n\n"
+            "event: progress\ndata: {\"after\": \"the end\"}\n\n")
+
+    def handler(req: httpx.Request) -> httpx.Response:
+        assert req.url.path == f"{API}/calibrations/r1/events"
+        return httpx.Response(200, text=body, headers={"content-type": "text/event-stream"})
+
+    with _client(handler) as c:
+        got = list(c.events("r1"))
+    assert got == [("state", {"state": "running"}),
+                   ("progress", {"phase": "coarse", "progress": 0.25,
+                                 "message": "pose 1 of 9"}),
+                   ("end", {"state": "succeeded"})]
+    with _client(lambda req: httpx.Response(404, json={"message": "run r9: no such run"})
+                 ) as c, pytest.raises(DaemonError, match="run r9: no such run"):
+        list(c.events("r9"))
+
+
+def test_loop_lag_monitor_measures_a_blocked_loop() -> None:
+    async def main() -> LoopLagMonitor:
+        m = LoopLagMonitor()
+        task = asyncio.create_task(m.run())
+        await asyncio.sleep(0.1)
+        assert m.snapshot().samples >= 1
+        time.sleep(0.08)  # a blocking call on the loop, as a solver in it would be
+        await asyncio.sleep(0.05)
+        task.cancel()
+        return m
+
+    m = asyncio.run(main())
+    s = m.snapshot()
+    assert s.interval_ms == 10.0
+    assert 70.0 <= s.max_ms < 200.0 and s.over_20ms >= 1, s
