@@ -3,6 +3,7 @@ overrides, no listening beyond loopback without a token, the systemd unit."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -81,6 +82,8 @@ def test_no_listening_beyond_loopback_without_a_token(tmp_path: Path) -> None:
 def test_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     analyze = shutil.which("systemd-analyze")
     if analyze is None:
+        if os.environ.get("CI"):  # .ci/run installs it: its absence there is a failure
+            pytest.fail("systemd-analyze is missing in CI")
         pytest.skip("systemd-analyze is not installed here")
     exe = shutil.which("uscald") or str(Path(sys.executable).parent / "uscald")
     unit = tmp_path / "uscald.service"  # the unit as installed, uscald where it is here
