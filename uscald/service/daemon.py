@@ -6,6 +6,7 @@ SIGTERM/SIGINT, which also ends a running calibration as cancelled (the arm stop
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import os
@@ -36,14 +37,20 @@ class LoopLagMonitor:
     callback held the loop (solver, plotting and SQLite belong off it). Seen in
     /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep_s: int = 120) -> None:
         self.samples = 0
         self.max_s = 0.0
         self.over = 0
+        # per whole second, its longest stall: a window of a benchmark's load is read
+        # without the start-up's stalls
+        self.per_second: collections.deque[float] = collections.deque(maxlen=keep_s)
+        self._second = int(time.monotonic())
+        self._second_max_s = 0.0
 
     def snapshot(self) -> LoopLag:
         return LoopLag(interval_ms=_LAG_INTERVAL_S * 1e3, samples=self.samples,
-                       max_ms=self.max_s * 1e3, over_20ms=self.over)
+                       max_ms=self.max_s * 1e3, over_20ms=self.over,
+                       recent_max_ms=[v * 1e3 for v in self.per_second])
 
     async def run(self) -> None:
         while True:
@@ -52,6 +59,11 @@ class LoopLagMonitor:
             lag = time.perf_counter() - t0 - _LAG_INTERVAL_S
             self.samples += 1
             self.max_s = max(self.max_s, lag)
+            second = int(time.monotonic())
+            if second != self._second:
+                self.per_second.append(self._second_max_s)
+                self._second, self._second_max_s = second, 0.0
+            self._second_max_s = max(self._second_max_s, lag)
             if lag > _LAG_LOG_S:
                 self.over += 1
                 log.warning("event loop blocked %.1f ms", lag * 1e3)

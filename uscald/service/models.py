@@ -67,8 +67,9 @@ class LoopLag(BaseModel):
 
     interval_ms: float
     samples: int
-    max_ms: float
+    max_ms: float  # since the daemon started
     over_20ms: int
+    recent_max_ms: list[float]  # the longest stall of each of the last whole seconds
 
 
 class Health(BaseModel):

@@ -1,0 +1,259 @@
+"""The daemon under status polling during a calibration (issue 9's requirement: 200
+status requests/s for 60 s during a calibration, p99 latency < 20 ms, the event loop
+never blocked > 20 ms, idle RSS < 150 MB).
+
+`uscald serve --config config/emulated.toml` (the emulated cell inside the daemon) is
+started as a subprocess with its loop-lag monitor on (USCALD_LOOP_LAG_MONITOR=1). Its
+idle RSS is read from /proc/PID/status once it answers, before any run. Then a thread
+keeps a calibration running (one after the other, each followed over its events) while
+a separate process sends the status requests on an open-loop schedule: request i is due
+at t0 + i/rate whatever the earlier ones are doing, and its latency is counted from
+that due time, so a stall of the daemon shows in the figures instead of quietly delaying
+the requests after it (coordinated omission). The requests alternate between
+GET /api/v1/health and GET /api/v1/calibrations?limit=1 (the token's, through the
+history). Printed: p50/p99/max latency, the achieved rate, how much of the load fell
+during a run, the event loop's longest stall in the load's window (the daemon's own
+measurement: a 10 ms sleep's overshoot), and the idle RSS.
+
+Usage: python benchmarks/service_load.py [--seconds 60] [--rate 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+API = "/api/v1"
+TOKEN = "bench-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+# ---------------------------------------------------------------- the load process
+class _Connections:
+    """Keep-alive HTTP/1.1 GETs over asyncio streams: the load generator has to cost far
+    less than the server it measures (httpx's async client spends ~3 ms of CPU a request
+    here, as much as the daemon: at 200/s it, not the daemon, would be the bottleneck)."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self.auth = AUTH["Authorization"]
+
+    async def get(self, path: str) -> int:
+        if self.idle:
+            reader, writer = self.idle.pop()
+        else:
+            reader, writer = await asyncio.open_connection(self.host, self.port)
+        writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n"
+                     f"Authorization: {self.auth}\r\n\r\n".encode())
+        head = await reader.readuntil(b"\r\n\r\n")
+        status = int(head[9:12])
+        length = 0
+        for line in head.split(b"\r\n"):
+            if line[:15].lower() == b"content-length:":
+                length = int(line[15:])
+        await reader.readexactly(length)
+        self.idle.append((reader, writer))
+        return status
+
+    def close(self) -> None:
+        for _, w in self.idle:
+            w.close()
+
+
+async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: float
+                ) -> list[Any]:
+    n = int(rate * seconds)
+    out: list[Any] = []
+    conns = _Connections(host, port)
+    # warm a few connections, off the clock
+    for _ in range(4):
+        await conns.get(f"{API}/health")
+
+    async def one(i: int, due: float) -> None:
+        path = f"{API}/health" if i % 2 == 0 else f"{API}/calibrations?limit=1"
+        status: int | str
+        try:
+            status = await asyncio.wait_for(conns.get(path), 10.0)
+        except (OSError, asyncio.IncompleteReadError, TimeoutError, ValueError) as exc:
+            status = type(exc).__name__
+        out.append((due - start + t0_wall, time.perf_counter() - due, status))
+
+    start = time.perf_counter()
+    tasks = []
+    for i in range(n):
+        due = start + i / rate
+        delay = due - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(one(i, due)))
+    await asyncio.gather(*tasks)
+    out.append(("elapsed", time.perf_counter() - start))
+    conns.close()
+    return out
+
+
+def load_process(port: int, rate: float, seconds: float, q: Any) -> None:
+    q.put(asyncio.run(_load("127.0.0.1", port, rate, seconds, time.time())))
+
+
+# ---------------------------------------------------------------- the runs
+class Calibrations(threading.Thread):
+    """Keeps a calibration running until told to stop; records each run's window."""
+
+    def __init__(self, base: str) -> None:
+        super().__init__(daemon=True)
+        self.base = base
+        self.stop = threading.Event()
+        self.running = threading.Event()
+        self.windows: list[tuple[float, float, str]] = []  # (start, end, state), wall
+        self.error: str | None = None
+
+    def run(self) -> None:
+        c = httpx.Client(base_url=self.base + API, headers=AUTH, timeout=60.0)
+        try:
+            while not self.stop.is_set():
+                r = c.post("/calibrations", json={"dry_run": True})
+                r.raise_for_status()
+                run_id = r.json()["id"]
+                t_start = time.time()
+                with c.stream("GET", f"/calibrations/{run_id}/events",
+                              timeout=httpx.Timeout(60.0, read=120.0)) as ev:
+                    for line in ev.iter_lines():
+                        if line.startswith("event: progress"):
+                            self.running.set()
+                        if self.stop.is_set():
+                            c.post(f"/calibrations/{run_id}/cancel")
+                            break
+                state = c.get(f"/calibrations/{run_id}").json()["state"]
+                self.windows.append((t_start, time.time(), state))
+        except httpx.HTTPError as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.running.set()
+        finally:
+            c.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="length of the load")
+    ap.add_argument("--rate", type=float, default=200.0, help="status requests per second")
+    ap.add_argument("--idle", action="store_true",
+                    help="no calibration during the load (the baseline)")
+    args = ap.parse_args()
+
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    state = tempfile.mkdtemp(prefix="uscald-bench-")
+    log_path = Path(state) / "serve.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("USCALD_")
+           and k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
+    env.update(USCALD_SERVER__PORT=str(port), STATE_DIRECTORY=state,
+               USCALD_API_TOKEN=TOKEN, USCALD_LOOP_LAG_MONITOR="1")
+    with log_path.open("wb") as log:
+        daemon = subprocess.Popen([sys.executable, "-m", "uscald", "serve", "--config",
+                                   str(ROOT / "config" / "emulated.toml")],
+                                  env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60.0
+        while True:
+            if daemon.poll() is not None or time.monotonic() > deadline:
+                sys.exit(f"the daemon did not come up: {log_path.read_text()}")
+            try:
+                if httpx.get(base + API + "/health", timeout=1.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        time.sleep(2.0)  # settled: the first link check done
+        idle_rss = rss_mb(daemon.pid)
+
+        runs = Calibrations(base)
+        if not args.idle:
+            runs.start()
+            runs.running.wait(120.0)
+        if runs.error:
+            sys.exit(f"calibration: {runs.error}")
+        q: Any = mp.get_context("spawn").Queue()
+        loader = mp.get_context("spawn").Process(target=load_process,
+                                                 args=(port, args.rate, args.seconds, q))
+        t_load = time.time()
+        loader.start()
+        results = q.get(timeout=args.seconds + 120.0)
+        loader.join()
+        t_end = time.time()
+        lag = httpx.get(base + API + "/health").json()["loop_lag"]
+        busy_rss = rss_mb(daemon.pid)
+        runs.stop.set()
+        if not args.idle:
+            runs.join(120.0)
+    finally:
+        if daemon.poll() is None:
+            daemon.send_signal(signal.SIGTERM)
+            try:
+                daemon.wait(30)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+
+    elapsed = next(r[1] for r in results if r[0] == "elapsed")
+    rows = [r for r in results if r[0] != "elapsed"]
+    lat_ms = np.array([r[1] for r in rows]) * 1e3
+    ok = [r for r in rows if r[2] == 200]
+    errors = len(rows) - len(ok)
+    during = sum(1 for r in rows if any(a <= r[0] <= b for a, b, _ in runs.windows))
+    window_s = int(np.ceil(t_end - t_load)) + 1
+    recent = lag["recent_max_ms"][-window_s:]
+    p50, p99 = np.percentile(lat_ms, [50, 99])
+    states = [s for _, _, s in runs.windows]
+    print(f"load: {len(rows)} status requests in {elapsed:.1f} s, open loop at "
+          f"{args.rate:g}/s (scheduled); achieved {len(ok) / elapsed:.1f}/s, "
+          f"{errors} errors")
+    print(f"calibrations during the load: {len(states)} ({', '.join(states)}); "
+          f"{100 * during / max(len(rows), 1):.0f} % of the requests fell during a run")
+    print(f"latency from the scheduled time: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max "
+          f"{lat_ms.max():.1f} ms (requirement: p99 < 20 ms) -> "
+          f"{'PASS' if p99 < 20.0 else 'FAIL'}")
+    print(f"event loop, longest stall in the load's window ({len(recent)} s): "
+          f"{max(recent, default=float('nan')):.1f} ms; stalls over 20 ms since the start: "
+          f"{lag['over_20ms']} (longest {lag['max_ms']:.1f} ms, start-up included) "
+          f"(requirement: never > 20 ms) -> "
+          f"{'PASS' if max(recent, default=0.0) <= 20.0 else 'FAIL'}")
+    print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
+          f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
+    print(f"daemon log: {log_path}")
+    stalls = [ln for ln in log_path.read_text().splitlines() if "event loop blocked" in ln]
+    if stalls:
+        print(f"last stalls logged by the daemon ({len(stalls)} in all):")
+        for ln in stalls[-5:]:
+            print("  " + ln)
+
+
+if __name__ == "__main__":
+    main()
