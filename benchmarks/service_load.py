@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
+import json
 import multiprocessing as mp
 import os
 import signal
@@ -121,6 +123,25 @@ async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: floa
     return out
 
 
+def control_process(seconds: float, q: Any) -> None:
+    """The same 10 ms loop-lag probe in a bare asyncio process beside the load: what the
+    machine itself (2 cores, shared) adds to any process's stalls."""
+    import logging
+
+    from uscald.service.daemon import LoopLagMonitor
+
+    logging.getLogger("uscald.service.daemon").setLevel(logging.ERROR)  # the figure only
+
+    async def run() -> float:
+        m = LoopLagMonitor()
+        task = asyncio.create_task(m.run())
+        await asyncio.sleep(seconds)
+        task.cancel()
+        return m.snapshot().max_ms
+
+    q.put(asyncio.run(run()))
+
+
 def load_process(port: int, rate: float, seconds: float, q: Any) -> None:
     q.put(asyncio.run(_load("127.0.0.1", port, rate, seconds, time.time())))
 
@@ -168,6 +189,9 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=200.0, help="status requests per second")
     ap.add_argument("--idle", action="store_true",
                     help="no calibration during the load (the baseline)")
+    ap.add_argument("--external", action="store_true",
+                    help="the emulated cell in a `uscald sim` process of its own (as a real "
+                    "cell is outside the daemon) instead of inside the daemon")
     args = ap.parse_args()
 
     port = free_port()
@@ -178,9 +202,25 @@ def main() -> None:
            and k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
     env.update(USCALD_SERVER__PORT=str(port), STATE_DIRECTORY=state,
                USCALD_API_TOKEN=TOKEN, USCALD_LOOP_LAG_MONITOR="1")
+    config = ROOT / "config" / "emulated.toml"
+    sim = None
+    if args.external:
+        sim = subprocess.Popen([sys.executable, "-m", "uscald", "sim", "--seed", "0",
+                                "--can-port", str(43113 + 500 + os.getpid() % 1000)],
+                               stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        assert sim.stdout is not None
+        ends = json.loads(sim.stdout.readline())
+        c, pu, g = ends["controller"], ends["pulser"], ends["digitizer"]
+        config = Path(state) / "external.toml"
+        config.write_text(
+            f'[cell]\nconfig = "demo_cell"\n[devices]\nmode = "external"\n'
+            f'[devices.controller]\nhost = "{c["host"]}"\nmotion_port = {c["motion_port"]}\n'
+            f'state_port = {c["state_port"]}\n[devices.pulser]\nurl = "{pu["url"]}"\n'
+            f'[devices.digitizer]\ninterface = "{g["interface"]}"\n'
+            f'channel = "{g["channel"]}"\nport = {g["port"]}\n')
     with log_path.open("wb") as log:
         daemon = subprocess.Popen([sys.executable, "-m", "uscald", "serve", "--config",
-                                   str(ROOT / "config" / "emulated.toml")],
+                                   str(config)],
                                   env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60.0
@@ -204,10 +244,16 @@ def main() -> None:
         q: Any = mp.get_context("spawn").Queue()
         loader = mp.get_context("spawn").Process(target=load_process,
                                                  args=(port, args.rate, args.seconds, q))
+        cq: Any = mp.get_context("spawn").Queue()
+        control = mp.get_context("spawn").Process(target=control_process,
+                                                  args=(args.seconds, cq))
+        control.start()
         t_load = time.time()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
         loader.join()
+        control_max_ms = cq.get(timeout=60.0)
+        control.join()
         t_end = time.time()
         lag = httpx.get(base + API + "/health").json()["loop_lag"]
         busy_rss = rss_mb(daemon.pid)
@@ -215,26 +261,30 @@ def main() -> None:
         if not args.idle:
             runs.join(120.0)
     finally:
-        if daemon.poll() is None:
-            daemon.send_signal(signal.SIGTERM)
-            try:
-                daemon.wait(30)
-            except subprocess.TimeoutExpired:
-                daemon.kill()
+        for proc, sig in ((daemon, signal.SIGTERM), (sim, signal.SIGINT)):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(sig)
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
 
     elapsed = next(r[1] for r in results if r[0] == "elapsed")
     rows = [r for r in results if r[0] != "elapsed"]
     lat_ms = np.array([r[1] for r in rows]) * 1e3
     ok = [r for r in rows if r[2] == 200]
-    errors = len(rows) - len(ok)
+    errors = collections.Counter(str(r[2]) for r in rows if r[2] != 200)
     during = sum(1 for r in rows if any(a <= r[0] <= b for a, b, _ in runs.windows))
     window_s = int(np.ceil(t_end - t_load)) + 1
     recent = lag["recent_max_ms"][-window_s:]
     p50, p99 = np.percentile(lat_ms, [50, 99])
     states = [s for _, _, s in runs.windows]
+    where = "a `uscald sim` process" if args.external else "the daemon (embedded)"
+    during_what = "no calibration (--idle)" if args.idle else "calibrations back to back"
+    print(f"emulated cell in {where}; {during_what}")
     print(f"load: {len(rows)} status requests in {elapsed:.1f} s, open loop at "
           f"{args.rate:g}/s (scheduled); achieved {len(ok) / elapsed:.1f}/s, "
-          f"{errors} errors")
+          f"{sum(errors.values())} errors {dict(errors) or ''}")
     print(f"calibrations during the load: {len(states)} ({', '.join(states)}); "
           f"{100 * during / max(len(rows), 1):.0f} % of the requests fell during a run")
     print(f"latency from the scheduled time: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max "
@@ -245,6 +295,9 @@ def main() -> None:
           f"{lag['over_20ms']} (longest {lag['max_ms']:.1f} ms, start-up included) "
           f"(requirement: never > 20 ms) -> "
           f"{'PASS' if max(recent, default=0.0) <= 20.0 else 'FAIL'}")
+    print(f"control: a bare asyncio process beside the load stalled up to "
+          f"{control_max_ms:.1f} ms (the machine's share: {os.cpu_count()} cores, load "
+          f"average {os.getloadavg()[0]:.1f})")
     print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
           f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
     print(f"daemon log: {log_path}")
