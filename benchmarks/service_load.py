@@ -70,13 +70,22 @@ class _Connections:
         self.auth = AUTH["Authorization"]
 
     async def get(self, path: str) -> int:
-        if self.idle:
+        request = (f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n"
+                   f"Authorization: {self.auth}\r\n\r\n").encode()
+        while self.idle:
+            # a kept-alive connection the server closed meanwhile (uvicorn's keep-alive
+            # timeout) fails before any answer: try the next, as HTTP clients do
             reader, writer = self.idle.pop()
+            writer.write(request)
+            try:
+                head = await reader.readuntil(b"\r\n\r\n")
+                break
+            except (asyncio.IncompleteReadError, ConnectionError):
+                writer.close()
         else:
             reader, writer = await asyncio.open_connection(self.host, self.port)
-        writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n"
-                     f"Authorization: {self.auth}\r\n\r\n".encode())
-        head = await reader.readuntil(b"\r\n\r\n")
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
         status = int(head[9:12])
         length = 0
         for line in head.split(b"\r\n"):
@@ -277,6 +286,7 @@ def main() -> None:
     during = sum(1 for r in rows if any(a <= r[0] <= b for a, b, _ in runs.windows))
     window_s = int(np.ceil(t_end - t_load)) + 1
     recent = lag["recent_max_ms"][-window_s:]
+    recent_cpu = lag["recent_on_cpu_max_ms"][-window_s:]
     p50, p99 = np.percentile(lat_ms, [50, 99])
     states = [s for _, _, s in runs.windows]
     where = "a `uscald sim` process" if args.external else "the daemon (embedded)"
@@ -290,11 +300,17 @@ def main() -> None:
     print(f"latency from the scheduled time: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max "
           f"{lat_ms.max():.1f} ms (requirement: p99 < 20 ms) -> "
           f"{'PASS' if p99 < 20.0 else 'FAIL'}")
+    print(f"event loop: seconds of the load with a stall over 20 ms: "
+          f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}")
     print(f"event loop, longest stall in the load's window ({len(recent)} s): "
           f"{max(recent, default=float('nan')):.1f} ms; stalls over 20 ms since the start: "
           f"{lag['over_20ms']} (longest {lag['max_ms']:.1f} ms, start-up included) "
           f"(requirement: never > 20 ms) -> "
           f"{'PASS' if max(recent, default=0.0) <= 20.0 else 'FAIL'}")
+    print(f"event loop, of a stall the part computing on the loop (our own blocking, not "
+          f"waiting for a CPU or the GIL): longest {max(recent_cpu, default=float('nan')):.1f}"
+          f" ms in the load's window; seconds over 20 ms: "
+          f"{sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}")
     print(f"control: a bare asyncio process beside the load stalled up to "
           f"{control_max_ms:.1f} ms (the machine's share: {os.cpu_count()} cores, load "
           f"average {os.getloadavg()[0]:.1f})")

@@ -171,18 +171,25 @@ def test_the_event_stream_is_read_to_its_end() -> None:
         list(c.events("r9"))
 
 
-def test_loop_lag_monitor_measures_a_blocked_loop() -> None:
-    async def main() -> LoopLagMonitor:
+def test_loop_lag_monitor_measures_a_blocked_loop_and_what_blocked_it() -> None:
+    async def main() -> tuple[Any, Any]:
         m = LoopLagMonitor()
         task = asyncio.create_task(m.run())
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(0.05)
         assert m.snapshot().samples >= 1
-        time.sleep(0.08)  # a blocking call on the loop, as a solver in it would be
+        time.sleep(0.08)  # the loop held, but off the CPU (as when the machine is busy)
+        await asyncio.sleep(0.05)
+        waited = m.snapshot()
+        c0 = time.thread_time()
+        while time.thread_time() - c0 < 0.08:  # the loop held computing, as a solver would
+            pass
         await asyncio.sleep(0.05)
         task.cancel()
-        return m
+        return waited, m.snapshot()
 
-    m = asyncio.run(main())
-    s = m.snapshot()
-    assert s.interval_ms == 10.0
-    assert 70.0 <= s.max_ms < 200.0 and s.over_20ms >= 1, s
+    waited, computed = asyncio.run(main())
+    assert waited.interval_ms == 10.0
+    assert waited.max_ms >= 70.0 and waited.over_20ms >= 1, waited
+    assert waited.max_on_cpu_ms < 40.0, waited  # a wait, not our own blocking
+    assert computed.max_on_cpu_ms >= 70.0 and computed.max_ms >= computed.max_on_cpu_ms
+    assert computed.over_20ms >= waited.over_20ms + 1

@@ -35,38 +35,50 @@ _LAG_LOG_S = 0.020  # a stall past this is logged as it happens
 class LoopLagMonitor:
     """A task that sleeps 10 ms and records how late it woke: the longest time any
     callback held the loop (solver, plotting and SQLite belong off it). Seen in
-    /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms."""
+    /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms.
+
+    A stall is also split by the loop thread's own CPU time over the sleep: the part
+    spent computing on the loop (a blocking call of ours) apart from the part the
+    thread waited for a CPU or for the GIL (a busy machine, or a worker thread)."""
 
     def __init__(self, keep_s: int = 120) -> None:
         self.samples = 0
         self.max_s = 0.0
+        self.max_on_cpu_s = 0.0
         self.over = 0
-        # per whole second, its longest stall: a window of a benchmark's load is read
-        # without the start-up's stalls
-        self.per_second: collections.deque[float] = collections.deque(maxlen=keep_s)
+        # per whole second, its longest stall (and on-CPU part): a benchmark reads its
+        # load's window without the start-up's stalls
+        self.per_second: collections.deque[tuple[float, float]] = collections.deque(
+            maxlen=keep_s)
         self._second = int(time.monotonic())
-        self._second_max_s = 0.0
+        self._second_max = (0.0, 0.0)
 
     def snapshot(self) -> LoopLag:
         return LoopLag(interval_ms=_LAG_INTERVAL_S * 1e3, samples=self.samples,
-                       max_ms=self.max_s * 1e3, over_20ms=self.over,
-                       recent_max_ms=[v * 1e3 for v in self.per_second])
+                       max_ms=self.max_s * 1e3, max_on_cpu_ms=self.max_on_cpu_s * 1e3,
+                       over_20ms=self.over,
+                       recent_max_ms=[v * 1e3 for v, _ in self.per_second],
+                       recent_on_cpu_max_ms=[c * 1e3 for _, c in self.per_second])
 
     async def run(self) -> None:
         while True:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             await asyncio.sleep(_LAG_INTERVAL_S)
             lag = time.perf_counter() - t0 - _LAG_INTERVAL_S
+            on_cpu = min(lag, time.thread_time() - c0)
             self.samples += 1
             self.max_s = max(self.max_s, lag)
+            self.max_on_cpu_s = max(self.max_on_cpu_s, on_cpu)
             second = int(time.monotonic())
             if second != self._second:
-                self.per_second.append(self._second_max_s)
-                self._second, self._second_max_s = second, 0.0
-            self._second_max_s = max(self._second_max_s, lag)
+                self.per_second.append(self._second_max)
+                self._second, self._second_max = second, (0.0, 0.0)
+            self._second_max = (max(self._second_max[0], lag),
+                                max(self._second_max[1], on_cpu))
             if lag > _LAG_LOG_S:
                 self.over += 1
-                log.warning("event loop blocked %.1f ms", lag * 1e3)
+                log.warning("event loop blocked %.1f ms (%.1f ms of it computing on the "
+                            "loop)", lag * 1e3, on_cpu * 1e3)
 
 
 class _Server(uvicorn.Server):

@@ -68,8 +68,11 @@ class LoopLag(BaseModel):
     interval_ms: float
     samples: int
     max_ms: float  # since the daemon started
+    # of a stall, the time the loop's thread was computing (not waiting for a CPU/GIL)
+    max_on_cpu_ms: float
     over_20ms: int
     recent_max_ms: list[float]  # the longest stall of each of the last whole seconds
+    recent_on_cpu_max_ms: list[float]
 
 
 class Health(BaseModel):
