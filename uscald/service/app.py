@@ -158,7 +158,9 @@ def create_app(settings: ServiceSettings) -> FastAPI:
 
     app.add_middleware(_Audit, app_of=app)
 
-    def authorized(request: Request) -> str:
+    # async (as runner_of): FastAPI runs a plain-def dependency in a worker thread, a
+    # thread hop per request that stalls the loop when the machine is busy
+    async def authorized(request: Request) -> str:
         client = request.client.host if request.client else "?"
         if token is None:
             request.state.who = f"open@{client}"
@@ -174,7 +176,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
 
     Who = Annotated[str, Depends(authorized)]
 
-    def runner_of() -> Runner:
+    async def runner_of() -> Runner:
         r: Runner | None = app.state.runner
         if r is None:
             raise ServiceError("the daemon is starting: the devices are not connected yet")
