@@ -6,20 +6,79 @@ SIGTERM/SIGINT, which also ends a running calibration as cancelled (the arm stop
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
+import os
 import socket
+import time
 import types
 from typing import Any
 
 import uvicorn
 
 from uscald.service.app import create_app
+from uscald.service.models import LoopLag
 from uscald.service.runner import Runner
 from uscald.service.sdnotify import notify, watchdog_interval_s
 from uscald.service.settings import ServiceSettings
 
 log = logging.getLogger("uscald.service.daemon")
+
+
+# USCALD_LOOP_LAG_MONITOR=1: measure how long the event loop is blocked (benchmarks)
+LOOP_LAG_ENV = "USCALD_LOOP_LAG_MONITOR"
+_LAG_INTERVAL_S = 0.010
+_LAG_LOG_S = 0.020  # a stall past this is logged as it happens
+
+
+class LoopLagMonitor:
+    """A task that sleeps 10 ms and records how late it woke: the longest time any
+    callback held the loop (solver, plotting and SQLite belong off it). Seen in
+    /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms.
+
+    A stall is also split by the loop thread's own CPU time over the sleep: the part
+    spent computing on the loop (a blocking call of ours) apart from the part the
+    thread waited for a CPU or for the GIL (a busy machine, or a worker thread)."""
+
+    def __init__(self, keep_s: int = 120) -> None:
+        self.samples = 0
+        self.max_s = 0.0
+        self.max_on_cpu_s = 0.0
+        self.over = 0
+        # per whole second, its longest stall (and on-CPU part): a benchmark reads its
+        # load's window without the start-up's stalls
+        self.per_second: collections.deque[tuple[float, float]] = collections.deque(
+            maxlen=keep_s)
+        self._second = int(time.monotonic())
+        self._second_max = (0.0, 0.0)
+
+    def snapshot(self) -> LoopLag:
+        return LoopLag(interval_ms=_LAG_INTERVAL_S * 1e3, samples=self.samples,
+                       max_ms=self.max_s * 1e3, max_on_cpu_ms=self.max_on_cpu_s * 1e3,
+                       over_20ms=self.over,
+                       recent_max_ms=[v * 1e3 for v, _ in self.per_second],
+                       recent_on_cpu_max_ms=[c * 1e3 for _, c in self.per_second])
+
+    async def run(self) -> None:
+        while True:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            await asyncio.sleep(_LAG_INTERVAL_S)
+            lag = time.perf_counter() - t0 - _LAG_INTERVAL_S
+            on_cpu = min(lag, time.thread_time() - c0)
+            self.samples += 1
+            self.max_s = max(self.max_s, lag)
+            self.max_on_cpu_s = max(self.max_on_cpu_s, on_cpu)
+            second = int(time.monotonic())
+            if second != self._second:
+                self.per_second.append(self._second_max)
+                self._second, self._second_max = second, (0.0, 0.0)
+            self._second_max = (max(self._second_max[0], lag),
+                                max(self._second_max[1], on_cpu))
+            if lag > _LAG_LOG_S:
+                self.over += 1
+                log.warning("event loop blocked %.1f ms (%.1f ms of it computing on the "
+                            "loop)", lag * 1e3, on_cpu * 1e3)
 
 
 class _Server(uvicorn.Server):
@@ -29,6 +88,7 @@ class _Server(uvicorn.Server):
         self.watchdog: asyncio.Task[None] | None = None
         self.stopping: asyncio.Task[None] | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
+        self.lag_task: asyncio.Task[None] | None = None
 
     def runner(self) -> Runner | None:
         r: Runner | None = self.app.state.runner
@@ -36,6 +96,10 @@ class _Server(uvicorn.Server):
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         self.loop = asyncio.get_running_loop()
+        if os.environ.get(LOOP_LAG_ENV, "") not in ("", "0"):
+            monitor = LoopLagMonitor()
+            self.app.state.loop_lag = monitor
+            self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
         await super().startup(sockets)
         if self.started and not self.should_exit:
             port = self.servers[0].sockets[0].getsockname()[1] if self.servers else None
@@ -71,10 +135,11 @@ class _Server(uvicorn.Server):
         self.stopping = asyncio.create_task(r.shutdown(), name="stop-runner")
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
-        if self.watchdog is not None:
-            self.watchdog.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self.watchdog
+        for task in (self.watchdog, self.lag_task):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         await super().shutdown(sockets)
 
 
