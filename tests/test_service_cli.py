@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import httpx
 import pytest
-from test_service_e2e import API, AUTH, TOKEN, Daemon, free_port, write_config
+from service_daemon import API, AUTH, TOKEN, Daemon, free_port, write_config
 
 from uscald.cli import (
     EXIT_CONFLICT,

@@ -21,7 +21,7 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
     status_code_conformance,
 )
-from test_service_e2e import API, AUTH, Daemon, free_port, write_config
+from service_daemon import API, AUTH, Daemon, free_port, write_config
 
 # ~10 operations x up to this many examples each: a few hundred requests, < 60 s here
 EXAMPLES = 60

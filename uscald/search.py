@@ -37,6 +37,7 @@ defined from one centre, so nothing drifts from step to step.
 
 from __future__ import annotations
 
+import asyncio
 import itertools
 import logging
 import math
@@ -488,9 +489,9 @@ class EchoSearch:
         r = np.hypot(*P.T)
         edges = [0.0, cone_deg] if len(backs) == 1 else [0.0, cone_deg / 3,
                                                          2 * cone_deg / 3, cone_deg]
-        passes = self._passes(centre, P, backs)
-        targets = [(idx, bk, *self.tilt_targets(centre, zero_deg, P[idx], bk))
-                   for idx, bk in passes]
+        # Hundreds of inverse kinematics: off the event loop, which keeps the device links
+        # (heartbeat, state stream) and a service's requests going meanwhile.
+        targets = await asyncio.to_thread(self._cone_targets, centre, zero_deg, P, backs)
         await self._set_gain(min(self.gain_db + s.acquire_gain_boost_db, 60.0))
         try:
             for lo, hi in itertools.pairwise(edges):
@@ -506,6 +507,12 @@ class EchoSearch:
             return None
         finally:
             await self._set_gain(self.gain_db)
+
+    def _cone_targets(self, centre: Prediction, zero_deg: Array, P: Array, backs: list[float]
+                      ) -> list[tuple[np.ndarray, Array, Array, np.ndarray]]:
+        """Per pass over the cone: its points, standoffs, joint targets and reachability."""
+        return [(idx, bk, *self.tilt_targets(centre, zero_deg, P[idx], bk))
+                for idx, bk in self._passes(centre, P, backs)]
 
     def _passes(self, centre: Prediction, P: Array,
                 backs: list[float]) -> list[tuple[np.ndarray, Array]]:
