@@ -49,7 +49,9 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     progress = [d["progress"] for n, d in seen if n == "progress"]
     assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
     phases = {d["phase"] for n, d in seen if n == "progress"}
-    assert {"coarse", "fine", "solve", "validate", "verify"} <= phases  # joined after 202
+    # joined after the 202: on a loaded machine the stream may open once the short coarse
+    # round is over, never after the 45 fine poses
+    assert {"fine", "solve", "validate", "verify"} <= phases
     end = seen[-1][1]
     assert end["state"] == "succeeded", end["failure"]
     # the snapshot counts those stored before the stream began, the events carry the rest
@@ -260,7 +262,8 @@ def test_sd_notify_ready_watchdog_stopping_and_sigterm_cancels(
 
 def test_token_and_one_run_at_a_time(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    cfg = write_config(tmp_path / "a.toml", tmp_path / "state", port)
+    # the whole fine round: the run must outlast the checks below, cancelled at their end
+    cfg = write_config(tmp_path / "a.toml", tmp_path / "state", port, fine_poses=None)
     d = Daemon(cfg, port)
     daemons.append(d)
     d.wait_ready()
