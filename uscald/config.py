@@ -17,7 +17,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from uscald.geometry import CalibrationBlock, TransducerMount, axis_vector
-from uscald.kinematics import DHLink, RobotModel
+from uscald.kinematics import (
+    CONTROLLER_CORRECTION_LIMIT_DEG,
+    DHLink,
+    JointConvention,
+    RobotModel,
+)
 
 DEFAULT_ROBOT = "staubli_tx90l"
 DEFAULT_CELL = "demo_cell"
@@ -44,6 +49,10 @@ class DHRow(_Strict):
 
 
 class JointLimits(_Strict):
+    """Travel ranges and nominal speeds. In a robot file with a [convention], in the
+    controller's convention (the arm manual's numbers); RobotModel gets them in the
+    model's."""
+
     min_deg: Vec6
     max_deg: Vec6
     speed_max_deg_s: Vec6
@@ -67,21 +76,49 @@ _DEFAULT_LIMITS = JointLimits(
 )
 
 
+class ConventionConfig(_Strict):
+    """The controller's joint convention: model_deg = sign * controller_deg + offset_deg.
+    Without it the controller reads the model's angles (a bare D-H table)."""
+
+    sign: Annotated[list[Literal[1, -1]], Field(min_length=6, max_length=6)] = [1] * 6
+    offset_deg: Vec6 = [0.0] * 6
+
+    @field_validator("sign", mode="before")
+    @classmethod
+    def _plain_int(cls, v: Any) -> Any:
+        # TOML gives ints; 1.0 or true would slip through Literal's equality.
+        if isinstance(v, list):
+            for j, s in enumerate(v):
+                if type(s) is not int:
+                    raise ValueError(f"J{j + 1}: {s!r} must be the integer 1 or -1")
+        return v
+
+    def to_convention(self) -> JointConvention:
+        return JointConvention(tuple(float(s) for s in self.sign), tuple(self.offset_deg))
+
+
 class RobotConfig(_Strict):
     name: str
     links: Annotated[list[DHRow], Field(min_length=6, max_length=6)]
+    convention: ConventionConfig = ConventionConfig()
     limits: JointLimits = _DEFAULT_LIMITS
 
     def to_model(self) -> RobotModel:
+        conv = self.convention.to_convention()
+        # The ranges are the controller's; the math checks model angles: converted once.
+        lo, hi = conv.limits_to_model(np.array(self.limits.min_deg),
+                                      np.array(self.limits.max_deg))
         return RobotModel(
             name=self.name,
             links=tuple(
                 DHLink(math.radians(r.theta_offset_deg), r.d_mm, r.a_mm, math.radians(r.alpha_deg))
                 for r in self.links
             ),
-            joint_min_deg=tuple(self.limits.min_deg),
-            joint_max_deg=tuple(self.limits.max_deg),
+            joint_min_deg=tuple(float(v) for v in lo),
+            joint_max_deg=tuple(float(v) for v in hi),
+            # a sign or a zero shift does not change a joint's speed
             speed_max_deg_s=tuple(self.limits.speed_max_deg_s),
+            convention=conv,
         )
 
 
@@ -176,7 +213,9 @@ class RunChecks(_Strict):
     max_variance_factor: Annotated[float, Field(gt=0)] = 25.0
     max_condition_number: Annotated[float, Field(gt=1)] = 1000.0
     max_offset_sigma_deg: Annotated[float, Field(gt=0)] = 0.01
-    max_correction_deg: Annotated[float, Field(gt=0, le=10)] = 10.0
+    # the controller refuses more (PROTOCOL.md): a tighter limit only
+    max_correction_deg: Annotated[float, Field(gt=0, le=CONTROLLER_CORRECTION_LIMIT_DEG)] = (
+        CONTROLLER_CORRECTION_LIMIT_DEG)
     max_verification_height_mm: Annotated[float, Field(gt=0)] = 0.1
 
     @model_validator(mode="after")

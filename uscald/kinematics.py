@@ -33,6 +33,75 @@ class DHLink:
     alpha_rad: float
 
 
+# The VAL3 application refuses a joint correction beyond this, per joint (PROTOCOL.md,
+# WRITE_CORRECTION): the one number the client, the emulator, the run's checks and the
+# identification's refusal all use. A sign does not change it (|c| in either convention).
+CONTROLLER_CORRECTION_LIMIT_DEG = 10.0
+
+
+@dataclass(frozen=True)
+class JointConvention:
+    """The controller's joint convention against the model's:
+    model_deg = sign * controller_deg + offset_deg, joint by joint.
+
+    The controller reads and commands joints from its own zero and direction of turn; the
+    D-H model (Table 1) has its own. A difference of angles (a correction, an offset)
+    maps by the sign alone. The one conversion, used by the device client and the
+    emulated controller; everything inside uscald speaks model angles.
+    """
+
+    sign: tuple[float, ...] = (1.0,) * 6
+    offset_deg: tuple[float, ...] = (0.0,) * 6
+    _s: Array = field(init=False, repr=False, compare=False)
+    _o: Array = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if len(self.sign) != 6 or len(self.offset_deg) != 6:
+            raise ValueError(f"joint convention: needs 6 signs and 6 offsets, got "
+                             f"{len(self.sign)} and {len(self.offset_deg)}")
+        for j, s in enumerate(self.sign):
+            if s not in (1, -1):
+                raise ValueError(f"joint convention: sign J{j + 1} = {s} is not +1 or -1")
+        for j, o in enumerate(self.offset_deg):
+            if not np.isfinite(o):
+                raise ValueError(f"joint convention: offset_deg J{j + 1} = {o} is not finite")
+        object.__setattr__(self, "_s", np.array(self.sign, dtype=float))
+        object.__setattr__(self, "_o", np.array(self.offset_deg, dtype=float))
+
+    @property
+    def is_identity(self) -> bool:
+        return bool(np.all(self._s == 1.0) and np.all(self._o == 0.0))
+
+    # + 0.0 turns a negated zero into 0.0: -0.0 would print, and hash as bytes, apart.
+    def to_model(self, controller_deg: Array) -> Array:
+        """Joint angles (..., 6), controller reading -> model angle."""
+        out: Array = self._s * np.asarray(controller_deg, dtype=float) + self._o + 0.0
+        return out
+
+    def to_controller(self, model_deg: Array) -> Array:
+        """Joint angles (..., 6), model angle -> controller reading (sign is its own inverse)."""
+        out: Array = self._s * (np.asarray(model_deg, dtype=float) - self._o) + 0.0
+        return out
+
+    def delta_to_model(self, controller_delta_deg: Array) -> Array:
+        """A difference of angles (a correction, an offset): by the sign only."""
+        out: Array = self._s * np.asarray(controller_delta_deg, dtype=float) + 0.0
+        return out
+
+    def delta_to_controller(self, model_delta_deg: Array) -> Array:
+        out: Array = self._s * np.asarray(model_delta_deg, dtype=float) + 0.0
+        return out
+
+    def limits_to_model(self, min_deg: Array, max_deg: Array) -> tuple[Array, Array]:
+        """A travel range [min, max] per joint, controller -> model (a sign swaps ends)."""
+        a, b = self.to_model(min_deg), self.to_model(max_deg)
+        return np.minimum(a, b), np.maximum(a, b)
+
+    def limits_to_controller(self, min_deg: Array, max_deg: Array) -> tuple[Array, Array]:
+        a, b = self.to_controller(min_deg), self.to_controller(max_deg)
+        return np.minimum(a, b), np.maximum(a, b)
+
+
 class JointLimitError(ValueError):
     """A joint reading lies outside the configured travel range."""
 
@@ -43,13 +112,15 @@ class InverseKinematicsError(ValueError):
 
 @dataclass(frozen=True)
 class RobotModel:
-    """A 6-axis arm: D-H links, travel ranges and nominal joint speeds."""
+    """A 6-axis arm: D-H links, travel ranges and nominal joint speeds, in the model's
+    angles; `convention` maps them to and from the controller's readings."""
 
     name: str
     links: tuple[DHLink, ...]
     joint_min_deg: tuple[float, ...]
     joint_max_deg: tuple[float, ...]
     speed_max_deg_s: tuple[float, ...]
+    convention: JointConvention = field(default_factory=JointConvention)
     _d: Array = field(init=False, repr=False, compare=False)
     _a: Array = field(init=False, repr=False, compare=False)
     _ca: Array = field(init=False, repr=False, compare=False)

@@ -12,7 +12,13 @@ both links up: a lost link (motion or state) fails whatever is pending with
 RobotConnectionError and the next call reconnects both with capped back-off. A
 correction request whose link fails is decided by reconnecting and reading back.
 Every motion is checked here against the joint ranges and the speed cap before
-anything is sent.
+anything is sent, and every correction against the controller's limit.
+
+The wire carries the controller's angles (its own zero and direction of turn, what
+`herej()` and the pendant read); this client converts at its boundary with the robot
+config's `JointConvention`, so its callers see model angles only: joints read, targets
+sent, the state stream and the correction values (`Correction.values_deg`; the
+controller's own numbers are `Correction.controller_deg`).
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from uscald.errors import (
     RobotStateStaleError,
     RobotTimeoutError,
 )
-from uscald.kinematics import Array, RobotModel
+from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, RobotModel
 from uscald.motion_time import SETTLE_S, move_duration_s
 from uscald.protocols.simple_message import (
     PROTOCOL_VERSION,
@@ -85,18 +91,24 @@ class ControllerSettings:
 
 @dataclass(frozen=True)
 class Correction:
+    """The controller's joint correction. `values_deg` in the model's convention (true
+    angle = encoder + value, as the identified offsets), `controller_deg` as the
+    controller holds it (its convention: the numbers the checksum covers and the
+    controller's zero adjustment takes)."""
+
     version: int
     checksum: int
     persisted_version: int
     values_deg: tuple[float, ...]
+    controller_deg: tuple[float, ...]
 
 
 def zero_adjustment_lines(c: Correction) -> list[str]:
     """For the service engineer: what the controller's own zero adjustment must take for
     the correction to live in the arm's calibration instead of the VAL3 application."""
     lines = [f"joint correction version {c.version} (persisted: version {c.persisted_version}),"
-             f" checksum {c.checksum & 0xFFFFFFFF:08x}"]
-    for j, v in enumerate(c.values_deg):
+             f" checksum {c.checksum & 0xFFFFFFFF:08x}, in the controller's convention"]
+    for j, v in enumerate(c.controller_deg):
         lines.append(f"  J{j + 1}: reading must change by {v:+.5f} deg "
                      "(enter in the controller's zero adjustment of this joint)")
     lines.append("after entering them, write a zero correction so that it is not applied twice")
@@ -123,6 +135,7 @@ class LinkCounters:
 class StaubliController:
     def __init__(self, robot: RobotModel, settings: ControllerSettings | None = None) -> None:
         self.robot = robot
+        self.conv = robot.convention  # controller angles on the wire, model angles here
         self.settings = settings or ControllerSettings()
         self.counters = LinkCounters()
         self.joints_deg: Array | None = None
@@ -305,7 +318,7 @@ class StaubliController:
             self._state_lost(writer, str(exc))
 
     def _accept_state(self, st: UscaldState) -> None:
-        self.joints_deg = np.array(st.joints_deg, dtype=float)
+        self.joints_deg = self.conv.to_model(np.array(st.joints_deg, dtype=float))
         self.status = st.status
         self._state_at = time.monotonic()
 
@@ -370,7 +383,9 @@ class StaubliController:
             raise MotionLimitError(f"joint target {q.tolist()}: needs six finite values (deg)")
         bad = self.robot.limit_violations(q)
         if bad:
-            raise MotionLimitError(f"joint target refused: {'; '.join(bad)}")
+            ctl = ", ".join(f"{v:.4f}" for v in self.conv.to_controller(q))
+            raise MotionLimitError(f"joint target refused (model angles): {'; '.join(bad)} "
+                                   f"(as the controller reads it: [{ctl}] deg)")
         self._check_speed(speed_pct)
 
     async def version(self) -> tuple[int, int, int, int]:
@@ -378,15 +393,19 @@ class StaubliController:
         return int(f[0]), int(f[1]), int(f[2]), int(f[3])
 
     async def read_joints(self) -> Array:
-        return np.array((await self._call(MsgType.READ_JOINTS)).fields, dtype=float)
+        """The corrected reading, in model angles."""
+        return self.conv.to_model(np.array((await self._call(MsgType.READ_JOINTS)).fields,
+                                           dtype=float))
 
     async def move_joints(self, target_deg: Array, speed_pct: float) -> Array:
-        """Joint move; returns the settled reading. Stops the arm if the state stream
-        goes stale, the motion link falls silent or the call is cancelled."""
+        """Joint move to a target in model angles; returns the settled reading (model).
+        Stops the arm if the state stream goes stale, the motion link falls silent or the
+        call is cancelled."""
         self.check_motion(target_deg, speed_pct)
-        q = tuple(float(v) for v in target_deg)
-        return await self._motion(MsgType.MOVE_JOINTS, (float(speed_pct), *q),
-                                  self._timeout_for(np.array(q), speed_pct))
+        q = np.array(target_deg, dtype=float)
+        wire = tuple(float(v) for v in self.conv.to_controller(q))
+        return await self._motion(MsgType.MOVE_JOINTS, (float(speed_pct), *wire),
+                                  self._timeout_for(q, speed_pct))
 
     async def rotate_tool(self, rx_deg: float, ry_deg: float, rz_deg: float,
                           speed_pct: float) -> Array:
@@ -438,7 +457,7 @@ class StaubliController:
         if reply.result != Result.OK:
             raise RobotRejectedError(f"{self.where}: {mt.name} ended: {reply.result.name}",
                                      int(reply.result))
-        return np.array(reply.fields, dtype=float)
+        return self.conv.to_model(np.array(reply.fields, dtype=float))
 
     async def _stop_quietly(self) -> None:
         with contextlib.suppress(RobotError):
@@ -458,10 +477,24 @@ class StaubliController:
 
     # ------------------------------------------------------ correction
     def _correction(self, fields: tuple[float | int, ...]) -> Correction:
+        held = tuple(float(v) for v in fields[3:9])
         c = Correction(int(fields[0]), int(fields[1]), int(fields[2]),
-                       tuple(float(v) for v in fields[3:9]))
+                       tuple(float(v) for v in self.conv.delta_to_model(held)), held)
         self._known[c.version] = c.values_deg
         return c
+
+    def _check_correction(self, values_deg: Array) -> tuple[float, ...]:
+        """Model-convention values -> the controller's, refused before anything is sent
+        if not six finite values within the controller's limit."""
+        v = tuple(float(x) for x in values_deg)
+        if len(v) != 6 or not all(math.isfinite(x) for x in v):
+            raise MotionLimitError(f"correction {list(v)}: needs six finite values (deg)")
+        lim = CONTROLLER_CORRECTION_LIMIT_DEG
+        over = [f"J{j + 1} = {x:+.4f} deg" for j, x in enumerate(v) if abs(x) > lim]
+        if over:
+            raise MotionLimitError(f"correction refused: {', '.join(over)} beyond the "
+                                   f"controller's limit of +-{lim:g} deg")
+        return tuple(float(x) for x in self.conv.delta_to_controller(np.array(v)))
 
     async def read_correction(self) -> Correction:
         """The controller's correction. A read changes nothing: a link lost on the way
@@ -487,19 +520,18 @@ class StaubliController:
             ) from None
 
     async def write_correction(self, values_deg: Array) -> CorrectionWrite:
-        """Write, then verify by read-back. Writing the values already held is a no-op
+        """Write `values_deg` (model convention, as the identified offsets; the controller
+        gets them in its own), then verify by read-back. Writing the values already held is a no-op
         (no new version). A link lost on the way is decided by reconnecting and reading
         back: applied (returned as written) or not (CorrectionNotAppliedError)."""
-        v = tuple(float(x) for x in values_deg)
-        if len(v) != 6 or not all(math.isfinite(x) for x in v):
-            raise MotionLimitError(f"correction {list(v)}: needs six finite values (deg)")
+        wire = self._check_correction(values_deg)
         async with self._lock:
             before = await self.read_correction()
-            if before.values_deg == v:
+            if before.controller_deg == wire:
                 return CorrectionWrite(before, before)
             try:
                 reply = await self._call(MsgType.WRITE_CORRECTION,
-                                         (before.version, checksum(v), *v))
+                                         (before.version, checksum(wire), *wire))
                 written = self._correction(reply.fields)
                 back = await self.read_correction()
             except (RobotConnectionError, RobotTimeoutError) as exc:
@@ -510,11 +542,12 @@ class StaubliController:
                         f"the controller holds version {back.version} "
                         f"{list(back.values_deg)}", back.version) from None
                 written = back
-            if (back != written or back.values_deg != v or back.version != before.version + 1
-                    or back.checksum != checksum(v)):
+            if (back != written or back.controller_deg != wire
+                    or back.version != before.version + 1 or back.checksum != checksum(wire)):
                 raise CorrectionVerifyError(
                     f"{self.where}: correction read back as version {back.version} "
-                    f"{list(back.values_deg)}, wrote version {before.version + 1} {list(v)}")
+                    f"{list(back.controller_deg)}, wrote version {before.version + 1} "
+                    f"{list(wire)} (the controller's convention)")
             return CorrectionWrite(before, back)
 
     async def rollback_correction(self, to_version: int | None = None) -> Correction:

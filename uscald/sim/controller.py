@@ -9,6 +9,13 @@ exactly as the VAL3 application applies it, with its version history; the travel
 ranges and the speed cap enforced; every move timed with the TX90L's joint speeds
 (uscald.motion_time) on the world's clock; the arm stopped when the motion client goes
 away or falls silent (watchdog); garbage answered by dropping the connection.
+
+Like the real controller it speaks its own joint convention: every joint and correction
+on the wire is the controller's (the VAL3 application sends `herej()` as it is). The
+world's arm is described in the model's angles (`ArmState.encoders_deg`), so the
+emulator converts where the controller's encoders meet that arm, with the robot
+config's `JointConvention` (`_encoders_deg`, `_move_to`), and for ROTATE_TOOL's
+kinematics (the controller's own model of the arm, here the D-H model).
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ import time
 
 import numpy as np
 
-from uscald.kinematics import Array, xyz_rotation
+from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, xyz_rotation
 from uscald.motion_time import SETTLE_S, move_duration_s, profile_fraction
 from uscald.protocols.simple_message import (
     LAYOUTS,
@@ -46,7 +53,7 @@ from uscald.sim.world import CellWorld
 log = logging.getLogger("uscald.sim.controller")
 
 BUILD = 1
-MAX_CORRECTION_DEG = 10.0
+MAX_CORRECTION_DEG = CONTROLLER_CORRECTION_LIMIT_DEG
 SPEED_CAP_PCT = 50.0  # the controller's own cap (PROTOCOL.md); the daemon caps lower
 WATCHDOG_S = 0.5  # a motion with no valid frame from the client for this long is stopped
 HISTORY_DEPTH = 32  # correction versions kept for ROLLBACK_CORRECTION (and version 0)
@@ -62,7 +69,11 @@ class ControllerEmulator:
     def __init__(self, world: CellWorld, host: str = "127.0.0.1") -> None:
         self.world = world
         self.host = host
-        self.correction = np.zeros(6)
+        self.conv = world.robot.convention
+        # the travel ranges as the controller holds them (its convention)
+        self.joint_min_deg, self.joint_max_deg = self.conv.limits_to_controller(
+            np.array(world.robot.joint_min_deg), np.array(world.robot.joint_max_deg))
+        self.correction = np.zeros(6)  # the controller's convention, as on the wire
         self.version = 0
         self.history: dict[int, Array] = {0: np.zeros(6)}
         self.persisted_version = 0
@@ -112,8 +123,13 @@ class ControllerEmulator:
             task.add_done_callback(self._handlers.discard)
 
     # ------------------------------------------------------------ state port
+    def _encoders_deg(self) -> Array:
+        """The controller's encoder reading (its convention) of the world's arm."""
+        return self.conv.to_controller(self.world.arm.encoders_deg)
+
     def reported_deg(self) -> Array:
-        out: Array = self.world.arm.encoders_deg + self.correction
+        """The corrected reading, in the controller's convention: what goes on the wire."""
+        out: Array = self._encoders_deg() + self.correction
         return out
 
     def status(self) -> RobotStatus:
@@ -288,9 +304,10 @@ class ControllerEmulator:
         if not self._ready():
             return Result.NOT_READY
         # FK and IK at the corrected reading (the arm's true angles once calibrated):
-        # the tool turns about its real origin. VAL3: jointToPoint / pointToJoint.
+        # the tool turns about its real origin. VAL3: jointToPoint / pointToJoint, on the
+        # controller's own kinematics; here the D-H model, in its angles.
         robot = self.world.robot
-        q = np.radians(self.reported_deg())
+        q = np.radians(self.conv.to_model(self.reported_deg()))
         rel = np.eye(4)
         rel[:3, :3] = xyz_rotation(r)
         target = robot.flange(q) @ self.tool @ rel @ np.linalg.inv(self.tool)
@@ -298,14 +315,18 @@ class ControllerEmulator:
         step = np.degrees(np.abs(q_new - q))
         if not ok or not np.all(step <= MAX_ROTATE_JOINT_STEP_DEG):
             return Result.NOT_REACHABLE
-        return await self._move_to(np.degrees(q_new) - self.correction, speed)
+        return await self._move_to(self.conv.to_controller(np.degrees(q_new))
+                                   - self.correction, speed)
 
     async def _move_to(self, enc_target: Array, speed: float) -> Result:
-        if not self.world.robot.within_limits(enc_target):
+        """Move the encoders to `enc_target` (the controller's convention: target -
+        correction), refused outside the controller's travel ranges (VAL3 isInRange)."""
+        if not np.all((enc_target >= self.joint_min_deg) & (enc_target <= self.joint_max_deg)):
             return Result.OUT_OF_LIMITS
-        return await self._execute(enc_target, speed)
+        return await self._execute(self.conv.to_model(enc_target), speed)
 
     async def _execute(self, enc_target: Array, speed: float) -> Result:
+        """Drive the world's arm (model angles) to `enc_target` (model angles)."""
         arm, clock = self.world.arm, self.world.clock
         start = arm.encoders_deg.copy()
         total = move_duration_s(enc_target - start, np.array(self.world.robot.speed_max_deg_s),
