@@ -19,7 +19,7 @@ from uscald.errors import (
     RobotStateStaleError,
     RobotTimeoutError,
 )
-from uscald.protocols.simple_message import Frame, MsgType, Result
+from uscald.protocols.simple_message import Frame, MsgType, Result, checksum
 from uscald.sim.controller import ControllerEmulator
 from uscald.sim.world import CellWorld
 
@@ -115,8 +115,12 @@ async def test_correction_write_readback_rollback(link) -> None:  # type: ignore
 
 async def test_correction_guards(link) -> None:  # type: ignore[no-untyped-def]
     world, emu, client = link
-    with pytest.raises(RobotRejectedError, match="OUT_OF_LIMITS"):
+    # refused by the client before anything is sent, and by the controller too
+    with pytest.raises(MotionLimitError, match=r"J1 = \+11.0000 deg beyond the controller"):
         await client.write_correction(np.array([11.0, 0, 0, 0, 0, 0]))
+    over = (0.0, 0.0, -10.5, 0.0, 0.0, 0.0)
+    reply = await client._request(MsgType.WRITE_CORRECTION, (0, checksum(over), *over))
+    assert reply.result == Result.OUT_OF_LIMITS
     reply = await client._request(MsgType.WRITE_CORRECTION, (5, 0, *([0.1] * 6)))
     assert reply.result == Result.VERSION_MISMATCH
     reply = await client._request(MsgType.WRITE_CORRECTION, (0, 12345, *([0.1] * 6)))
@@ -183,7 +187,8 @@ async def test_silent_link_times_out_a_request_and_the_next_call_reconnects(robo
         px.faults.blackhole = False
         px.cut()  # the caller's remedy: the next call reconnects
         await asyncio.sleep(0.05)
-        assert np.array_equal(await client.read_joints(), emu.reported_deg())
+        assert np.array_equal(await client.read_joints(),
+                              emu.conv.to_model(emu.reported_deg()))
     finally:
         await client.close()
         await px.close()

@@ -25,7 +25,8 @@ async def test_one_client_per_port(robot, cell) -> None:  # type: ignore[no-unty
             assert await asyncio.wait_for(r.read(4096), 1.0) == b""  # closed at once
             w.close()
         assert emu.refused_clients == 2
-        assert np.array_equal(await client.read_joints(), emu.reported_deg())
+        assert np.array_equal(await client.read_joints(),
+                              emu.conv.to_model(emu.reported_deg()))
         assert client.state_age_s < 0.1
     finally:
         await client.close()

@@ -27,6 +27,16 @@ from uscald.sim.world import CellWorld
 TYPED = (RobotConnectionError, RobotTimeoutError, RobotRejectedError)
 
 
+# The wire speaks the controller's convention, the client the model's.
+def model_reading(emu: ControllerEmulator) -> np.ndarray:
+    return emu.conv.to_model(emu.reported_deg())
+
+
+def held(emu: ControllerEmulator) -> tuple[float, ...]:
+    """The emulator's correction in the model's convention, as the client reports it."""
+    return tuple(float(v) for v in emu.conv.delta_to_model(emu.correction))
+
+
 async def rig(robot, cell, seed: int = 1, time_scale: float = 0.0,  # type: ignore[no-untyped-def]
               proxy_motion: bool = True, proxy_state: bool = False, connect: bool = True,
               **settings):
@@ -72,12 +82,13 @@ async def test_corruption_on_the_motion_link_never_gives_a_wrong_value(robot, ce
                 try:
                     if i % 2 == 0:
                         q = await client.read_joints()
-                        ok = np.array_equal(q, emu.reported_deg())
+                        ok = np.array_equal(q, model_reading(emu))
                         tally["joints accepted" if ok else "joints WRONG"] += 1
                     else:
                         c = await client.read_correction()
-                        ok = (c.version, c.values_deg, c.checksum) == (
-                            emu.version, tuple(emu.correction), checksum(tuple(emu.correction)))
+                        ok = (c.version, c.controller_deg, c.values_deg, c.checksum) == (
+                            emu.version, tuple(emu.correction), held(emu),
+                            checksum(tuple(emu.correction)))
                         tally["corrections accepted" if ok else "corrections WRONG"] += 1
                 except TYPED as exc:
                     tally[type(exc).__name__] += 1
@@ -104,7 +115,7 @@ async def test_dropped_replies_fail_typed_never_a_wrong_value(robot, cell) -> No
             for _ in range(10):
                 try:
                     q = await client.read_joints()
-                    tally["ok" if np.array_equal(q, emu.reported_deg()) else "WRONG"] += 1
+                    tally["ok" if np.array_equal(q, model_reading(emu)) else "WRONG"] += 1
                 except TYPED as exc:
                     tally[type(exc).__name__] += 1
         finally:
@@ -125,7 +136,7 @@ async def test_corrupted_state_stream_never_gives_a_wrong_reading(robot, cell) -
                                               proxy_state=True)
         assert ps is not None
         ps.faults.corrupt_probability = 0.01
-        truth = emu.reported_deg().copy()
+        truth = model_reading(emu)
         try:
             for i in range(150):
                 await asyncio.sleep(0.002)
@@ -259,13 +270,13 @@ async def test_a_correction_write_cut_at_any_byte_is_decided_and_rolls_back(robo
             try:
                 w = await client.write_correction(np.array(new))
                 outcomes["applied"] += 1
-                assert (emu.version, tuple(emu.correction)) == (2, new) == (
+                assert (emu.version, held(emu)) == (2, new) == (
                     w.written.version, w.written.values_deg)
             except CorrectionNotAppliedError as exc:
                 outcomes["not applied"] += 1
-                assert (emu.version, tuple(emu.correction)) == (1, first) and exc.version == 1
+                assert (emu.version, held(emu)) == (1, first) and exc.version == 1
                 w = await client.write_correction(np.array(new))  # the retry
-                assert w.written.version == 2 and tuple(emu.correction) == new
+                assert w.written.version == 2 and held(emu) == new
             pm.faults.cut_after_bytes = None
             assert emu.version == 2  # never applied twice
             back = await client.rollback_correction(to_version=0)

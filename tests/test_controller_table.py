@@ -240,14 +240,15 @@ async def _not_reachable(raw: Raw) -> None:
 
 @row("MOVE_JOINTS, ROTATE_TOOL", "encoder target (target - correction) outside a travel range")
 async def _out_of_limits(raw: Raw) -> None:
-    hi = raw.world.robot.joint_max_deg[4]
+    hi = raw.emu.joint_max_deg[4]  # the controller's range, in its convention
     raw.emu.correction = np.array([0, 0, 0, 0, -1.0, 0])
     q = list(raw.reading())
     q[4] = hi - 0.5  # inside as commanded, outside once the correction is taken off
     rep = await raw.ask(MsgType.MOVE_JOINTS, (20.0, *q))
     assert (rep.result, rep.fields) == (Result.OUT_OF_LIMITS, raw.reading())
-    raw.world.arm.encoders_deg = np.array([0.0, 45.0, 20.0, 0.0, hi - 0.01, 0.0])
-    rep = await raw.ask(MsgType.ROTATE_TOOL, (20.0, 0, 5.0, 0))  # tilts J5 past its range
+    raw.world.arm.encoders_deg = raw.emu.conv.to_model(np.array([0.0, 45.0, 110.0, 0.0,
+                                                                 hi - 0.01, 0.0]))
+    rep = await raw.ask(MsgType.ROTATE_TOOL, (20.0, 0, -5.0, 0))  # tilts J5 past its range
     assert rep.result == Result.OUT_OF_LIMITS
     assert raw.emu.moves == 0
 
@@ -258,7 +259,7 @@ async def _accepted(raw: Raw) -> None:
     f = move(raw)
     rep = await raw.ask(MsgType.MOVE_JOINTS, f)
     assert (rep.result, rep.fields) == (Result.OK, raw.reading()) and rep.fields == f[1:]
-    assert np.allclose(raw.world.arm.encoders_deg, np.array(f[1:]) - raw.emu.correction)
+    assert np.allclose(raw.emu.encoder_reading_deg(), np.array(f[1:]) - raw.emu.correction)
     rep = await raw.ask(MsgType.ROTATE_TOOL, (20.0, 0.5, 0, 0))
     assert (rep.result, rep.fields) == (Result.OK, raw.reading()) and raw.emu.moves == 2
 
@@ -277,9 +278,10 @@ async def _stopped(raw: Raw) -> None:
     raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
     rep = await raw.reply()
     assert rep.result == Result.STOPPED and raw.emu.watchdog_stops == 1
-    # the client goes away
+    # the client goes away (J1 alone: the other joints are near their ranges by now)
     start = arm.encoders_deg.copy()
-    raw.send(MsgType.MOVE_JOINTS, move(raw, 20.0, 10.0))
+    raw.send(MsgType.MOVE_JOINTS, move(raw, 0.0, 10.0)[:1] + (raw.reading()[0] + 20.0,)
+             + raw.reading()[1:])
     await asyncio.sleep(0.2)
     raw.close()
     await asyncio.sleep(0.1)

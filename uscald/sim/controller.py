@@ -14,7 +14,7 @@ Like the real controller it speaks its own joint convention: every joint and cor
 on the wire is the controller's (the VAL3 application sends `herej()` as it is). The
 world's arm is described in the model's angles (`ArmState.encoders_deg`), so the
 emulator converts where the controller's encoders meet that arm, with the robot
-config's `JointConvention` (`_encoders_deg`, `_move_to`), and for ROTATE_TOOL's
+config's `JointConvention` (`encoder_reading_deg`, `_move_to`), and for ROTATE_TOOL's
 kinematics (the controller's own model of the arm, here the D-H model).
 """
 
@@ -123,13 +123,13 @@ class ControllerEmulator:
             task.add_done_callback(self._handlers.discard)
 
     # ------------------------------------------------------------ state port
-    def _encoders_deg(self) -> Array:
+    def encoder_reading_deg(self) -> Array:
         """The controller's encoder reading (its convention) of the world's arm."""
         return self.conv.to_controller(self.world.arm.encoders_deg)
 
     def reported_deg(self) -> Array:
         """The corrected reading, in the controller's convention: what goes on the wire."""
-        out: Array = self._encoders_deg() + self.correction
+        out: Array = self.encoder_reading_deg() + self.correction
         return out
 
     def status(self) -> RobotStatus:
