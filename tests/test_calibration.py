@@ -89,7 +89,9 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
         assert f == sorted(f) and f[-1] == 1.0
         # Written, read back, verified on the block with the correction applied.
         assert emu.controller.version == 1
-        assert np.allclose(emu.controller.correction, run.result.offsets_deg)
+        # the controller holds it in its own convention (a sign per joint)
+        ctl = emu.controller
+        assert np.allclose(ctl.conv.delta_to_model(ctl.correction), run.result.offsets_deg)
         assert run.verification is not None and run.verification.measured
         assert run.verification.max_abs_height_error_mm < 0.05
         assert not emu.world.arm.moving

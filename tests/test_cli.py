@@ -34,12 +34,20 @@ def test_console_script_is_declared() -> None:
 
 
 def test_fk_json(robot) -> None:  # type: ignore[no-untyped-def]
-    p = run("fk", "30.53", "31.15", "109.49", "0", "39.36", "30.54", "--json")
-    assert p.returncode == 0
+    # the joints as the controller reads them (the paper's pose: the flange points down)
+    q = [30.53, 31.15, 109.49, 0, 39.36, 30.54]
+    p = run("fk", *map(str, q), "--json")
+    assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    T = robot.flange(np.radians([30.53, 31.15, 109.49, 0, 39.36, 30.54]))
+    q_model = robot.convention.to_model(np.array(q))
+    T = robot.flange(np.radians(q_model))
     assert np.allclose(out["position_mm"], T[:3, 3], atol=1e-9)
     assert np.allclose(out["rotation"], T[:3, :3], atol=1e-12)
+    assert np.allclose(out["joints_model_deg"], q_model) and out["joints_controller_deg"] == q
+    assert np.allclose(np.array(out["rotation"])[:, 2], [0, 0, -1], atol=1e-9)
+    # --model: the same pose given in the model's angles
+    p = run("fk", *map(str, q_model), "--model", "--json")
+    assert np.allclose(json.loads(p.stdout)["position_mm"], T[:3, 3], atol=1e-9)
 
 
 def test_fk_with_csv_robot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

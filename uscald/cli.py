@@ -22,12 +22,13 @@ from uscald import __version__
 from uscald.config import ConfigError, load_robot
 from uscald.errors import UscaldError
 from uscald.identification.observations import JOINT_NAMES
+from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, JointLimitError
 from uscald.sim import UDP_MULTICAST_PORT
 
 EXIT_USAGE = 2
 # The controller's correction limit (RunChecks.max_correction_deg's ceiling): an emulated
 # offset beyond it could not be corrected, and one of 1000 deg is one of -80.
-MAX_OFFSET_DEG = 10.0
+MAX_OFFSET_DEG = CONTROLLER_CORRECTION_LIMIT_DEG
 
 
 class UsageError(Exception):
@@ -118,9 +119,13 @@ def _build_parser() -> _Parser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     fk = sub.add_parser("fk", help="flange pose at joint readings (deg)",
-                        description="Print the flange pose of the robot model at J1..J6 (deg).")
+                        description="Print the flange pose of the robot model at J1..J6 (deg), "
+                        "read as the controller reads them (its zero and directions: the "
+                        "pendant's numbers), or in the model's angles with --model.")
     for j in JOINT_NAMES:
         fk.add_argument(j, type=_joint_value, help=f"{j} reading, deg")
+    fk.add_argument("--model", action="store_true",
+                    help="the joints are in the model's convention (the D-H table's zero)")
     fk.add_argument("--robot", default="staubli_tx90l",
                     help="robot model: a name in config/robots, a .toml or a D-H .csv file")
     fk.add_argument("--json", action="store_true", help="one JSON line on standard output")
@@ -209,17 +214,33 @@ def _build_parser() -> _Parser:
 
 def _cmd_fk(args: argparse.Namespace) -> int:
     robot = load_robot(args.robot)
+    conv = robot.convention
     q = np.array([getattr(args, j) for j in JOINT_NAMES])
-    robot.check_limits(q)
-    T = robot.flange(np.radians(q))
+    if args.model:
+        robot.check_limits(q)
+        q_model = q
+    else:  # checked against the ranges as the controller states them
+        lo, hi = conv.limits_to_controller(np.array(robot.joint_min_deg),
+                                           np.array(robot.joint_max_deg))
+        bad = [f"J{j + 1} = {v:.4f} deg is outside its range [{float(lo[j])}, "
+               f"{float(hi[j])}] deg" for j, v in enumerate(q) if not lo[j] <= v <= hi[j]]
+        if bad:
+            raise JointLimitError("; ".join(bad) + " (the controller's convention)")
+        q_model = conv.to_model(q)
+    T = robot.flange(np.radians(q_model))
     if args.json:
         print(json.dumps({
+            "joints_controller_deg": [float(v) for v in conv.to_controller(q_model)],
+            "joints_model_deg": [float(v) for v in q_model],
             "position_mm": [float(v) for v in T[:3, 3]],
             "rotation": [[float(v) for v in row] for row in T[:3, :3]],
         }))
     else:
         x, y, z = T[:3, 3]
         print(f"robot: {robot.name}")
+        print("joints (controller's convention, deg): "
+              + " ".join(f"{v:g}" for v in conv.to_controller(q_model)))
+        print("joints (model's convention, deg): " + " ".join(f"{v:g}" for v in q_model))
         print(f"position_mm: {x:.6f} {y:.6f} {z:.6f}")
         print("rotation (base frame, rows):")
         for row in np.round(T[:3, :3], 9) + 0.0:  # + 0.0: no "-0.000000000"

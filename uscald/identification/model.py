@@ -22,7 +22,7 @@ import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
 from uscald.identification.observations import ObservationSet
-from uscald.kinematics import Array, RobotModel
+from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, RobotModel
 
 BLOCK_TILT_AXES = ("x", "y", "z")
 
@@ -52,7 +52,7 @@ class IdentificationOptions:
     # Refusals (docs/method.md, section 10).
     max_offset_sigma_deg: float = 0.1  # an offset known worse than this is not returned
     min_beam_angle_deg: float = 5.0  # beam to joint 6's axis: below this joint 6 is blind
-    max_offset_deg: float = 10.0  # the controller's correction limit
+    max_offset_deg: float = CONTROLLER_CORRECTION_LIMIT_DEG  # the controller's limit
     min_degrees_of_freedom: int = 10  # for a variance factor and sigmas worth the name
     gross_error_alpha: float = 1e-3  # false-alarm rate of the chi-square tests
 
