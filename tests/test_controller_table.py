@@ -280,8 +280,8 @@ async def _stopped(raw: Raw) -> None:
     assert rep.result == Result.STOPPED and raw.emu.watchdog_stops == 1
     # the client goes away (J1 alone: the other joints are near their ranges by now)
     start = arm.encoders_deg.copy()
-    raw.send(MsgType.MOVE_JOINTS, move(raw, 0.0, 10.0)[:1] + (raw.reading()[0] + 20.0,)
-             + raw.reading()[1:])
+    here = raw.reading()
+    raw.send(MsgType.MOVE_JOINTS, (10.0, here[0] + 20.0, *here[1:]))
     await asyncio.sleep(0.2)
     raw.close()
     await asyncio.sleep(0.1)

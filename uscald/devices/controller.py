@@ -479,7 +479,7 @@ class StaubliController:
     def _correction(self, fields: tuple[float | int, ...]) -> Correction:
         held = tuple(float(v) for v in fields[3:9])
         c = Correction(int(fields[0]), int(fields[1]), int(fields[2]),
-                       tuple(float(v) for v in self.conv.delta_to_model(held)), held)
+                       tuple(float(v) for v in self.conv.delta_to_model(np.array(held))), held)
         self._known[c.version] = c.values_deg
         return c
 
