@@ -2,7 +2,9 @@
 
 The independent side reads ../shared/reference/paper_table1_dh.csv (or the table below
 when shared/ is absent) and multiplies the four elementary D-H transforms in plain
-Python floats, no numpy; the uscald side is the command itself (`uscald fk --json`).
+Python floats, no numpy; the uscald side is the command itself (`uscald fk --model
+--json`: Table 1's own angles; the subprocess run gives the paper's pose as the
+controller reads it, so that the robot config's joint convention is crossed too).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import sys
 from pathlib import Path
 
 from uscald.cli import main
+from uscald.config import load_robot
+from uscald.sim.paper import PAPER_POSE_CONTROLLER_DEG, PAPER_POSE_DEG
 
 CSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_table1_dh.csv"
 FALLBACK = [(0, 0, 50, -90), (-90, 50, 500, 0), (0, 0, 0, 90), (0, -550, 0, 90),
@@ -58,7 +62,7 @@ def independent(q_deg: list[float], rows: Rows) -> list[list[float]]:
 def uscald_fk(q: list[float]) -> dict[str, list]:  # type: ignore[type-arg]
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["fk", *[repr(v) for v in q], "--json"])
+        rc = main(["fk", *[repr(v) for v in q], "--model", "--json"])
     assert rc == 0
     return json.loads(buf.getvalue())  # type: ignore[no-any-return]
 
@@ -66,9 +70,9 @@ def uscald_fk(q: list[float]) -> dict[str, list]:  # type: ignore[type-arg]
 def main_bench(n: int = 500) -> None:
     rows, source = table1()
     rng = random.Random(0)
-    lo = [-180, -147.5, -145, -270, -115, -270]
-    hi = [180, 147.5, 145, 270, 140, 270]
-    poses = [[30.53, 31.15, 109.49, 0, 39.36, 30.54], [0.0] * 6]
+    robot = load_robot()  # its travel ranges, in the model's angles
+    lo, hi = robot.joint_min_deg, robot.joint_max_deg
+    poses = [[float(v) for v in PAPER_POSE_DEG], [0.0] * 6]
     poses += [[rng.uniform(a, b) for a, b in zip(lo, hi, strict=True)] for _ in range(n)]
     dp = dr = 0.0
     for q in poses:
@@ -77,7 +81,8 @@ def main_bench(n: int = 500) -> None:
         dp = max(dp, max(abs(out["position_mm"][i] - T[i][3]) for i in range(3)))
         dr = max(dr, max(abs(out["rotation"][i][j] - T[i][j]) for i in range(3) for j in range(3)))
     # and the installed command itself, as a user runs it, on the paper's pose
-    p = subprocess.run([sys.executable, "-m", "uscald", "fk", *map(str, poses[0]), "--json"],
+    p = subprocess.run([sys.executable, "-m", "uscald", "fk",
+                        *map(str, PAPER_POSE_CONTROLLER_DEG), "--json"],
                        capture_output=True, text=True, check=True)
     T = independent(poses[0], rows)
     dsub = max(abs(json.loads(p.stdout)["position_mm"][i] - T[i][3]) for i in range(3))
@@ -85,7 +90,7 @@ def main_bench(n: int = 500) -> None:
     print(f"poses compared:                 {len(poses)} (in-process) + 1 (subprocess)")
     print(f"max position difference:        {dp:.3e} mm   (requirement <= 1e-6 mm)")
     print(f"max rotation entry difference:  {dr:.3e}")
-    print(f"subprocess, paper's pose:       {dsub:.3e} mm")
+    print(f"subprocess, paper's pose read as the controller's: {dsub:.3e} mm")
     print(f"paper's calibration pose flange: {[round(T[i][3], 4) for i in range(3)]} mm")
 
 

@@ -22,6 +22,7 @@ from uscald.devices.controller import (
 from uscald.errors import MotionLimitError
 from uscald.kinematics import JointConvention, RobotModel
 from uscald.sim.controller import ControllerEmulator
+from uscald.sim.paper import PAPER_POSE_CONTROLLER_DEG, PAPER_POSE_DEG
 from uscald.sim.world import CellWorld
 
 # ROS-Industrial's TX90L, as published in
@@ -122,6 +123,17 @@ def test_a_wrong_map_is_caught(robot: RobotModel) -> None:
     for w in wrong:
         pos, rot, _ = fk_disagreement(robot, w, q)
         assert pos > 1.0 or rot > np.radians(1.0), w
+
+
+def test_the_papers_pose_is_a_controller_reading(robot: RobotModel) -> None:
+    """The paper read its calibration pose from Staubli's software: in the controller's
+    convention it is inside the ranges with the flange pointing straight down; the twin's
+    copy in model angles is the same pose."""
+    assert np.allclose(robot.convention.to_model(PAPER_POSE_CONTROLLER_DEG), PAPER_POSE_DEG)
+    assert robot.within_limits(PAPER_POSE_DEG)
+    assert not robot.within_limits(PAPER_POSE_CONTROLLER_DEG)  # J3 read as a model angle
+    flange = robot.flange(np.radians(PAPER_POSE_DEG))
+    assert np.allclose(flange[:3, 2], [0.0, 0.0, -1.0], atol=1e-3)
 
 
 def test_the_limits_are_the_controllers(robot: RobotModel) -> None:

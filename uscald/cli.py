@@ -217,7 +217,9 @@ def _cmd_fk(args: argparse.Namespace) -> int:
     conv = robot.convention
     q = np.array([getattr(args, j) for j in JOINT_NAMES])
     if args.model:
-        robot.check_limits(q)
+        bad = robot.limit_violations(q)
+        if bad:
+            raise JointLimitError("; ".join(bad) + " (the model's convention)")
         q_model = q
     else:  # checked against the ranges as the controller states them
         lo, hi = conv.limits_to_controller(np.array(robot.joint_min_deg),

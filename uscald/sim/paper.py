@@ -1,6 +1,7 @@
 """The paper's simulation (section 5.1), on the geometric twin.
 
-Calibration pose theta = (30.53, 31.15, 109.49, 0, 39.36, 30.54) deg, the same offset on
+Calibration pose theta = (30.53, 31.15, 109.49, 0, 39.36, 30.54) deg as the controller
+reads it (in the model's angles (30.53, 31.15, 19.49, 0, 50.64, 30.54)), the same offset on
 all six joints, the block placed where the real arm sees its three faces from that
 posture, no tool errors (the paper's simulation had none). Both methods run on the same
 twin: the paper's first-order method with its own protocol, and the exact method with
@@ -31,7 +32,13 @@ from uscald.sim.twin import (
     NoiseProfile,
 )
 
-PAPER_POSE_DEG = np.array([30.53, 31.15, 109.49, 0.0, 39.36, 30.54])
+# The paper's calibration pose, "read from" Staubli's SRS: the controller's convention
+# (the flange points straight down there). The twin speaks the model's angles: the same
+# pose through config/robots/staubli_tx90l.toml's [convention] (model = sign * reading +
+# offset; tests/test_joint_convention.py checks the two agree). Read as model angles, J3
+# would be 199 deg on the controller, beyond its 145.
+PAPER_POSE_CONTROLLER_DEG = np.array([30.53, 31.15, 109.49, 0.0, 39.36, 30.54])
+PAPER_POSE_DEG = np.array([30.53, 31.15, 19.49, 0.0, 50.64, 30.54])
 PAPER_OFFSETS_DEG = (-5, -4, -3, -2, -1, 1, 2, 3, 4, 5)
 
 

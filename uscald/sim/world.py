@@ -19,9 +19,11 @@ REPEATABILITY_LEVER_MM = 800.0
 
 
 class ArmState:
-    """The arm's encoders and drives. The real joints differ from what the encoders read
-    by the arm's repeatability and the encoders' resolution: a new draw each time the
-    encoders are set (each settled pose), from the world's generator."""
+    """The arm's encoders and drives. The encoders are held in the model's angles (the
+    world's truth is the model's); the emulated controller reads and drives them through
+    the robot config's joint convention, as its own. The real joints differ from what
+    the encoders read by the arm's repeatability and the encoders' resolution: a new
+    draw each time the encoders are set (each settled pose), from the world's generator."""
 
     def __init__(self, encoders_deg: Array, *, drives_powered: bool = True,
                  e_stopped: bool = False, mode_auto: bool = True, moving: bool = False,
