@@ -22,7 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
+
+from uscald.config import load_robot
 
 TOKEN = "test-token-5f2c"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -259,6 +262,10 @@ def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daem
     corr = json.loads(out.stdout)
     assert corr["version"] == last["version"] == 3
     assert corr["correction_deg"] == last["values_deg"] != [0.0] * 6
+    # the controller holds it in its own convention: a sign per joint
+    conv = load_robot().convention
+    assert corr["controller_deg"] == [float(v) for v in
+                                      conv.delta_to_controller(np.array(last["values_deg"]))]
 
 
 def test_watchdog_pings_stop_when_the_device_links_die(tmp_path: Path, daemons: list[Daemon],

@@ -362,7 +362,8 @@ def _cmd_correction(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"version": corr.version, "checksum": corr.checksum,
                           "persisted_version": corr.persisted_version,
-                          "correction_deg": list(corr.values_deg)}))
+                          "correction_deg": list(corr.values_deg),  # the model's convention
+                          "controller_deg": list(corr.controller_deg)}))
     else:
         print("\n".join(zero_adjustment_lines(corr)))
     return 0
