@@ -245,3 +245,26 @@ async def test_the_wire_carries_controller_angles_the_client_model_angles(
     finally:
         await client.close()
         await emu.close()
+
+
+def test_one_correction_limit_everywhere() -> None:
+    """The controller's correction limit (PROTOCOL.md, 10 deg) is one number: the
+    emulator refuses beyond it, the run's checks and the emulated offsets cannot exceed
+    it, the identification refuses beyond it by default, the VAL3 data holds it."""
+    from pydantic import ValidationError
+
+    from uscald import cli
+    from uscald.config import RunChecks
+    from uscald.identification.model import IdentificationOptions
+    from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG as LIMIT
+    from uscald.service.settings import EmulatedSettings
+    from uscald.sim import controller as emu
+
+    assert LIMIT == 10.0
+    assert emu.MAX_CORRECTION_DEG == LIMIT == cli.MAX_OFFSET_DEG
+    assert IdentificationOptions().max_offset_deg == LIMIT == RunChecks().max_correction_deg
+    with pytest.raises(ValidationError, match="max_correction_deg"):
+        RunChecks(max_correction_deg=LIMIT + 0.5)
+    with pytest.raises(ValidationError, match=r"offsets_deg\.3"):
+        EmulatedSettings(offsets_deg=[0.0, 0.0, 0.0, -(LIMIT + 0.5), 0.0, 0.0])
+    assert EmulatedSettings(offsets_deg=[LIMIT, 0, 0, 0, 0, -LIMIT]).offsets_deg is not None

@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from uscald.config import ConfigError
+from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG
 
 DEFAULT_CONFIG = Path("/etc/uscald/uscald.toml")
 ENV_PREFIX = "USCALD_"
@@ -53,7 +54,10 @@ class EmulatedSettings(_Strict):
     """The emulated cell started inside the daemon (devices.mode = "embedded")."""
 
     seed: Annotated[int, Field(ge=0)] = 0
-    offsets_deg: Annotated[list[float], Field(min_length=6, max_length=6)] | None = None
+    # the controller could not correct more (PROTOCOL.md), so neither is emulated
+    offsets_deg: Annotated[list[Annotated[float, Field(
+        ge=-CONTROLLER_CORRECTION_LIMIT_DEG, le=CONTROLLER_CORRECTION_LIMIT_DEG)]],
+        Field(min_length=6, max_length=6)] | None = None
     noise: Literal["none", "realistic"] = "realistic"
 
 
