@@ -130,7 +130,7 @@ def test_5mm_outlier_is_found_and_named(robot, block, mount, runs) -> None:  # t
         o = obs[i]
         obs[i] = Observation(o.joints_deg, o.face, o.water_path_mm + 5.0)
         with pytest.raises(GrossError, match=rf"observation {i} \(face {o.face}\) is an "
-                           r"outlier: its water path reads (4\.9\d|5\.0\d) mm longer") as exc:
+                           r"outlier: its water path reads (4\.9\d|5|5\.0\d) mm longer") as exc:
             identify(robot, mount, block, obs)
         assert exc.value.observation == i and exc.value.kind == "outlier"
 

@@ -10,6 +10,9 @@ Each link transform is (eq. 4)
 where q_i is the joint reading and offset_i the constant of Table 1 (theta2 - 90,
 theta5 - 90). The flange pose is the product of the six (eqs. 6-7). Every function
 takes a leading batch dimension so that a whole pose set is one numpy call.
+
+Joint angles here are the model's; `JointConvention` maps them to and from the
+controller's readings (its own zero and direction per joint), at the device boundary.
 """
 
 from __future__ import annotations
