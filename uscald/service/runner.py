@@ -201,14 +201,19 @@ def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[
         "proposed_correction_deg": _floats(new),
         # what the controller's own zero adjustment takes for the correction to live in
         # the arm's calibration instead of the VAL3 application (devices.controller)
-        "zero_adjustment": zero_adjustment_lines(
-            Correction(before.version + 1, checksum(tuple(float(v) for v in new)),
-                       before.persisted_version, tuple(float(v) for v in new))),
+        "zero_adjustment": zero_adjustment_lines(_proposed(robot, before, new)),
         "water_temperature_c": run.water_temperature_c,
         "robot_time_s": run.budget.robot_time_s,
         "warnings": list(r.warnings),
         "notes": list(run.notes),
     }
+
+
+def _proposed(robot: RobotModel, before: Correction, new_deg: Any) -> Correction:
+    """The correction the run proposes, as the controller would hold it."""
+    held = tuple(float(v) for v in robot.convention.delta_to_controller(new_deg))
+    return Correction(before.version + 1, checksum(held), before.persisted_version,
+                      tuple(float(v) for v in new_deg), held)
 
 
 class Runner:
