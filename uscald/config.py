@@ -92,6 +92,10 @@ class TransducerConfig(_Strict):
     beam: Vec3
     water_path_min_mm: Finite = 20.0
     water_path_max_mm: Finite = 150.0
+    # The beam's squint across the plane of joint 6's axis and the beam, within which the
+    # holder's certificate states it: no measurement of this kind can tell it from joint
+    # 6's offset, so it enters joint 6's sigma as a systematic term (docs/method.md).
+    squint_out_of_plane_tol_deg: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
 
     @field_validator("beam")
     @classmethod
@@ -122,6 +126,9 @@ class BlockConfig(_Strict):
     corner_mm: Vec3
     normals: Annotated[list[str], Field(min_length=3, max_length=3)] = ["-x", "+y", "+z"]
     size_mm: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 250.0
+    # The block's yaw about base z, within which its fixture holds it: no measurement of
+    # this kind can tell it from joint 1's offset (a systematic term of joint 1's sigma).
+    yaw_tol_deg: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
 
     @field_validator("normals")
     @classmethod

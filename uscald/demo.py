@@ -34,13 +34,12 @@ from uscald.calibration import (
     run_calibration,
 )
 from uscald.config import CellConfig, load_cell, load_robot
-from uscald.geometry import TransducerMount
 from uscald.kinematics import Array, RobotModel
 from uscald.search import EchoPeak
 from uscald.sim.cell import EmulatedCell
 from uscald.sim.paper import run_paper_case
 from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
-from uscald.verification import commanded, verification_plan
+from uscald.verification import block_seen_with_tool, verify
 
 METHODS = ("exact", "first-order")
 
@@ -131,22 +130,15 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
 
     if req.method != "exact":  # the run through the devices reports its own verification
         say("verifying at 20 poses on a plane 30 mm above the top face")
-    plan = verification_plan(robot, mount, block, np.array(cell.verification_reference_deg))
-    before = _deviation(twin, plan.targets_mm, commanded(robot, plan, np.zeros(6)), mount)
-    after = _deviation(twin, plan.targets_mm, commanded(robot, plan, result.offsets_deg), mount)
-    err = result.offsets_deg - truth.offsets_deg
+    figures = verify(robot, mount, block, result, np.array(cell.verification_reference_deg),
+                     twin.true_point, block_seen_with_tool(truth.block, truth.mount, mount))
+    err = result.offsets_deg - truth.true_offsets_deg(robot)
     out: dict[str, Any] = {
-        "true_offsets_deg": _floats(truth.offsets_deg),
+        "true_offsets_deg": _floats(truth.true_offsets_deg(robot)),
         "estimated_offsets_deg": _floats(result.offsets_deg),
         "offset_sigma_deg": _floats(result.offset_sigma_deg),
         "offset_error_deg": _floats(err),
-        "verification": {
-            "points": len(plan.targets_mm),
-            "before_max_mm": float(np.max(np.linalg.norm(before, axis=1))),
-            "after_max_mm": float(np.max(np.linalg.norm(after, axis=1))),
-            "before_mean_mm": _floats(before.mean(axis=0)),
-            "after_mean_mm": _floats(after.mean(axis=0)),
-        },
+        "verification": figures.as_dict(),
         "method": req.method,
         "noise": req.noise,
         "seed": req.seed,
@@ -223,12 +215,6 @@ def _incidence_errors_deg(robot: RobotModel, truth: HiddenTruth,
     n = truth.block.face_normals[[p.face for p in peaks]]
     cos = np.clip(-np.einsum("ij,ij->i", u, n), -1.0, 1.0)
     out: Array = np.degrees(np.arccos(cos))
-    return out
-
-
-def _deviation(twin: GeometricTwin, targets: Array, q_cmd: Array, mount: TransducerMount) -> Array:
-    """Where the configured tool point really goes, less where it was sent."""
-    out: Array = twin.true_point(q_cmd, mount.face_mm) - targets
     return out
 
 

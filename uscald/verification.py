@@ -4,17 +4,26 @@
 pointing at the face. The arm is commanded to each point with the offsets it believes in
 (none before calibration, the identified ones after); the deviation is where the
 configured tool point really goes, less where it was sent. Tool errors do not enter:
-the same configured tool is on both sides, so the figure is the arm's positioning error
-from its zero alone, as in the paper.
+the same configured tool is on both sides, so the figure is the arm's positioning error.
+
+The paper's points are in the sample's frame, and so is what a UT cell needs: the
+deviation against the block (`block_frame`) is the real tool point in the real block's
+frame less the target in the block's frame as the calibration estimated it (the fitted
+faces and levelling). Beside it, the base-frame deviation: it also carries what no
+measurement of this kind sees (a base shift along z taken up by the top face's height,
+the block's yaw in joint 1), which only an outside reference (a laser tracker) can
+check.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.observations import CalibrationResult
 from uscald.kinematics import Array, InverseKinematicsError, RobotModel, aim_wrist
 
 
@@ -66,3 +75,87 @@ def commanded(robot: RobotModel, plan: VerificationPlan, offsets_deg: Array) -> 
     out: Array = plan.joints_deg - np.asarray(offsets_deg)
     robot.check_limits(out)
     return out
+
+
+def estimated_block(block: CalibrationBlock, result: CalibrationResult) -> CalibrationBlock:
+    """The block as the calibration estimated it: the fitted faces' offsets c_k (the
+    planes n_k . x = c_k meet at the corner) and the fitted levelling; the configured
+    block where a method fits none (the paper's, whose sample is placed as known)."""
+    names = {p.name: p.value for p in result.parameters}
+    if not all(f"face_{k}_offset" in names for k in range(3)):
+        return block
+    tilt = np.radians([names.get(f"block_tilt_{a}", 0.0) for a in "xyz"])
+    est = CalibrationBlock(block.corner_mm, block.normals, block.size_mm, tilt)
+    c = np.array([names[f"face_{k}_offset"] for k in range(3)])
+    corner = np.linalg.solve(est.face_normals, c)
+    return CalibrationBlock(corner, block.normals, block.size_mm, tilt)
+
+
+def block_seen_with_tool(true_block: CalibrationBlock, true_mount: TransducerMount,
+                         mount: TransducerMount) -> CalibrationBlock:
+    """The real block as a fit with the configured tool sees it: the tool's error along
+    the beam is one constant on every water path, which the faces' offsets take up
+    (docs/method.md, section 6). Scoring against this leaves tool errors out of the
+    block-frame deviation, as the configured tool on both sides leaves them out of the
+    base-frame one."""
+    along = float(true_mount.beam @ (true_mount.face_mm - mount.face_mm))
+    N = true_block.face_normals
+    corner = true_block.corner_mm + along * N.sum(axis=0)  # each c_k grows by `along`
+    return CalibrationBlock(corner, true_block.normals, true_block.size_mm,
+                            true_block.tilt_rad)
+
+
+def in_block_frame(block: CalibrationBlock, points_mm: Array) -> Array:
+    """Base-frame points (n, 3) in the block's own frame (its corner, its axes)."""
+    out: Array = (np.asarray(points_mm) - block.corner_mm) @ block.rotation
+    return out
+
+
+@dataclass(frozen=True)
+class VerificationFigures:
+    """Deviations (n, 3) at the verification points, mm: against the block and in the
+    base frame, before (zero offsets, the configured block) and after calibration."""
+
+    before_block_mm: Array
+    after_block_mm: Array
+    before_abs_mm: Array
+    after_abs_mm: Array
+
+    @staticmethod
+    def _max(d: Array) -> float:
+        return float(np.max(np.linalg.norm(d, axis=1)))
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "points": len(self.after_block_mm),
+            "before_max_mm": self._max(self.before_block_mm),
+            "after_max_mm": self._max(self.after_block_mm),
+            "before_mean_mm": [float(v) for v in self.before_block_mm.mean(axis=0)],
+            "after_mean_mm": [float(v) for v in self.after_block_mm.mean(axis=0)],
+            "before_max_abs_mm": self._max(self.before_abs_mm),
+            "after_max_abs_mm": self._max(self.after_abs_mm),
+            "frame": "block",
+            "abs_note": "the base-frame deviation also carries what the block cannot show "
+                        "(a base shift along z in the top face's height, the block's yaw "
+                        "in joint 1): checking it needs an outside reference",
+        }
+
+
+def verify(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
+           result: CalibrationResult, reference_deg: Array,
+           true_point: Callable[[Array, Array], Array], true_block: CalibrationBlock
+           ) -> VerificationFigures:
+    """The paper's 20 points before and after, against the block and in the base frame.
+
+    `true_point(q_deg, point_flange_mm)` is where a flange point really goes at encoder
+    readings q (the harness's truth), `true_block` the real block (as the configured
+    tool sees it: block_seen_with_tool). Before: zero offsets, targets on the configured
+    block; after: the identified offsets, targets on the block as estimated."""
+    figs = []
+    for blk, offsets in ((block, np.zeros(6)),
+                         (estimated_block(block, result), result.offsets_deg)):
+        plan = verification_plan(robot, mount, blk, reference_deg)
+        p = true_point(commanded(robot, plan, offsets), mount.face_mm)
+        figs.append((in_block_frame(true_block, p) - in_block_frame(blk, plan.targets_mm),
+                     p - plan.targets_mm))
+    return VerificationFigures(figs[0][0], figs[1][0], figs[0][1], figs[1][1])

@@ -25,19 +25,27 @@ are too few for a sigma; when an offset is beyond the controller's correction li
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import OptimizeResult, least_squares
 from scipy.stats import chi2
 
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.model import IdentificationOptions, MeasurementModel, ParameterLayout
+from uscald.identification.model import (
+    ALL_DH,
+    BLOCK_TILT_AXES,
+    IdentificationOptions,
+    MeasurementModel,
+    ParameterLayout,
+)
 from uscald.identification.observability import (
     ObservabilityReport,
     analyse,
     explain,
     explain_all,
+    explain_dropped,
+    identifiable_set,
 )
 from uscald.identification.observations import (
     CalibrationResult,
@@ -155,7 +163,7 @@ def identify(
         # Numeric warnings (overflow in a trial step, ...) become one line of the
         # result's warnings, not numpy's text on stderr.
         warnings.simplefilter("always")
-        result = _identify(model)
+        result = _identify_extended(model) if options.extended else _identify(model)
     numeric = [w for w in caught if issubclass(w.category, RuntimeWarning)]
     if numeric:
         result.warnings.append(
@@ -336,11 +344,118 @@ def _screen(model: MeasurementModel, fit: _Fit, t: _Tests) -> GrossError:
     )
 
 
-def _identify(model: MeasurementModel) -> CalibrationResult:
+@dataclass
+class _Fixed:
+    """What the extended identification fixed at nominal (or left to the others)."""
+
+    priors: dict[str, float] = field(default_factory=dict)  # name: prior range, internal
+    sentences: list[str] = field(default_factory=list)
+    kept: list[str] = field(default_factory=list)
+
+
+def _transfer(src: MeasurementModel, x: Array, dst: MeasurementModel) -> Array:
+    """A parameter vector of `src` in `dst`'s layout (nominal where src has none)."""
+    y = dst.initial_guess()
+    y[:6] = x[:6]
+    for name, j in dst.layout.index.items():
+        if name.startswith("dh_") or name.startswith(("block_tilt", "squint_")):
+            y[j] = 0.0
+        i = src.layout.index.get(name)
+        if i is not None:
+            y[j] = x[i]
+    return y
+
+
+def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
+            ) -> tuple[IdentificationOptions, _Fixed]:
+    """The identifiable set at x_full: offsets first, then the block, tool and water
+    (faces, squint, sound speed, levelling), then the D-H deltas."""
+    names = full.layout.names
+    stages = [names[:6], [n for n in names[6:] if not n.startswith("dh_")],
+              [n for n in names if n.startswith("dh_")]]
+    _, J = full.evaluate(x_full)
+    assert J is not None
+    ident = identifiable_set(J, names, full.layout.prior(), stages)
+    kept = set(ident.kept)
+    o = full.layout.options
+    opts = replace(
+        model.layout.options, extended=False,
+        dh_parameters=tuple(n for n in ALL_DH if n in kept),
+        estimate_block_tilt=tuple(a for a in o.estimate_block_tilt if f"block_tilt_{a}" in kept),
+        estimate_squint_in_plane=o.estimate_squint_in_plane and "squint_in_plane" in kept,
+        estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
+    )
+    prior = dict(zip(names, full.layout.prior(), strict=True))
+    top = int(np.argmax(model.block.normals[:, 2]))
+    fixed = _Fixed(kept=ident.kept)
+    for name, info, partners in ident.dropped:
+        if name.startswith("face_"):
+            continue  # never dropped in practice: a face is the only one seeing its plane
+        fixed.priors[name] = float(prior[name])
+        fixed.sentences.append(explain_dropped(name, info, partners, top))
+    return opts, fixed
+
+
+def _identify_extended(model: MeasurementModel) -> CalibrationResult:
+    """The offsets with every D-H delta, the levelling, the squint and the sound speed,
+    reduced to what these observations identify (docs/method.md, section 11): a first
+    fit of the plain model gives the point; there the prior-scaled Jacobian of the whole
+    set is pivoted (identification.observability.identifiable_set); the kept set is
+    fitted, and the reduction repeated once at that solution."""
+    o = model.layout.options
+    tilt = tuple(a for a in ("x", "y") if a not in o.estimate_block_tilt)
+    full_opts = replace(o, extended=False, dh_parameters=ALL_DH,
+                        estimate_block_tilt=o.estimate_block_tilt + tilt)
+    full = _rebuild(model, full_opts)
+    plain = _rebuild(model, replace(o, extended=False))
+    check_observability(plain, plain.initial_guess())
+    x = _fit(plain, plain.initial_guess()).x
+    src = plain
+    opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    for _ in range(2):
+        reduced = _rebuild(model, opts)
+        x = _fit(reduced, _transfer(src, x, reduced)).x
+        src = reduced
+        opts2, fixed = _reduce(model, full, _transfer(src, x, full))
+        if opts2 == opts:
+            break
+        opts = opts2
+    reduced = _rebuild(model, opts)
+    return _identify(reduced, _transfer(src, x, reduced), fixed)
+
+
+def _rebuild(model: MeasurementModel, options: IdentificationOptions) -> MeasurementModel:
+    return MeasurementModel(model.robot, model.mount, model.block, model.obs,
+                            ParameterLayout(model.layout.faces, options))
+
+
+def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, float]
+                ) -> dict[str, Array]:
+    """Each source's effect on the offsets (rad, per joint) when it sits at its
+    tolerance's standard deviation (uniform: tolerance / sqrt(3)): the fit's sensitivity
+    -(J^T J)^-1 J^T j_p, with j_p the source's column at the solution."""
+    if not sources:
+        return {}
+    o = model.layout.options
+    names = list(sources)
+    axes = tuple(a for a in BLOCK_TILT_AXES
+                 if a in o.estimate_block_tilt or f"block_tilt_{a}" in names)
+    sup = _rebuild(model, replace(
+        o, estimate_squint_out_of_plane=True, estimate_block_tilt=axes,
+        dh_parameters=tuple(n for n in ALL_DH if n in o.dh_parameters or n in names)))
+    _, Js = sup.evaluate(_transfer(model, x, sup))
+    assert Js is not None
+    cols = Js[:, [sup.layout.index[n] for n in names]]
+    sens = -np.linalg.lstsq(J, cols, rcond=None)[0][:6]  # d(offsets)/d(source)
+    return {n: sens[:, i] * sources[n] / np.sqrt(3.0) for i, n in enumerate(names)}
+
+
+def _identify(model: MeasurementModel, x0: Array | None = None,
+              fixed: _Fixed | None = None) -> CalibrationResult:
     layout = model.layout
     o = layout.options
     n = len(layout)
-    x0 = model.initial_guess()
+    x0 = model.initial_guess() if x0 is None else x0
     warns = check_observability(model, x0)
     fit = _fit(model, x0)
     x, J, sol = fit.x, fit.J, fit.sol
@@ -365,6 +480,20 @@ def _identify(model: MeasurementModel) -> CalibrationResult:
     cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
     cov = cov_unit * s2
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    # The systematic part: what is known only within a tolerance (the cell's stated
+    # ones, the parameters the extended reduction fixed at nominal) moves the offsets by
+    # the fit's sensitivity; added to the noise's sigma in quadrature.
+    sources = {}
+    if o.squint_out_of_plane_tol_deg > 0 and "squint_out_of_plane" not in layout.index:
+        sources["squint_out_of_plane"] = float(np.radians(o.squint_out_of_plane_tol_deg))
+    if o.block_yaw_tol_deg > 0 and "block_tilt_z" not in layout.index:
+        sources["block_tilt_z"] = float(np.radians(o.block_yaw_tol_deg))
+    if fixed is not None:
+        sources.update(fixed.priors)
+    effects = _systematic(model, x, J, sources)
+    sys_rad = np.sqrt(sum((e**2 for e in effects.values()), np.zeros(6)))
+    sigma_random = sigma[:6].copy()
+    sigma[:6] = np.hypot(sigma[:6], sys_rad)
     _refuse_unknown_offsets(layout.names, cov_unit, s2, report, o.max_offset_sigma_deg)
     for g, frac in zip(report.weak, report.weak_fraction, strict=True):
         warns.append(f"weakly observed (a-priori sigma {100 * frac:.0f} % of its prior "
@@ -412,6 +541,12 @@ def _identify(model: MeasurementModel) -> CalibrationResult:
         n_observations=len(model.obs),
         iterations=int(sol.nfev),
         degrees_of_freedom=dof,
+        offset_sigma_random_deg=np.degrees(sigma_random),
+        offset_sigma_systematic_deg=np.degrees(sys_rad),
+        systematic_sources_deg={k: [float(v) for v in np.degrees(e)]
+                                for k, e in effects.items()},
+        identifiable=[] if fixed is None else list(layout.names),
+        not_identifiable=[] if fixed is None else list(fixed.sentences),
     )
 
 

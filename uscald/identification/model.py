@@ -16,15 +16,19 @@ kinematics: nothing is linearised except inside each Gauss-Newton step.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
 from uscald.identification.observations import ObservationSet
-from uscald.kinematics import Array, RobotModel
+from uscald.kinematics import Array, DHLink, RobotModel
 
 BLOCK_TILT_AXES = ("x", "y", "z")
+# The D-H deltas the extended identification may estimate: d, a (mm) and alpha (deg) of
+# each link; a theta delta is the joint's offset itself.
+DH_KINDS = ("d", "a", "alpha")
+ALL_DH = tuple(f"dh_{kind}_{i}" for i in range(1, 7) for kind in DH_KINDS)
 
 
 @dataclass(frozen=True)
@@ -34,12 +38,21 @@ class IdentificationOptions:
     The six joint offsets and the offsets of the observed faces are always estimated.
     `estimate_squint_out_of_plane` and a block tilt about base z are offered so that
     the solver can show why they cannot be estimated with the offsets (docs/method.md).
+
+    `extended=True` is the paper's "other parameters" (section 5.2): the D-H deltas,
+    the block's levelling, the squint and the sound speed with the offsets, reduced at
+    the solution to the set these observations can identify (identification.exact).
+    `dh_parameters` names D-H deltas to estimate as they are (no reduction).
     """
 
     estimate_squint_in_plane: bool = True
     estimate_squint_out_of_plane: bool = False
     estimate_sound_speed: bool = True
-    estimate_block_tilt: tuple[str, ...] = ()
+    # The block's levelling about base x and y (a cell levels it to +-0.05 deg, which
+    # left out costs joint 2 up to 0.05 deg: docs/method.md, section 6).
+    estimate_block_tilt: tuple[str, ...] = ("x", "y")
+    extended: bool = False
+    dh_parameters: tuple[str, ...] = ()
     angle_sigma_deg: float = 0.01
     distance_sigma_mm: float = 0.015
     # Prior ranges: how far each unknown may plausibly be from nominal. They scale the
@@ -49,7 +62,14 @@ class IdentificationOptions:
     squint_prior_deg: float = 0.5  # the holder's squint tolerance
     sound_speed_prior: float = 0.01  # 1 % of the sound speed: about 3 K of thermometer error
     block_tilt_prior_deg: float = 0.5  # the block's levelling tolerance
-    # Refusals (docs/method.md, section 10).
+    dh_length_prior_mm: float = 0.3  # a worn arm's D-H lengths
+    dh_angle_prior_deg: float = 0.02  # ... and twists
+    # Known only within a tolerance (the holder's certificate, the block's fixture) and
+    # invisible to these measurements: each enters the offsets' sigmas as a systematic
+    # term, the fit's sensitivity times tolerance / sqrt(3) (CellConfig's
+    # transducer.squint_out_of_plane_tol_deg and block.yaw_tol_deg).
+    squint_out_of_plane_tol_deg: float = 0.0
+    block_yaw_tol_deg: float = 0.0    # Refusals (docs/method.md, section 10).
     max_offset_sigma_deg: float = 0.1  # an offset known worse than this is not returned
     min_beam_angle_deg: float = 5.0  # beam to joint 6's axis: below this joint 6 is blind
     max_offset_deg: float = 10.0  # the controller's correction limit
@@ -75,6 +95,10 @@ class ParameterLayout:
         if options.estimate_sound_speed:
             names.append("sound_speed_scale")
         names += [f"block_tilt_{a}" for a in options.estimate_block_tilt]
+        for name in options.dh_parameters:
+            if name not in ALL_DH:
+                raise ValueError(f"dh_parameters: {name!r} is not one of dh_d_1 .. dh_alpha_6")
+        names += [n for n in ALL_DH if n in options.dh_parameters]
         self.names = names
         self.index = {n: i for i, n in enumerate(names)}
 
@@ -82,7 +106,7 @@ class ParameterLayout:
         return len(self.names)
 
     def unit(self, name: str) -> str:
-        if name.startswith("face_"):
+        if name.startswith("face_") or name.startswith(("dh_d_", "dh_a_")):
             return "mm"
         if name == "sound_speed_scale":
             return "1"
@@ -101,6 +125,10 @@ class ParameterLayout:
                 out.append(np.radians(o.squint_prior_deg))
             elif name == "sound_speed_scale":
                 out.append(o.sound_speed_prior)
+            elif name.startswith("dh_alpha_"):
+                out.append(np.radians(o.dh_angle_prior_deg))
+            elif name.startswith("dh_"):
+                out.append(o.dh_length_prior_mm)
             else:
                 out.append(np.radians(o.block_tilt_prior_deg))
         return np.array(out, dtype=float)
@@ -127,6 +155,8 @@ class MeasurementModel:
         self.obs = obs
         self.layout = layout
         self.q_rad = np.radians(obs.joints_deg)
+        self.dh = [(i, layout.index[f"dh_{kind}_{i + 1}"], kind) for i in range(6)
+                   for kind in DH_KINDS if f"dh_{kind}_{i + 1}" in layout.index]
         self.face_col = np.array([layout.index[f"face_{k}_offset"] for k in obs.face])
         o = layout.options
         self.w = np.array(
@@ -147,6 +177,16 @@ class MeasurementModel:
         tilt = np.array([self._get(x, f"block_tilt_{a}", 0.0) for a in BLOCK_TILT_AXES])
         return dq, psi, chi, s, tilt
 
+    def arm(self, x: Array) -> RobotModel:
+        """The nominal model with the estimated D-H deltas (itself when none are)."""
+        if not self.dh:
+            return self.robot
+        links = [[lk.theta_offset_rad, lk.d_mm, lk.a_mm, lk.alpha_rad]
+                 for lk in self.robot.links]
+        for i, col, kind in self.dh:
+            links[i][1 + DH_KINDS.index(kind)] += float(x[col])
+        return replace(self.robot, links=tuple(DHLink(*v) for v in links))
+
     def initial_guess(self) -> Array:
         """Zero offsets, unit sound speed, no squint or tilt, faces fitted to the data."""
         x = np.zeros(len(self.layout))
@@ -164,7 +204,7 @@ class MeasurementModel:
     def evaluate(self, x: Array, want_jac: bool = True) -> tuple[Array, Array | None]:
         """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n)."""
         dq, psi, chi, s, tilt = self.unpack(x)
-        F = self.robot.frames(self.q_rad + dq)
+        F = self.arm(x).frames(self.q_rad + dq)
         R6 = F[:, 6, :3, :3]
         beam_f = self.mount.squinted_beam(psi, chi)
         u = R6 @ beam_f
@@ -213,6 +253,19 @@ class MeasurementModel:
                 J[:, 0, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t1), u)
                 J[:, 1, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t2), u)
                 J[:, 2, idx[name]] = np.einsum("ij,ij->i", np.cross(e, n), p)
+        for i, col, kind in self.dh:
+            # Link i+1 = Rz(theta) Tz(d) Tx(a) Rx(alpha), frames i (before) and i+1 (after):
+            # d translates along z_i, a along x_(i+1), alpha turns about x_(i+1) at o_(i+1).
+            if kind == "d":
+                J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i, :3, 2])
+            elif kind == "a":
+                J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i + 1, :3, 0])
+            else:
+                xa = F[:, i + 1, :3, 0]
+                dv = np.cross(xa, u)
+                J[:, 0, col] = np.einsum("ij,ij->i", t1, dv)
+                J[:, 1, col] = np.einsum("ij,ij->i", t2, dv)
+                J[:, 2, col] = np.einsum("ij,ij->i", n, np.cross(xa, p - F[:, i + 1, :3, 3]))
         J *= self.w[None, :, None]
         return r.reshape(-1), J.reshape(3 * m, nparam)
 

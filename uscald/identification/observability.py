@@ -92,6 +92,67 @@ def analyse(J: Array, names: list[str], prior: Array | None = None) -> Observabi
     return report
 
 
+# The identifiable set (exact.identify with extended=True): a parameter is kept when, with
+# the parameters before it in the pivot order estimated too, the data determine it at
+# least this many times better than its prior range (|R_kk| of the prior-scaled J: its
+# conditional a-priori sigma is 1 / |R_kk| of the range). Below it, estimating it would
+# add more noise to the offsets than its tolerance adds bias, which the systematic term
+# then carries. The structural degeneracies sit at 1e-10 and below.
+MIN_INFORMATION = 3.0
+
+
+@dataclass
+class IdentifiableSet:
+    kept: list[str]
+    # a dropped parameter, its information |R_kk| and the kept ones its column is a
+    # combination of (coefficient per unit of its own prior range, in prior units)
+    dropped: list[tuple[str, float, dict[str, float]]]
+
+
+def identifiable_set(J: Array, names: list[str], prior: Array,
+                     stages: list[list[str]], min_information: float = MIN_INFORMATION
+                     ) -> IdentifiableSet:
+    """QR with column pivoting of the prior-scaled J, stage by stage: each stage's
+    columns, projected off the columns kept before, are pivoted (scipy.linalg.qr) and
+    kept while |R_kk| >= min_information; the stages give the preference (the joint
+    offsets first: they are what the controller takes)."""
+    from scipy.linalg import qr
+
+    Js = J * prior
+    col = {n: i for i, n in enumerate(names)}
+    kept: list[str] = []
+    dropped_names: list[tuple[str, float]] = []
+    Q = np.zeros((J.shape[0], 0))
+    for stage in stages:
+        idx = [col[n] for n in stage if n in col]
+        if not idx:
+            continue
+        A = Js[:, idx] - Q @ (Q.T @ Js[:, idx])
+        Qs, R, piv = qr(A, mode="economic", pivoting=True)
+        diag = np.abs(np.diag(R))
+        k = 0
+        while k < len(diag) and diag[k] >= min_information:
+            k += 1
+        kept += [names[idx[p]] for p in piv[:k]]
+        dropped_names += [(names[idx[p]], float(diag[i]) if i < len(diag) else 0.0)
+                          for i, p in enumerate(piv[k:], start=k)]
+        Q = np.hstack([Q, Qs[:, :k]])
+    K = [col[n] for n in kept]
+    out = IdentifiableSet(kept, [])
+    for name, info in dropped_names:
+        c = Js[:, col[name]]
+        beta = np.linalg.lstsq(Js[:, K], c, rcond=None)[0]
+        # each kept parameter's share of the dropped one's column (the null vector's
+        # entries weighed by what they move in the residuals)
+        share = np.abs(beta) * np.linalg.norm(Js[:, K], axis=0) / max(
+            float(np.linalg.norm(c)), 1e-300)
+        partners = {kept[i]: float(b) for i, b in enumerate(beta) if share[i] > PARTICIPATION}
+        if np.linalg.norm(c) < 1.0:
+            partners = {}  # at its whole prior range it moves the readings by < 1 sigma
+        out.dropped.append((name, info, partners))
+    return out
+
+
 _NICE = {
     "sound_speed_scale": "the sound-speed scale",
     "squint_in_plane": "the beam's in-plane squint",
@@ -106,7 +167,46 @@ def nice(name: str) -> str:
         return f"face {name.split('_')[1]}'s position"
     if name.startswith("block_tilt_"):
         return f"the block's rotation about base {name[-1]}"
+    if name.startswith("dh_"):
+        _, kind, link = name.split("_")
+        return f"link {link}'s {kind}"
     return _NICE.get(name, name)
+
+
+def explain_dropped(name: str, info: float, partners: dict[str, float],
+                    top_face: int | None, invisible_below: float = 1.0) -> str:
+    """One sentence on a parameter the reduction fixed at nominal: what this kind of
+    measurement cannot see, read off the null vector (the parameter against the kept
+    ones its column is a combination of)."""
+    g = set(partners)
+    faces = {n for n in g if n.startswith("face_")}
+    invisible = info < invisible_below
+    if "sound_speed_scale" in g and name.startswith(("dh_d_", "dh_a_")):
+        what = ("one length scale with the sound speed: every length of the arm, the "
+                "block's distance and the water paths scaled together read the same")
+    elif name == "dh_d_1" and top_face is not None and f"face_{top_face}_offset" in g:
+        what = ("a shift of the base along z (link 1's d) is the top face's height: the "
+                "face's position takes it up")
+    elif name == "dh_a_6" and faces:
+        what = ("the tool offset along the beam (link 6's a) is one constant on every water "
+                "path: the faces' positions take it up")
+    elif name == "dh_d_6" and not g:
+        what = ("link 6's d moves the transducer across the beam: at normal incidence the "
+                "distance to a plane does not depend on where the beam lands")
+    elif name == "dh_alpha_6" and not g:
+        what = "link 6's alpha turns the holder about the beam, which no reading sees"
+    elif name in ("dh_d_2", "dh_d_3") and g & {"dh_d_2", "dh_d_3"}:
+        what = ("joints 2 and 3 are parallel: their d move the arm along the same axis, so "
+                "only their sum is seen")
+    elif not g:
+        what = f"{nice(name)} moves no reading"
+    else:
+        what = (f"{nice(name)} cannot be told from "
+                + ", ".join(nice(n) for n in sorted(g)))
+    tail = ("not seen: fixed at nominal" if invisible else
+            f"seen {info:.2g} times better than its prior range only: fixed at nominal, its "
+            "tolerance in the offsets' sigmas")
+    return f"{what} ({tail})"
 
 
 def explain(group: list[str], *, coaxial_tool: bool) -> str:

@@ -81,7 +81,15 @@ class CalibrationResult:
     iterations: int = 0
     degrees_of_freedom: int = 0
     prior_condition_number: float = float("nan")  # columns scaled by the prior ranges
-
+    # offset_sigma_deg is the two in quadrature: the noise's part (the covariance) and
+    # the systematic part, from what is known only within a tolerance (each source's
+    # effect on the offsets, deg, per joint, in `systematic_sources_deg`)
+    offset_sigma_random_deg: Array = field(default_factory=lambda: np.zeros(0))
+    offset_sigma_systematic_deg: Array = field(default_factory=lambda: np.zeros(0))
+    systematic_sources_deg: dict[str, list[float]] = field(default_factory=dict)
+    # the extended identification: the parameters kept, and in words what was fixed
+    identifiable: list[str] = field(default_factory=list)
+    not_identifiable: list[str] = field(default_factory=list)
     def parameter(self, name: str) -> Parameter:
         for p in self.parameters:
             if p.name == name:
@@ -104,6 +112,11 @@ class CalibrationResult:
             "n_observations": self.n_observations,
             "degrees_of_freedom": self.degrees_of_freedom,
             "prior_condition_number": float(self.prior_condition_number),
+            "offset_sigma_random_deg": [float(v) for v in self.offset_sigma_random_deg],
+            "offset_sigma_systematic_deg": [float(v) for v in self.offset_sigma_systematic_deg],
+            "systematic_sources_deg": dict(self.systematic_sources_deg),
+            "identifiable": list(self.identifiable),
+            "not_identifiable": list(self.not_identifiable),
         }
 
 

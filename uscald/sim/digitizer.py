@@ -128,7 +128,7 @@ class DigitizerEmulator:
     def pulse(self) -> GateResult:
         """One pulse: the echo of the world as it is now, gated."""
         w = self.world
-        geo = echo_geometry(w.robot, w.truth.mount, w.truth.block, w.true_joints_rad())
+        geo = echo_geometry(w.truth_robot, w.truth.mount, w.truth.block, w.true_joints_rad())
         cfg = self.config
         acc = None
         for _ in range(cfg.averaging):

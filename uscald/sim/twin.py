@@ -15,7 +15,7 @@ twin itself stays the shortcut for the math's tests.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -23,7 +23,7 @@ from uscald.acoustics import sound_speed_water_m_s
 from uscald.errors import NoEchoError
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.observations import Observation
-from uscald.kinematics import Array, RobotModel, aim_wrist, rotvec_to_matrix
+from uscald.kinematics import Array, DHLink, RobotModel, aim_wrist, rotvec_to_matrix
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,53 @@ def noise_profile(name: str) -> NoiseProfile:
 
 
 @dataclass(frozen=True)
+class ModelErrors:
+    """How far the real arm's D-H table may be from the nominal one: each link's d and a
+    (mm), alpha and theta (deg) drawn uniformly within these. Link 6's d, a and alpha
+    are left out: with the holder they form one rigid flange-to-beam transform, whose
+    errors are the mount's (face error, squint)."""
+
+    name: str
+    length_max_mm: float = 0.0
+    angle_max_deg: float = 0.0
+
+
+MODEL_ERRORS: dict[str, ModelErrors] = {
+    "none": ModelErrors("none"),
+    "factory": ModelErrors("factory", 0.1, 0.005),  # a well-made arm
+    "worn": ModelErrors("worn", 0.3, 0.02),
+}
+DEFAULT_MODEL_ERRORS = "none"
+
+
+def model_errors(name: str) -> ModelErrors:
+    try:
+        return MODEL_ERRORS[name]
+    except KeyError:
+        raise ValueError(
+            f"model errors {name!r}: expected one of {', '.join(MODEL_ERRORS)}"
+        ) from None
+
+
+def perturbed_robot(robot: RobotModel, errors: ModelErrors,
+                    rng: np.random.Generator) -> RobotModel:
+    """The nominal table with each link's d, a, alpha and theta drawn within `errors`
+    (none drawn for the profile "none": the nominal model itself)."""
+    if errors.length_max_mm == 0 and errors.angle_max_deg == 0:
+        return robot
+    dl = rng.uniform(-1, 1, (6, 2)) * errors.length_max_mm
+    da = np.radians(rng.uniform(-1, 1, (6, 2)) * errors.angle_max_deg)
+    dl[5] = 0.0  # link 6's d, a, alpha: the mount's (ModelErrors)
+    da[5, 1] = 0.0
+    links = tuple(
+        DHLink(lk.theta_offset_rad + float(da[i, 0]), lk.d_mm + float(dl[i, 0]),
+               lk.a_mm + float(dl[i, 1]), lk.alpha_rad + float(da[i, 1]))
+        for i, lk in enumerate(robot.links)
+    )
+    return replace(robot, name=f"{robot.name} ({errors.name} errors)", links=links)
+
+
+@dataclass(frozen=True)
 class MountErrors:
     """How far the real transducer mounting may be from the holder drawing."""
 
@@ -68,15 +115,23 @@ class MountErrors:
     squint_out_of_plane_max_deg: float = 0.0
     face_error_max_mm: float = 1.0
     block_position_error_max_mm: float = 5.0
-    block_tilt_max_deg: float = 0.0  # about base x and y: how level the block sits
+    block_tilt_max_deg: float = 0.05  # about base x and y: how level the block sits
     block_yaw_max_deg: float = 0.0  # about base z
+
+    def within(self, *, squint_out_of_plane_tol_deg: float,
+               yaw_tol_deg: float) -> MountErrors:
+        """The same, with the unobservable errors drawn within the cell's stated
+        tolerances (the holder's certificate, the block's fixture)."""
+        return replace(self, squint_out_of_plane_max_deg=squint_out_of_plane_tol_deg,
+                       block_yaw_max_deg=yaw_tol_deg)
 
 
 MOUNT_ERRORS: dict[str, MountErrors] = {
     "none": MountErrors(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-    # The out-of-plane squint and the block's yaw are left at zero: the first cannot be
-    # told from joint 6's offset, the second from joint 1's (docs/method.md, section 6),
-    # so they must be known from the transducer's certificate and the block's fixture.
+    # The out-of-plane squint and the block's yaw are left at zero here: the first cannot
+    # be told from joint 6's offset, the second from joint 1's (docs/method.md, section
+    # 6), so they must be known from the transducer's certificate and the block's
+    # fixture; MountErrors.within draws them inside a cell's stated tolerances.
     # benchmarks/mount_errors.py shows what they do when they are not.
     "realistic": MountErrors(),
 }
@@ -84,7 +139,11 @@ MOUNT_ERRORS: dict[str, MountErrors] = {
 
 @dataclass(frozen=True)
 class HiddenTruth:
-    """What the cell really is; the daemon never sees it."""
+    """What the cell really is; the daemon never sees it.
+
+    `robot` is the real arm's kinematics (None: the nominal model). A D-H theta error of
+    link i is the same rotation as joint i's zero offset, so the offset a calibration
+    should find is `true_offsets_deg` = offsets_deg + the theta errors."""
 
     offsets_deg: Array
     block: CalibrationBlock
@@ -93,6 +152,20 @@ class HiddenTruth:
     face_error_mm: Array = field(default_factory=lambda: np.zeros(3))
     water_temperature_c: float = 20.0
     thermometer_error_k: float = 0.0
+    robot: RobotModel | None = None
+
+    def kinematics(self, nominal: RobotModel) -> RobotModel:
+        """The real arm's kinematics (the nominal model when the truth has no errors)."""
+        return nominal if self.robot is None else self.robot
+
+    def true_offsets_deg(self, nominal: RobotModel) -> Array:
+        """The joint offsets a calibration with the nominal model should find."""
+        if self.robot is None:
+            return np.asarray(self.offsets_deg, dtype=float)
+        d = [a.theta_offset_rad - b.theta_offset_rad
+             for a, b in zip(self.robot.links, nominal.links, strict=True)]
+        out: Array = np.asarray(self.offsets_deg, dtype=float) + np.degrees(d)
+        return out
 
     @classmethod
     def draw(
@@ -106,8 +179,12 @@ class HiddenTruth:
         errors: MountErrors = MOUNT_ERRORS["realistic"],
         noise: NoiseProfile = NOISE_PROFILES["none"],
         water_temperature_c: float = 20.0,
+        robot: RobotModel | None = None,
+        model: ModelErrors = MODEL_ERRORS["none"],
     ) -> HiddenTruth:
-        """A random cell around the nominal block and holder, reproducible from `rng`."""
+        """A random cell around the nominal block, holder and (given `robot`) arm,
+        reproducible from `rng`. The D-H errors are drawn last, so that a cell drawn
+        without them is the one drawn before they existed."""
         if offsets_deg is None:
             offsets = rng.uniform(-offset_range_deg, offset_range_deg, 6)
         else:
@@ -126,7 +203,11 @@ class HiddenTruth:
         true_block = CalibrationBlock(corner, block.normals, block.size_mm, tilt)
         true_mount = mount.with_errors(np.radians(sq[0]), np.radians(sq[1]), face_err)
         therm = float(rng.normal(0.0, noise.water_temperature_sigma_k))
-        return cls(offsets, true_block, true_mount, sq, face_err, water_temperature_c, therm)
+        true_robot = None if robot is None else perturbed_robot(robot, model, rng)
+        if true_robot is robot:
+            true_robot = None
+        return cls(offsets, true_block, true_mount, sq, face_err, water_temperature_c, therm,
+                   true_robot)
 
 
 def _in_ball(rng: np.random.Generator, radius: float) -> Array:
@@ -147,8 +228,9 @@ class GeometricTwin:
         noise: NoiseProfile,
         seed: int,
     ) -> None:
-        self.robot = robot
+        self.robot = robot  # the nominal model: travel ranges only
         self.truth = truth
+        self.arm = truth.kinematics(robot)  # the real arm, for everything physical
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         self._dq = np.radians(truth.offsets_deg)
@@ -173,7 +255,7 @@ class GeometricTwin:
         q_cmd = np.asarray(q_cmd_deg, dtype=float)
         self.robot.check_limits(q_cmd)
         d, t1, t2 = self._noisy_direction(face)
-        q = aim_wrist(self.robot, np.radians(q_cmd) + self._dq, self.truth.mount.beam, d, t1, t2)
+        q = aim_wrist(self.arm, np.radians(q_cmd) + self._dq, self.truth.mount.beam, d, t1, t2)
         if q is None:
             raise NoEchoError("echo search did not converge: the beam cannot reach normal")
         q_enc = np.degrees(q - self._dq)
@@ -193,7 +275,7 @@ class GeometricTwin:
 
     def water_path_true(self, q_enc_deg: Array, face: int) -> float:
         """Distance along the real beam from the real transducer face to face `face`."""
-        F = self.robot.flange(np.radians(q_enc_deg) + self._dq)
+        F = self.arm.flange(np.radians(q_enc_deg) + self._dq)
         u = F[:3, :3] @ self.truth.mount.beam
         p = F[:3, 3] + F[:3, :3] @ self.truth.mount.face_mm
         if self.noise.repeatability_sigma_mm > 0:
@@ -222,14 +304,14 @@ class GeometricTwin:
         block, mount = self.truth.block, self.truth.mount
         n = block.face_normals[face]
         t1, t2 = block.tangents(face)
-        q = aim_wrist(self.robot, np.radians(q_guess_deg) + self._dq, mount.beam, -n, t1, t2)
+        q = aim_wrist(self.arm, np.radians(q_guess_deg) + self._dq, mount.beam, -n, t1, t2)
         if q is None:
             raise NoEchoError(f"teach face {block.face_name(face)}: cannot aim the beam")
-        F = self.robot.flange(q)
+        F = self.arm.flange(q)
         p = F[:3, 3] + F[:3, :3] @ mount.face_mm
         goal = block.face_point(face, block.size_mm / 2, block.size_mm / 2) + water_path_mm * n
         F[:3, 3] += goal - p
-        q_new, ok = self.robot.inverse(F, q)
+        q_new, ok = self.arm.inverse(F, q)
         q_enc = np.degrees(q_new - self._dq)
         if not ok or not self.robot.within_limits(q_enc):
             raise NoEchoError(f"teach face {block.face_name(face)}: the face is out of reach")
@@ -243,7 +325,7 @@ class GeometricTwin:
         vendor's software; a real cell has no such reading, which is why only the
         first-order method uses it. Spoilt by the incidence-angle noise on each axis.
         """
-        R = self.robot.flange(np.radians(np.asarray(q_deg, dtype=float)) + self._dq)[:3, :3]
+        R = self.arm.flange(np.radians(np.asarray(q_deg, dtype=float)) + self._dq)[:3, :3]
         sig = np.radians(self.noise.incidence_angle_sigma_deg)
         if sig > 0:
             R = rotvec_to_matrix(self.rng.normal(0.0, sig, 3)) @ R
@@ -253,6 +335,6 @@ class GeometricTwin:
     # ---------------------------------------------------------- verification
     def true_point(self, q_deg: Array, point_flange_mm: Array) -> Array:
         """Where a point fixed in the flange really is at encoder readings q (..., 6)."""
-        F = self.robot.flange(np.radians(np.asarray(q_deg, dtype=float)) + self._dq)
+        F = self.arm.flange(np.radians(np.asarray(q_deg, dtype=float)) + self._dq)
         out: Array = F[..., :3, 3] + F[..., :3, :3] @ np.asarray(point_flange_mm)
         return out

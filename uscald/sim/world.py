@@ -11,7 +11,14 @@ from uscald.config import CellConfig
 from uscald.kinematics import Array, RobotModel
 from uscald.protocols.pulser_ascii import FACTORY
 from uscald.sim.clock import SimClock
-from uscald.sim.twin import MOUNT_ERRORS, HiddenTruth, NoiseProfile, noise_profile
+from uscald.sim.twin import (
+    DEFAULT_MODEL_ERRORS,
+    MOUNT_ERRORS,
+    HiddenTruth,
+    NoiseProfile,
+    model_errors,
+    noise_profile,
+)
 
 # Lever arm turning the tool point's repeatability (mm) into joint angles: about the
 # TX90L's reach at the demo cell's poses.
@@ -53,6 +60,9 @@ class ArmState:
 
 @dataclass
 class CellWorld:
+    """`robot` is the nominal model (the controller's own, for its travel ranges and its
+    tool moves); the physics runs on `truth_robot`, the real arm's."""
+
     robot: RobotModel
     truth: HiddenTruth
     noise: NoiseProfile
@@ -71,17 +81,28 @@ class CellWorld:
         offsets_deg: Array | None = None,
         noise: str = "realistic",
         time_scale: float = 0.0,
+        model: str = DEFAULT_MODEL_ERRORS,
     ) -> CellWorld:
         rng = np.random.default_rng(seed)
         prof = noise_profile(noise)
+        errors = MOUNT_ERRORS["none"]
+        if noise == "realistic":
+            errors = MOUNT_ERRORS["realistic"].within(
+                squint_out_of_plane_tol_deg=cell.transducer.squint_out_of_plane_tol_deg,
+                yaw_tol_deg=cell.block.yaw_tol_deg)
         truth = HiddenTruth.draw(
             rng, cell.block.to_block(), cell.transducer.to_mount(), offsets_deg=offsets_deg,
-            errors=MOUNT_ERRORS["realistic" if noise == "realistic" else "none"], noise=prof,
-            water_temperature_c=cell.water_temperature_c,
+            errors=errors, noise=prof, water_temperature_c=cell.water_temperature_c,
+            robot=robot, model=model_errors(model),
         )
         start = np.array(cell.teach[0].joints_deg)
         arm = ArmState(start, noise=prof, rng=np.random.default_rng([seed, 1]))
         return cls(robot, truth, prof, SimClock(time_scale), rng, arm)
+
+    @property
+    def truth_robot(self) -> RobotModel:
+        """The real arm's kinematics (the nominal model when the truth has no errors)."""
+        return self.truth.kinematics(self.robot)
 
     def true_joints_rad(self) -> Array:
         """Where the joints really are: encoders, the zero's offsets, the arm's own error."""
