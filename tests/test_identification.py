@@ -90,8 +90,8 @@ def test_block_tilt_about_x_and_y_is_observable(robot, block, mount, clean_run) 
 
 def test_too_few_observations(robot, block, mount, clean_run) -> None:  # type: ignore[no-untyped-def]
     _, report = clean_run
-    with pytest.raises(IdentificationError, match=r"3 observations give 9 equations for 13 "
-                       r"unknowns.*at least 8 observations are needed \(10 degrees of "
+    with pytest.raises(IdentificationError, match=r"3 observations give 9 equations for 11 "
+                       r"unknowns.*at least 7 observations are needed \(10 degrees of "
                        r"freedom"):
         identify(robot, mount, block, report.observations[:3])
     # 5 observations would leave 4 degrees of freedom for the sigmas: refused too.

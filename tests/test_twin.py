@@ -38,8 +38,6 @@ def _truth_vector(robot, mount, twin, obs):  # type: ignore[no-untyped-def]
     x[model.layout.index["squint_in_plane"]] = np.radians(t.squint_deg[0])
     x[model.layout.index["squint_out_of_plane"]] = np.radians(t.squint_deg[1])
     x[model.layout.index["sound_speed_scale"]] = 1.0 / twin.sound_speed_ratio
-    for i, a in enumerate("xy"):  # the block's levelling (its yaw is zero here)
-        x[model.layout.index[f"block_tilt_{a}"]] = t.block.tilt_rad[i]
     return model, x
 
 

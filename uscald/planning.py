@@ -21,18 +21,24 @@ of the column-scaled Jacobian, is reported beside it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.exact import build_model
-from uscald.identification.model import IdentificationOptions
+from uscald.identification.model import ALL_DH, IdentificationOptions
 from uscald.identification.observability import scaled_jacobian
 from uscald.identification.observations import Observation, ObservationSet
 from uscald.kinematics import Array, RobotModel, aim_wrist, rotvec_to_matrix
 
 SINGULAR_COS_J5 = 0.25  # keep |cos J5| above this: away from the wrist singularity
+# The D-H deltas whose information an extended plan values (PlanSettings.extended): all
+# but those no pose of this kind can see (link 6's d, a and alpha; link 1's d, in the top
+# face; link 2's d, one with link 3's; link 4's d, the length scale with the sound
+# speed), which would only leave the planner's information matrix singular.
+PLAN_DH = tuple(n for n in ALL_DH
+                if n not in ("dh_d_6", "dh_a_6", "dh_alpha_6", "dh_d_1", "dh_d_2", "dh_d_4"))
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,9 @@ class PlanSettings:
     # "Ds": information on the six offsets only, the block and tool being nuisance
     # parameters; "D": on every unknown.
     criterion: str = "Ds"
+    # Value the information with the D-H deltas estimated alongside (as nuisance): the
+    # poses the extended identification needs (more postures of the wrist and arm).
+    extended: bool = False
 
 
 @dataclass(frozen=True)
@@ -151,7 +160,9 @@ def plan_poses(
     larger perturbations: the coarse-then-fine scheme of the procedure.
     """
     settings = settings or PlanSettings()
-    options = options or IdentificationOptions()
+    options = replace(options or IdentificationOptions(), extended=False)
+    if settings.extended:
+        options = replace(options, dh_parameters=PLAN_DH)
     faces = {o.face for o in taught}
     if faces != {0, 1, 2}:
         raise ValueError(f"taught poses: need one per face 0, 1, 2; got faces {sorted(faces)}")
@@ -258,3 +269,10 @@ def information_log_det(
     if criterion == "Ds":
         d -= float(np.linalg.slogdet(M[6:, 6:])[1])
     return d
+
+
+# The fine round of the extended identification: twice the poses of the plain one (its
+# 20-odd unknowns, against 13), over the same face and water-path ranges and the full
+# roll, chosen with the D-H deltas in the information.
+EXTENDED_FINE = PlanSettings(n_poses=90, candidates_per_face=300, roll_deg=150.0,
+                             min_per_face=16, extended=True)

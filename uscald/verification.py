@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.model import with_dh_deltas
 from uscald.identification.observations import CalibrationResult
 from uscald.kinematics import Array, InverseKinematicsError, RobotModel, aim_wrist
 
@@ -105,6 +106,13 @@ def block_seen_with_tool(true_block: CalibrationBlock, true_mount: TransducerMou
                             true_block.tilt_rad)
 
 
+def calibrated_robot(robot: RobotModel, result: CalibrationResult) -> RobotModel:
+    """The nominal model with the D-H deltas an extended identification estimated."""
+    return with_dh_deltas(robot, {
+        p.name: float(np.radians(p.value)) if p.unit == "deg" else p.value
+        for p in result.parameters if p.name.startswith("dh_")})
+
+
 def in_block_frame(block: CalibrationBlock, points_mm: Array) -> Array:
     """Base-frame points (n, 3) in the block's own frame (its corner, its axes)."""
     out: Array = (np.asarray(points_mm) - block.corner_mm) @ block.rotation
@@ -143,18 +151,22 @@ class VerificationFigures:
 
 def verify(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
            result: CalibrationResult, reference_deg: Array,
-           true_point: Callable[[Array, Array], Array], true_block: CalibrationBlock
-           ) -> VerificationFigures:
+           true_point: Callable[[Array, Array], Array], true_block: CalibrationBlock,
+           *, use_model: bool = True) -> VerificationFigures:
     """The paper's 20 points before and after, against the block and in the base frame.
 
     `true_point(q_deg, point_flange_mm)` is where a flange point really goes at encoder
     readings q (the harness's truth), `true_block` the real block (as the configured
     tool sees it: block_seen_with_tool). Before: zero offsets, targets on the configured
-    block; after: the identified offsets, targets on the block as estimated."""
+    block; after: the identified offsets, targets on the block as estimated, the joints
+    from the calibrated model's inverse kinematics when `use_model` and the fit estimated
+    D-H deltas (a cell that sends the controller joints it computed; one whose controller
+    computes them with its nominal model keeps the D-H part of the error)."""
     figs = []
-    for blk, offsets in ((block, np.zeros(6)),
-                         (estimated_block(block, result), result.offsets_deg)):
-        plan = verification_plan(robot, mount, blk, reference_deg)
+    after_robot = calibrated_robot(robot, result) if use_model else robot
+    for arm, blk, offsets in ((robot, block, np.zeros(6)),
+                              (after_robot, estimated_block(block, result), result.offsets_deg)):
+        plan = verification_plan(arm, mount, blk, reference_deg)
         p = true_point(commanded(robot, plan, offsets), mount.face_mm)
         figs.append((in_block_frame(true_block, p) - in_block_frame(blk, plan.targets_mm),
                      p - plan.targets_mm))

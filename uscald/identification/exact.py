@@ -546,8 +546,26 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         systematic_sources_deg={k: [float(v) for v in np.degrees(e)]
                                 for k, e in effects.items()},
         identifiable=[] if fixed is None else list(layout.names),
-        not_identifiable=[] if fixed is None else list(fixed.sentences),
+        not_identifiable=_tolerance_sentences(o, effects)
+        + ([] if fixed is None else list(fixed.sentences)),
     )
+
+
+def _tolerance_sentences(o: IdentificationOptions, effects: dict[str, Array]) -> list[str]:
+    """What the stated tolerances stand for, in words, with their share of the sigmas."""
+    out = []
+    if "squint_out_of_plane" in effects:
+        e = float(np.degrees(np.max(np.abs(effects["squint_out_of_plane"]))))
+        out.append("the beam's out-of-plane squint is joint 6's offset to every reading: "
+                   "joint 6 is found relative to the beam's azimuth; the holder's "
+                   f"certificate ({o.squint_out_of_plane_tol_deg:g} deg) adds {e:.2g} deg "
+                   "to its sigma")
+    if "block_tilt_z" in effects:
+        e = float(np.degrees(np.max(np.abs(effects["block_tilt_z"]))))
+        out.append("the block's yaw is joint 1's offset to every reading: joint 1 is found "
+                   f"relative to the block; the fixture's tolerance ({o.block_yaw_tol_deg:g} "
+                   f"deg) adds {e:.2g} deg to its sigma")
+    return out
 
 
 def _refuse_unknown_offsets(names: list[str], cov_unit: Array, s2: float,

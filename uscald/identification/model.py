@@ -48,9 +48,9 @@ class IdentificationOptions:
     estimate_squint_in_plane: bool = True
     estimate_squint_out_of_plane: bool = False
     estimate_sound_speed: bool = True
-    # The block's levelling about base x and y (a cell levels it to +-0.05 deg, which
-    # left out costs joint 2 up to 0.05 deg: docs/method.md, section 6).
-    estimate_block_tilt: tuple[str, ...] = ("x", "y")
+    # The block's levelling about base x and y: a block levelled to +-0.05 deg only
+    # costs joint 2 up to 0.05 deg when it is left out (docs/method.md, section 6).
+    estimate_block_tilt: tuple[str, ...] = ()
     extended: bool = False
     dh_parameters: tuple[str, ...] = ()
     angle_sigma_deg: float = 0.01
@@ -138,6 +138,17 @@ class ParameterLayout:
         return float(np.degrees(1.0)) if self.unit(name) == "deg" else 1.0
 
 
+def with_dh_deltas(robot: RobotModel, deltas: dict[str, float]) -> RobotModel:
+    """`robot` with D-H deltas added ({"dh_a_2": mm, "dh_alpha_3": rad, ...})."""
+    if not deltas:
+        return robot
+    links = [[lk.theta_offset_rad, lk.d_mm, lk.a_mm, lk.alpha_rad] for lk in robot.links]
+    for name, v in deltas.items():
+        _, kind, link = name.split("_")
+        links[int(link) - 1][1 + DH_KINDS.index(kind)] += v
+    return replace(robot, links=tuple(DHLink(*v) for v in links))
+
+
 class MeasurementModel:
     """Residuals and Jacobian of an observation set for a parameter vector."""
 
@@ -181,11 +192,8 @@ class MeasurementModel:
         """The nominal model with the estimated D-H deltas (itself when none are)."""
         if not self.dh:
             return self.robot
-        links = [[lk.theta_offset_rad, lk.d_mm, lk.a_mm, lk.alpha_rad]
-                 for lk in self.robot.links]
-        for i, col, kind in self.dh:
-            links[i][1 + DH_KINDS.index(kind)] += float(x[col])
-        return replace(self.robot, links=tuple(DHLink(*v) for v in links))
+        return with_dh_deltas(self.robot, {self.layout.names[col]: float(x[col])
+                                           for _, col, _ in self.dh})
 
     def initial_guess(self) -> Array:
         """Zero offsets, unit sound speed, no squint or tilt, faces fitted to the data."""

@@ -115,7 +115,7 @@ class MountErrors:
     squint_out_of_plane_max_deg: float = 0.0
     face_error_max_mm: float = 1.0
     block_position_error_max_mm: float = 5.0
-    block_tilt_max_deg: float = 0.05  # about base x and y: how level the block sits
+    block_tilt_max_deg: float = 0.0  # about base x and y: how level the block sits
     block_yaw_max_deg: float = 0.0  # about base z
 
     def within(self, *, squint_out_of_plane_tol_deg: float,
@@ -134,6 +134,9 @@ MOUNT_ERRORS: dict[str, MountErrors] = {
     # fixture; MountErrors.within draws them inside a cell's stated tolerances.
     # benchmarks/mount_errors.py shows what they do when they are not.
     "realistic": MountErrors(),
+    # A block levelled to +-0.05 deg only: the fit must estimate the levelling
+    # (IdentificationOptions.estimate_block_tilt, on in the extended identification).
+    "levelled": MountErrors(block_tilt_max_deg=0.05),
 }
 
 
