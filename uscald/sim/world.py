@@ -82,12 +82,18 @@ class CellWorld:
         noise: str = "realistic",
         time_scale: float = 0.0,
         model: str = DEFAULT_MODEL_ERRORS,
+        within_tolerances: bool = False,
     ) -> CellWorld:
+        """`model` names the truth's D-H error profile (twin.MODEL_ERRORS);
+        `within_tolerances` draws the out-of-plane squint and the block's yaw inside the
+        cell's stated tolerances (else zero: a run that is not told the tolerances,
+        IdentificationOptions.squint_out_of_plane_tol_deg and block_yaw_tol_deg, would
+        report sigmas without their systematic part)."""
         rng = np.random.default_rng(seed)
         prof = noise_profile(noise)
-        errors = MOUNT_ERRORS["none"]
-        if noise == "realistic":
-            errors = MOUNT_ERRORS["realistic"].within(
+        errors = MOUNT_ERRORS["realistic" if noise == "realistic" else "none"]
+        if within_tolerances and noise == "realistic":
+            errors = errors.within(
                 squint_out_of_plane_tol_deg=cell.transducer.squint_out_of_plane_tol_deg,
                 yaw_tol_deg=cell.block.yaw_tol_deg)
         truth = HiddenTruth.draw(
