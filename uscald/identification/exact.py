@@ -424,6 +424,23 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
     return _identify(reduced, _transfer(src, x, reduced), fixed)
 
 
+def fitted_options(options: IdentificationOptions, result: CalibrationResult
+                   ) -> IdentificationOptions:
+    """The options of the layout `result` was computed with: an extended result's
+    identifiable set as plain options (for a model of the same parameters)."""
+    if not result.identifiable:
+        return options
+    kept = set(result.identifiable)
+    return replace(
+        options, extended=False,
+        dh_parameters=tuple(n for n in ALL_DH if n in kept),
+        estimate_block_tilt=tuple(a for a in BLOCK_TILT_AXES if f"block_tilt_{a}" in kept),
+        estimate_squint_in_plane="squint_in_plane" in kept,
+        estimate_squint_out_of_plane="squint_out_of_plane" in kept,
+        estimate_sound_speed="sound_speed_scale" in kept,
+    )
+
+
 def _rebuild(model: MeasurementModel, options: IdentificationOptions) -> MeasurementModel:
     return MeasurementModel(model.robot, model.mount, model.block, model.obs,
                             ParameterLayout(model.layout.faces, options))

@@ -20,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.exact import build_model, identify
+from uscald.identification.exact import build_model, fitted_options, identify
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import CalibrationResult, GrossError, Observation
 from uscald.kinematics import RobotModel
@@ -56,7 +56,7 @@ def identify_weighted(
     opts = replace(final, gross_error_alpha=0.0)
     result = identify(robot, mount, block, observations, opts)
     for _ in range(iterations):
-        model = build_model(robot, mount, block, observations, opts)
+        model = build_model(robot, mount, block, observations, fitted_options(opts, result))
         layout = model.layout
         x = np.array([p.value / layout.report_scale(p.name) for p in result.parameters])
         r, J = model.evaluate(x)
