@@ -14,6 +14,7 @@ from uscald.config import ConfigError, load_cell
 from uscald.identification.exact import build_model, identify
 from uscald.identification.model import ALL_DH, IdentificationOptions
 from uscald.identification.observations import GrossError, UnobservableError
+from uscald.identification.weighting import identify_weighted
 from uscald.procedure import calibrate
 from uscald.sim.twin import (
     MOUNT_ERRORS,
@@ -104,6 +105,16 @@ def test_extended_fit_finds_the_offsets_where_offsets_only_is_refused(  # type: 
         assert any(n.startswith("dh_") for n in res.identifiable)
         assert np.allclose(res.offset_sigma_deg, np.hypot(res.offset_sigma_random_deg,
                                                           res.offset_sigma_systematic_deg))
+
+
+def test_weights_estimated_with_the_extended_fit(robot, block, mount, factory_runs) -> None:  # type: ignore[no-untyped-def]
+    """The variance components run on the extended fit's identifiable set: each group's
+    variance factor settles near one and the offsets stay within the bound."""
+    tw, obs = factory_runs[0]
+    res, w = identify_weighted(robot, mount, block, obs, replace(OPTS, extended=True))
+    assert res.identifiable and abs(res.variance_factor - 1.0) < 0.05
+    assert 0.005 < w.angle_sigma_deg < 0.02 and 0.005 < w.distance_sigma_mm < 0.03
+    assert np.max(np.abs(res.offsets_deg - tw.truth.true_offsets_deg(robot))) < 0.01
 
 
 def test_the_identifiable_set_names_what_cannot_be_seen(robot, block, mount, factory_runs) -> None:  # type: ignore[no-untyped-def]
