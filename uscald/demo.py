@@ -37,6 +37,7 @@ from uscald.config import CellConfig, load_cell, load_robot
 from uscald.kinematics import Array, RobotModel
 from uscald.search import EchoPeak
 from uscald.sim.cell import EmulatedCell
+from uscald.sim.layout import place_block
 from uscald.sim.paper import run_paper_case
 from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
 from uscald.verification import block_seen_with_tool, verify
@@ -130,8 +131,12 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
 
     if req.method != "exact":  # the run through the devices reports its own verification
         say("verifying at 20 poses on a plane 30 mm above the top face")
-    figures = verify(robot, mount, block, result, np.array(cell.verification_reference_deg),
-                     twin.true_point, block_seen_with_tool(truth.block, truth.mount, mount))
+    # Against the block: the cell's, or the one the paper's twin placed for its posture.
+    ver_block, ver_ref = block, np.array(cell.verification_reference_deg)
+    if req.method != "exact":
+        ver_block, ver_ref = place_block(robot, mount, calib, offsets_deg=offsets_fo).block, calib
+    figures = verify(robot, mount, ver_block, result, ver_ref, twin.true_point,
+                     block_seen_with_tool(truth.block, truth.mount, mount))
     err = result.offsets_deg - truth.true_offsets_deg(robot)
     out: dict[str, Any] = {
         "true_offsets_deg": _floats(truth.true_offsets_deg(robot)),
