@@ -269,3 +269,40 @@ async def test_rotate_tool_turns_about_the_tool_origin(link, robot) -> None:  # 
     assert np.allclose(after[:3, :3], want, atol=1e-9)
     with pytest.raises(MotionLimitError, match="more than 10 deg"):
         await client.rotate_tool(12.0, 0.0, 0.0, 20.0)
+
+
+async def test_a_persisted_correction_survives_a_restart(robot, cell, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """PERSIST_CORRECTION saves the library's data (libSave), the application loads it at
+    start (libLoad): a restarted controller holds the persisted version and its history;
+    what was written after the last save is gone, as on the real controller. A failed
+    save leaves the file as it was."""
+    data = tmp_path / "ctl.json"
+
+    async def started() -> tuple[ControllerEmulator, StaubliController]:
+        emu = ControllerEmulator(CellWorld.build(robot, cell, seed=1), data_file=data)
+        m, s = await emu.start()
+        client = StaubliController(robot, ControllerSettings(motion_port=m, state_port=s))
+        await client.connect()
+        return emu, client
+
+    emu, client = await started()
+    try:
+        await client.write_correction(np.array([0.5, -0.25, 0.0, 1.0, 0.0, -2.0]))
+        saved = await client.persist_correction()
+        await client.write_correction(np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0]))  # not saved
+        emu.disk_full = True
+        with pytest.raises(RobotRejectedError, match="MOTION_FAILED"):
+            await client.persist_correction()
+    finally:
+        await client.close()
+        await emu.close()
+    emu, client = await started()
+    try:
+        now = await client.read_correction()
+        assert (now.version, now.values_deg, now.persisted_version) == (
+            saved.version, saved.values_deg, saved.version)
+        back = await client.rollback_correction(to_version=0)  # the history came back too
+        assert back.values_deg == (0.0,) * 6 and back.version == saved.version + 1
+    finally:
+        await client.close()
+        await emu.close()

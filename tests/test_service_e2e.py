@@ -323,11 +323,20 @@ def test_token_and_one_run_at_a_time(tmp_path: Path, daemons: list[Daemon]) -> N
 def test_kill_9_mid_run_leaves_it_interrupted_with_its_observations(
         tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    cfg = write_config(tmp_path / "k.toml", tmp_path / "state", port, fine_poses=None)
+    state = tmp_path / "state"
+    cfg = write_config(tmp_path / "k.toml", state, port, fine_poses=None)
+    # The controller holds a correction it saved before (its persisted library data).
+    state.mkdir()
+    held = [0.25, -0.5, 0.125, 1.0, -0.75, 0.5]
+    (state / "emulated-controller.json").write_text(json.dumps(
+        {"correction": held, "version": 3, "persisted_version": 3,
+         "history": {"0": [0.0] * 6, "3": held}}))
     d = Daemon(cfg, port)
     daemons.append(d)
     d.wait_ready()
     c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=10.0)
+    before = c.get("/offsets").json()
+    assert before["version"] == 3 and before["persisted_version"] == 3
     run_id = c.post("/calibrations", json={}).json()["id"]
     seen = events(d.base, run_id,
                   until=lambda n, data: n == "observation" and data["index"] >= 9)
@@ -348,6 +357,10 @@ def test_kill_9_mid_run_leaves_it_interrupted_with_its_observations(
     for i, o in taken.items():
         assert stored[i]["joints_deg"] == o["joints_deg"]
         assert stored[i]["water_path_mm"] == o["water_path_mm"]
+    # the controller's correction is the one it held before the run
+    after = c.get("/offsets").json()
+    assert {k: after[k] for k in ("version", "values_deg", "persisted_version")} == {
+        k: before[k] for k in ("version", "values_deg", "persisted_version")}
     # an interrupted run is never applied; a new one can start
     assert c.post(f"/calibrations/{run_id}/apply").status_code == 409
     assert c.post("/calibrations", json={}).status_code == 202
@@ -372,6 +385,16 @@ def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) 
     assert now["values_deg"] == pytest.approx(list(end["result"]["offsets_deg"].values()),
                                               abs=1e-12)
     assert now["writes"][-1]["who"] == "auto"
+    assert now["persisted_version"] == 1  # saved on the controller, not only held
+    # the daemon (and the embedded controller with it) restarted: the correction it wrote
+    # is the one the controller loads from its disk
+    assert d.stop() == 0
+    d2 = Daemon(cfg, port)
+    daemons.append(d2)
+    d2.wait_ready()
+    again = httpx.get(d2.base + API + "/offsets", headers=AUTH, timeout=30.0).json()
+    assert (again["version"], again["values_deg"], again["persisted_version"]) == (
+        1, now["values_deg"], 1)
 
 
 def test_devices_that_do_not_answer_fail_the_start(tmp_path: Path) -> None:

@@ -512,6 +512,9 @@ async def run_calibration(
                 f"{verification.max_abs_height_error_mm:.3f} mm (limit "
                 f"{cell.checks.max_verification_height_mm} mm): the correction was rolled "
                 f"back to version {back.version}")
+        if written is not None:
+            # verified on the block: saved on the controller, so that it survives a restart
+            written = await _persist(devices.controller, before)
         run.phase = Phase.VERIFY
         run.progress("done", 1.0)
     except asyncio.CancelledError:
@@ -530,6 +533,16 @@ async def run_calibration(
         run.notes.append(f"{run.missed} planned poses found no echo and were skipped")
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
                           verification, temp, run.weights, run.missed, run.notes, first_order)
+
+
+async def _persist(controller: StaubliController, before: Correction) -> Correction:
+    try:
+        return await controller.persist_correction()
+    except DeviceError as exc:
+        back = await controller.rollback_correction(to_version=before.version)
+        raise CalibrationFailedError(
+            Phase.APPLY, f"the correction could not be saved on the controller ({exc}): "
+            f"version {before.version}'s values restored as version {back.version}") from None
 
 
 async def _restore(controller: StaubliController, run: _Run) -> None:

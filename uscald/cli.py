@@ -184,6 +184,10 @@ def _build_parser() -> _Parser:
                      help="the arm's true joint offsets, deg (default: drawn from the seed)")
     sim.add_argument("--noise", choices=("none", "realistic"), default="realistic")
     sim.add_argument("--cell", default="demo_cell", help="cell config name or file")
+    sim.add_argument("--state-dir", default=None, metavar="DIR",
+                     help="where the emulated controller persists its correction "
+                     "(PERSIST_CORRECTION; loaded at start), as the real one keeps it on its "
+                     "disk (default: in memory only)")
     sim.add_argument("--real-time", action="store_true",
                      help="move in real time (default: modelled time, as fast as possible)")
 
@@ -416,10 +420,18 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     robot = load_robot(cell.robot)
     offsets = None if args.offsets is None else np.array(args.offsets)
 
+    if args.state_dir is not None:
+        try:
+            Path(args.state_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"--state-dir {args.state_dir}: {exc.strerror or exc}") from None
+
     async def run() -> None:
         emu = EmulatedCell(robot, cell, args.seed, offsets_deg=offsets, noise=args.noise,
                            time_scale=1.0 if args.real_time else 0.0,
-                           can_interface="udp_multicast", can_port=args.can_port)
+                           can_interface="udp_multicast", can_port=args.can_port,
+                           controller_data=None if args.state_dir is None
+                           else Path(args.state_dir) / "emulated-controller.json")
         try:
             ends = await emu.start(args.controller_port, args.state_port, args.pulser_port)
         except OSError as exc:

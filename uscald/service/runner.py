@@ -496,6 +496,14 @@ class Runner:
             if list(after.values_deg) != new:
                 problem = (f"read back version {after.version} {list(after.values_deg)}, "
                            f"wrote {new}")
+            else:
+                # saved on the controller (its libSave), so that it survives a restart
+                try:
+                    after = await ctl.persist_correction()
+                    self.last_correction = after
+                except DeviceError as exc:
+                    problem = (f"version {after.version} written and read back, but not "
+                               f"saved on the controller: {exc}")
         except DeviceError as exc:
             problem = str(exc)
         if problem is None and after is not None:

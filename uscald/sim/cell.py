@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import can
@@ -49,13 +50,15 @@ class EmulatedCell:
     def __init__(self, robot: RobotModel, cell: CellConfig, seed: int, *,
                  offsets_deg: Array | None = None, noise: str = "realistic",
                  time_scale: float = 0.0, can_interface: str = "virtual",
-                 can_channel: str | None = None, can_port: int = UDP_MULTICAST_PORT) -> None:
+                 can_channel: str | None = None, can_port: int = UDP_MULTICAST_PORT,
+                 controller_data: Path | None = None) -> None:
         if can_interface not in ("virtual", "udp_multicast"):
             raise ValueError(f"can_interface {can_interface!r}: the emulated digitizer runs "
                              "on 'virtual' or 'udp_multicast'")
         self.world = CellWorld.build(robot, cell, seed, offsets_deg=offsets_deg, noise=noise,
                                      time_scale=time_scale)
-        self.controller = ControllerEmulator(self.world)
+        # controller_data: the file the emulated controller persists its correction in
+        self.controller = ControllerEmulator(self.world, data_file=controller_data)
         self.pulser = PulserEmulator(self.world)
         self.can_interface = can_interface
         self.can_channel = can_channel or (

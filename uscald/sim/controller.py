@@ -22,9 +22,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
+import os
 import struct
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -66,9 +69,16 @@ MOTIONS = (MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL)
 
 
 class ControllerEmulator:
-    def __init__(self, world: CellWorld, host: str = "127.0.0.1") -> None:
+    """`data_file`: where PERSIST_CORRECTION saves the correction library's data (the
+    VAL3 application's `libSave` of usCorr: correction, version, persisted version,
+    history), loaded at start as the application's `libLoad` does; None keeps it in
+    memory (a controller that is never restarted)."""
+
+    def __init__(self, world: CellWorld, host: str = "127.0.0.1",
+                 data_file: Path | None = None) -> None:
         self.world = world
         self.host = host
+        self.data_file = data_file
         self.conv = world.robot.convention
         # the travel ranges as the controller holds them (its convention)
         self.joint_min_deg, self.joint_max_deg = self.conv.limits_to_controller(
@@ -77,6 +87,8 @@ class ControllerEmulator:
         self.version = 0
         self.history: dict[int, Array] = {0: np.zeros(6)}
         self.persisted_version = 0
+        if data_file is not None and data_file.exists():
+            self._load(data_file)
         self.tool = np.eye(4)
         self.garbage = 0
         self.moves = 0
@@ -418,10 +430,35 @@ class ControllerEmulator:
     def _persist(self, f: Fields) -> Outcome:
         if int(f[0]) != self.version:
             return Result.VERSION_MISMATCH, self._correction_fields()
-        if self.disk_full:
-            return Result.MOTION_FAILED, self._correction_fields()
+        previous = self.persisted_version
         self.persisted_version = self.version
+        try:
+            if self.disk_full:
+                raise OSError("disk full (fault knob)")
+            if self.data_file is not None:
+                self._save(self.data_file)
+        except OSError as exc:
+            log.warning("PERSIST_CORRECTION: saving failed: %s", exc)
+            self.persisted_version = previous
+            return Result.MOTION_FAILED, self._correction_fields()
         return Result.OK, self._correction_fields()
+
+    def _save(self, path: Path) -> None:
+        """All of the library's data, as libSave writes it (the controller's convention);
+        atomically: a crash while saving leaves the previous file."""
+        data = {"correction": [float(v) for v in self.correction], "version": self.version,
+                "persisted_version": self.persisted_version,
+                "history": {str(k): [float(x) for x in v] for k, v in self.history.items()}}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, path)
+
+    def _load(self, path: Path) -> None:
+        data = json.loads(path.read_text())
+        self.correction = np.array(data["correction"], dtype=float)
+        self.version = int(data["version"])
+        self.persisted_version = int(data["persisted_version"])
+        self.history = {int(k): np.array(v, dtype=float) for k, v in data["history"].items()}
 
     def _set_tool(self, f: Fields) -> Outcome:
         v = np.array(f[:6], dtype=float)
