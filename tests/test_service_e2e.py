@@ -162,17 +162,19 @@ def sim() -> Iterator[dict[str, Any]]:
 
 def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daemon],
                                               sim: dict[str, Any]) -> None:
-    """The second config's kind: the daemon reaches a separate `uscald sim` only through
-    the endpoints in its config."""
+    """config/emulated-external.toml as shipped: the daemon reaches a separate `uscald
+    sim` only through the endpoints in its config (this test's own ports and CAN port
+    given as the environment overrides a cell integrator would use)."""
     c, pu, g = sim["controller"], sim["pulser"], sim["digitizer"]
-    devices = (f'mode = "external"\n[devices.controller]\nhost = "{c["host"]}"\n'
-               f'motion_port = {c["motion_port"]}\nstate_port = {c["state_port"]}\n'
-               f'[devices.pulser]\nurl = "{pu["url"]}"\n[devices.digitizer]\n'
-               f'interface = "{g["interface"]}"\nchannel = "{g["channel"]}"\n'
-               f'port = {g["port"]}\n')
+    assert g["interface"] == "udp_multicast"
     port = free_port()
-    cfg = write_config(tmp_path / "ext.toml", tmp_path / "state", port, devices=devices)
-    d = Daemon(cfg, port)
+    env = {"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path / "state"),
+           "USCALD_DEVICES__CONTROLLER__MOTION_PORT": str(c["motion_port"]),
+           "USCALD_DEVICES__CONTROLLER__STATE_PORT": str(c["state_port"]),
+           "USCALD_DEVICES__PULSER__URL": pu["url"],
+           "USCALD_DEVICES__DIGITIZER__PORT": str(g["port"])}
+    d = Daemon(ROOT / "config" / "emulated-external.toml", port, env=env,
+               log=tmp_path / "serve.log")
     daemons.append(d)
     d.wait_ready()
     last = calibrate_apply_rollback(d.base, full=False)
