@@ -71,9 +71,15 @@ class _Controller:
         self.versions: list[tuple[float, ...]] = [(0.0,) * 6]
         self.skew = skew
         self.verify = verify
+        self.persisted = 0
 
     def _c(self) -> Correction:
-        return Correction(len(self.versions) - 1, 0, 0, self.versions[-1])
+        v = self.versions[-1]
+        return Correction(len(self.versions) - 1, 0, self.persisted, v, v)
+
+    async def persist_correction(self) -> Correction:
+        self.persisted = len(self.versions) - 1
+        return self._c()
 
     async def read_correction(self) -> Correction:
         return self._c()
@@ -136,6 +142,7 @@ async def test_auto_apply_only_within_bounds(tmp_path: Path, robot: RobotModel,
     applied = await runner.apply(run_id, "test", "by hand")  # a person may
     assert applied["version"] == 1
     assert np.allclose(ctl.versions[1], [0.1, -3.0, 0.3, 0.0, 0.1, 0.2])
+    assert ctl.persisted == 1  # saved on the controller once read back
     # the controller moved on: a run measured on top of version 0 is stale now
     await runner.store.update_run(run_id, applied=None)
     with pytest.raises(ConflictError, match="measured on top of version 0"):

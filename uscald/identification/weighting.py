@@ -25,9 +25,13 @@ from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import CalibrationResult, GrossError, Observation
 from uscald.kinematics import RobotModel
 
-# Floors: below these the estimate would say more than the measurement can (an encoder's
-# resolution, a digitizer's timing); they keep a lucky small residual from taking over.
-MIN_ANGLE_SIGMA_DEG = 0.0005
+# Floors: below these the estimate would say more than the measurement can; they keep a
+# lucky small residual from taking over. Angles: the echo search's resolution, its
+# refinement stopping within search.SearchSettings.refine_tolerance_deg (0.004 deg), a
+# uniform error of tolerance / sqrt(12); on a noise-free cell the amplitude's
+# quantisation and the gate's sub-sample ripple leave errors of that size, which are not
+# gross errors. Distances: a digitizer's timing.
+MIN_ANGLE_SIGMA_DEG = 0.004 / np.sqrt(12.0)
 MIN_DISTANCE_SIGMA_MM = 0.001
 
 
