@@ -15,7 +15,8 @@ from uscald.identification.exact import build_model, identify
 from uscald.identification.model import ALL_DH, IdentificationOptions
 from uscald.identification.observations import GrossError, UnobservableError
 from uscald.identification.weighting import identify_weighted
-from uscald.procedure import calibrate
+from uscald.planning import EXTENDED_FINE
+from uscald.procedure import ProcedureSettings, calibrate
 from uscald.sim.twin import (
     MOUNT_ERRORS,
     GeometricTwin,
@@ -45,8 +46,10 @@ def factory_runs(robot, block, mount, cell):  # type: ignore[no-untyped-def]
     runs = []
     for seed in SEEDS:
         tw = GeometricTwin(robot, _truth(robot, block, mount, seed), NOISE, seed)
+        # the extended plan: its fine round chosen with the D-H deltas in the criterion
         obs = calibrate(robot, mount, block, teach_poses(cell), tw,
-                        options=replace(OPTS, gross_error_alpha=0.0)).observations
+                        options=replace(OPTS, gross_error_alpha=0.0),
+                        settings=ProcedureSettings(fine=EXTENDED_FINE)).observations
         runs.append((tw, obs))
     return runs
 

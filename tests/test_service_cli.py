@@ -160,7 +160,15 @@ def test_calibrate_follow_runs_apply_status_rollback(daemon: Daemon) -> None:
     assert r.returncode == EXIT_REFUSED and "version: 99" in one_line_error(r)
 
 
-def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(daemon: Daemon) -> None:
+def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(
+        tmp_path: Path, daemons: list[Daemon]) -> None:
+    # a daemon of its own with the whole fine round: the run outlasts the second trigger's
+    # start-up on a loaded machine, and is cancelled long before its end
+    port = free_port()
+    daemon = Daemon(write_config(tmp_path / "cli.toml", tmp_path / "state", port,
+                                 fine_poses=None), port)
+    daemons.append(daemon)
+    daemon.wait_ready()
     p = subprocess.Popen([sys.executable, "-m", "uscald", "calibrate", "--url", daemon.base],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=_env(USCALD_API_TOKEN=TOKEN))

@@ -25,7 +25,13 @@ import numpy as np
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import with_dh_deltas
 from uscald.identification.observations import CalibrationResult
-from uscald.kinematics import Array, InverseKinematicsError, RobotModel, aim_wrist
+from uscald.kinematics import (
+    Array,
+    InverseKinematicsError,
+    RobotModel,
+    aim_wrist,
+    rotvec_to_matrix,
+)
 
 
 @dataclass(frozen=True)
@@ -59,14 +65,23 @@ def verification_plan(
     if q0 is None:
         raise InverseKinematicsError("verification: the reference pose cannot aim at the face")
     F0 = robot.flange(q0)
-    R = F0[:3, :3]
-    T = np.repeat(F0[None], len(targets), axis=0)
-    T[:, :3, 3] = targets - R @ mount.face_mm
-    q, ok = robot.inverse(T, np.repeat(q0[None], len(targets), axis=0))
-    q_deg = np.degrees(q)
-    if not ok.all() or not robot.within_limits(q_deg).all():
-        raise InverseKinematicsError("verification: some points are out of reach")
-    return VerificationPlan(targets, q_deg)
+    # The beam is symmetric about its axis: where the reference's roll about the beam
+    # takes a wrist joint out of its range over the plane, another roll may not.
+    for roll_deg in ROLLS_DEG:
+        Rr = rotvec_to_matrix(np.radians(roll_deg) * n[None, :])[0]
+        R = Rr @ F0[:3, :3]
+        T = np.repeat(F0[None], len(targets), axis=0)
+        T[:, :3, :3] = R
+        T[:, :3, 3] = targets - R @ mount.face_mm
+        q, ok = robot.inverse(T, np.repeat(q0[None], len(targets), axis=0))
+        q_deg = np.degrees(q)
+        if ok.all() and robot.within_limits(q_deg).all():
+            return VerificationPlan(targets, q_deg)
+    raise InverseKinematicsError("verification: some points are out of reach")
+
+
+# Rolls of the tool about the beam tried for the verification poses, the reference first.
+ROLLS_DEG = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
 
 
 def commanded(robot: RobotModel, plan: VerificationPlan, offsets_deg: Array) -> Array:
