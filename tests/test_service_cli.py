@@ -162,11 +162,11 @@ def test_calibrate_follow_runs_apply_status_rollback(daemon: Daemon) -> None:
 
 def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(
         tmp_path: Path, daemons: list[Daemon]) -> None:
-    # a daemon of its own with the whole fine round: the run outlasts the second trigger's
-    # start-up on a loaded machine, and is cancelled long before its end
+    # a daemon of its own with the longest fine round the config allows: the run outlasts
+    # the second trigger's start-up on a loaded machine, and is cancelled long before its end
     port = free_port()
     daemon = Daemon(write_config(tmp_path / "cli.toml", tmp_path / "state", port,
-                                 fine_poses=None), port)
+                                 fine_poses=200), port)
     daemons.append(daemon)
     daemon.wait_ready()
     p = subprocess.Popen([sys.executable, "-m", "uscald", "calibrate", "--url", daemon.base],
