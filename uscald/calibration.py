@@ -261,7 +261,7 @@ class _Run:
                     f"{math.degrees(math.asin(SINGULAR_COS_J5)):.1f} deg of the wrist "
                     "singularity (J5 = +-90 deg), where the search cannot tilt the beam: "
                     "teach it again with the wrist bent further")
-        self.check_reach()
+        await asyncio.to_thread(self.check_reach)
         corr = await ctl.read_correction()
         self.search = EchoSearch(
             self.robot, self.mount, self.block, ctl, pul, dig,
@@ -314,7 +314,8 @@ class _Run:
         # The fits run off the event loop: the device links (heartbeat, state stream)
         # and a service's requests keep being served meanwhile.
         z = await asyncio.to_thread(self.zero)
-        pred = predict_normal_incidence(self.robot, self.mount, self.block, z, q_deg, face)
+        pred = await asyncio.to_thread(predict_normal_incidence, self.robot, self.mount,
+                                       self.block, z, q_deg, face)
         name = self.block.face_name(face)
         why = None
         if pred is None:
@@ -427,8 +428,8 @@ class _Run:
     async def verify(self, result: CalibrationResult, applied: bool) -> Verification:
         self.phase = Phase.VERIFY
         self.progress("verifying at 20 points 30 mm above the top face", 0.5)
-        plan = verification_plan(self.robot, self.mount, self.block,
-                                 np.array(self.cell.verification_reference_deg))
+        plan = await asyncio.to_thread(verification_plan, self.robot, self.mount, self.block,
+                                       np.array(self.cell.verification_reference_deg))
         n = len(plan.targets_mm)
         if not applied:
             # Predicted: 2 sigma of the tool point's height from the offsets' sigmas.

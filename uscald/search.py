@@ -297,8 +297,15 @@ class EchoSearch:
             covered += w_hi - w_lo - 10.0
         return out
 
-    def _reachable(self, centre: Prediction, zero_deg: Array, tilt: Tilt) -> bool:
-        return bool(self.tilt_targets(centre, zero_deg, np.array([tilt]))[1][0])
+    async def _targets(self, centre: Prediction, zero_deg: Array,
+                       tilts_deg: Array) -> tuple[Array, np.ndarray]:
+        """`tilt_targets` off the event loop: an unreachable target costs the inverse
+        kinematics its whole iteration budget (tens of ms), which would stall the device
+        links and a service's requests."""
+        return await asyncio.to_thread(self.tilt_targets, centre, zero_deg, tilts_deg)
+
+    async def _reachable(self, centre: Prediction, zero_deg: Array, tilt: Tilt) -> bool:
+        return bool((await self._targets(centre, zero_deg, np.array([tilt])))[1][0])
 
     def tilt_targets(self, centre: Prediction, zero_deg: Array, tilts_deg: Array,
                      back_mm: Array | None = None) -> tuple[Array, np.ndarray]:
@@ -388,7 +395,7 @@ class EchoSearch:
             key = _key(tilt)
             if key in measured and measured[key].pulses >= n:
                 return measured[key]
-            q, ok = self.tilt_targets(centre, zero_deg, np.array([tilt]))
+            q, ok = await self._targets(centre, zero_deg, np.array([tilt]))
             if not ok[0]:
                 raise NoEchoError(
                     f"face {name}: no reachable pose for a tilt of ({tilt[0]:.2f}, "
@@ -417,7 +424,7 @@ class EchoSearch:
                     for i in range(12)]
             shots: dict[Tilt, Shot] = {}
             for t in ring:
-                if self._reachable(centre, zero_deg, t):
+                if await self._reachable(centre, zero_deg, t):
                     shots[t] = await at(t, s.refine_pulses)
             if not shots:
                 break
@@ -425,7 +432,7 @@ class EchoSearch:
             c = await self._climb(best, at)
             c, sigma = await self._refine(c, at)
         # Read at the peak.
-        q, ok = self.tilt_targets(centre, zero_deg, np.array([c]))
+        q, ok = await self._targets(centre, zero_deg, np.array([c]))
         if not ok[0]:
             raise NoEchoError(f"face {name}: the peak lies outside the joint range")
         reading = await self.move(q[0])
@@ -472,7 +479,7 @@ class EchoSearch:
         await self.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
         backs: list[float] = []
         for back in self.standoffs(centre):
-            at_pose = self.standoff(centre, zero_deg, back)
+            at_pose = await asyncio.to_thread(self.standoff, centre, zero_deg, back)
             if at_pose is None:
                 tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
                 continue
@@ -501,7 +508,7 @@ class EchoSearch:
                     if hit is None:
                         continue
                     j, L = hit
-                    pose = self.standoff(centre, zero_deg, float(bk[j]))
+                    pose = await asyncio.to_thread(self.standoff, centre, zero_deg, float(bk[j]))
                     if pose is not None:
                         return pose, pts[idx[j]], L
             return None
