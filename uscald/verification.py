@@ -26,6 +26,7 @@ from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import with_dh_deltas
 from uscald.identification.observations import CalibrationResult
 from uscald.kinematics import (
+    CONTROLLER_CORRECTION_LIMIT_DEG,
     Array,
     InverseKinematicsError,
     RobotModel,
@@ -66,17 +67,21 @@ def verification_plan(
         raise InverseKinematicsError("verification: the reference pose cannot aim at the face")
     F0 = robot.flange(q0)
     # The beam is symmetric about its axis: where the reference's roll about the beam
-    # takes a wrist joint out of its range over the plane, another roll may not.
-    for roll_deg in ROLLS_DEG:
-        Rr = rotvec_to_matrix(np.radians(roll_deg) * n[None, :])[0]
-        R = Rr @ F0[:3, :3]
-        T = np.repeat(F0[None], len(targets), axis=0)
-        T[:, :3, :3] = R
-        T[:, :3, 3] = targets - R @ mount.face_mm
-        q, ok = robot.inverse(T, np.repeat(q0[None], len(targets), axis=0))
-        q_deg = np.degrees(q)
-        if ok.all() and robot.within_limits(q_deg).all():
-            return VerificationPlan(targets, q_deg)
+    # takes a wrist joint out of its range over the plane, another roll may not. Rolls
+    # whose poses keep a margin from the ranges (the correction limit: the poses are
+    # commanded less the offsets) first, then any within the ranges.
+    lo, hi = np.asarray(robot.joint_min_deg), np.asarray(robot.joint_max_deg)
+    for margin in (CONTROLLER_CORRECTION_LIMIT_DEG, 0.0):
+        for roll_deg in ROLLS_DEG:
+            Rr = rotvec_to_matrix(np.radians(roll_deg) * n[None, :])[0]
+            R = Rr @ F0[:3, :3]
+            T = np.repeat(F0[None], len(targets), axis=0)
+            T[:, :3, :3] = R
+            T[:, :3, 3] = targets - R @ mount.face_mm
+            q, ok = robot.inverse(T, np.repeat(q0[None], len(targets), axis=0))
+            q_deg = np.degrees(q)
+            if ok.all() and np.all((q_deg >= lo + margin) & (q_deg <= hi - margin)):
+                return VerificationPlan(targets, q_deg)
     raise InverseKinematicsError("verification: some points are out of reach")
 
 
