@@ -3,6 +3,7 @@ daemon started with a known token, waited for, stopped; a run's server-sent even
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -10,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -108,3 +110,17 @@ def artifacts_dir() -> Path:
     d = Path(os.environ.get("USCALD_TEST_ARTIFACTS") or ROOT / "test-artifacts")
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+@contextlib.contextmanager
+def running_daemon(tmp: Path, fine_poses: int | None) -> Iterator[Daemon]:
+    """A `uscald serve` on the embedded cell in `tmp`, ready, stopped afterwards (for a
+    module's fixture: one daemon shared by its tests)."""
+    port = free_port()
+    d = Daemon(write_config(tmp / "serve.toml", tmp / "state", port, fine_poses=fine_poses),
+               port)
+    try:
+        d.wait_ready()
+        yield d
+    finally:
+        d.stop()

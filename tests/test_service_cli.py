@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import httpx
 import pytest
-from service_daemon import API, AUTH, TOKEN, Daemon, free_port, write_config
+from service_daemon import API, AUTH, TOKEN, Daemon, free_port, running_daemon, write_config
 
 from uscald.cli import (
     EXIT_CONFLICT,
@@ -37,14 +37,8 @@ from uscald.cli import (
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    tmp = tmp_path_factory.mktemp("cli")
-    port = free_port()
-    d = Daemon(write_config(tmp / "cli.toml", tmp / "state", port, fine_poses=6), port)
-    try:
-        d.wait_ready()
+    with running_daemon(tmp_path_factory.mktemp("cli"), fine_poses=6) as d:
         yield d
-    finally:
-        d.stop()
 
 
 def _env(**extra: str) -> dict[str, str]:

@@ -21,7 +21,7 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
     status_code_conformance,
 )
-from service_daemon import API, AUTH, Daemon, free_port, write_config
+from service_daemon import API, AUTH, Daemon, running_daemon
 
 # ~10 operations x up to this many examples each: a few hundred requests, < 60 s here
 EXAMPLES = 60
@@ -30,15 +30,9 @@ OPEN = {f"{API}/health"}
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    tmp = tmp_path_factory.mktemp("schemathesis")
-    port = free_port()
     # runs as short as the procedure allows: a generated trigger starts a real one
-    d = Daemon(write_config(tmp / "s.toml", tmp / "state", port, fine_poses=3), port)
-    try:
-        d.wait_ready()
+    with running_daemon(tmp_path_factory.mktemp("schemathesis"), fine_poses=3) as d:
         yield d
-    finally:
-        d.stop()
 
 
 @pytest.fixture(scope="module")
