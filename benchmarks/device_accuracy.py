@@ -12,28 +12,65 @@ encoder resolution, the echo's noise); the run never sees it. Scored against it:
   reference pose before and after (Table 3's magnitudes beside ours);
 - 20 seeded offset sets drawn in +-5 deg.
 
-Truth and fit share the robot's D-H model (the emulated arm is the nominal one): the
-figures are those of the zero alone; model errors in the truth are issue 8's work.
+The truth is not the model the run fits: by default the emulated arm has its own D-H
+table (`--model-errors factory`: d, a within +-0.1 mm, alpha, theta within +-0.005 deg per
+link; `worn`: +-0.3 mm, +-0.02 deg; `none`: the nominal arm), the block is levelled
+within the cell's 0.05 deg and the out-of-plane squint and the block's yaw are drawn
+within the cell's stated tolerances. The run fits what the cell config asks for (the
+extended identification); errors are scored against the offsets a calibration with the
+nominal model should find (the offset plus the link's theta error).
 
-The `1st-ord` column is the paper's first-order idea on the same observations: one
-linear step of the measurement model about the nominal zero
-(identification.first_order.taylor_step_offsets), its largest joint error.
+Beside the run's result, on the same observations: `off-only`, the offsets-only fit
+(the offsets with the mount's and the block's unknowns, sigmas estimated alike), and
+`1st-ord`, the paper's first-order idea: one linear step of the measurement model about
+the nominal zero (identification.first_order.taylor_step_offsets); each its largest
+joint error. `after` is the deviation at the 20 verification poses against the block
+(the paper's figure), `abs` the same in the base frame.
 
 Usage: python benchmarks/device_accuracy.py [--seeds N] [--no-paper] [--noise realistic|none]
+       [--model-errors none|factory|worn]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 from paper_protocol import paper_table  # one reader of the paper's tables
 
+from uscald.calibration import CalibrationFailedError, identification_options
 from uscald.config import load_cell, load_robot
 from uscald.demo import DemoRequest, run_demo
+from uscald.identification.observations import IdentificationError
+from uscald.identification.weighting import identify_weighted
 from uscald.sim.paper import PAPER_OFFSETS_DEG
+
+
+def offsets_only(out: dict[str, Any]) -> dict[str, Any]:
+    """The offsets-only fit on the run's own observations, scored like the run."""
+    cell, robot = load_cell(), load_robot()
+    opts = replace(identification_options(cell), extended=False)
+    try:
+        res, _ = identify_weighted(robot, cell.transducer.to_mount(), cell.block.to_block(),
+                                   out["_observations"], opts)
+    except IdentificationError as exc:
+        return {"refused": str(exc)}
+    err = res.offsets_deg - np.array(out["true_offsets_deg"])
+    return {"offset_error_deg": err, "offset_sigma_deg": res.offset_sigma_deg}
+
+
+def run(req: DemoRequest, failures: list[str]) -> dict[str, Any] | None:
+    try:
+        out = run_demo(req)
+    except CalibrationFailedError as exc:
+        failures.append(f"seed {req.seed}: {exc}")
+        print(f"{req.seed:>7} FAILED: {exc}", flush=True)
+        return None
+    out["offsets_only"] = offsets_only(out)
+    return out
 
 
 def tool_deviation(out: dict[str, Any], offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -59,23 +96,33 @@ def line(tag: str, out: dict[str, Any]) -> str:
     s = np.array(out["offset_sigma_deg"])
     mv = out["measured_verification"]
     v = out["verification"]
+    oo = out["offsets_only"]
+    oo_txt = ("refused" if "refused" in oo
+              else f"{np.abs(oo['offset_error_deg']).max():8.4f}")
     return (f"{tag:>7} {e.max():9.5f} {s.max():8.5f} {int(np.sum(e <= 2 * s)):3d}/6 "
-            f"{v['before_max_mm']:8.2f} {v['after_max_mm']:8.4f} "
+            f"{v['before_max_mm']:8.2f} {v['after_max_mm']:8.4f} {v['after_max_abs_mm']:7.4f} "
             f"{mv['max_abs_height_error_mm']:8.4f} {out['n_observations']:4d} "
             f"{out['moves']:5d} {out['moves_per_observation']['median']:5.1f} "
             f"{out['moves_per_observation']['median_refine_only']:5.1f} "
             f"{out['search_error_deg']['max']:7.4f} {out['robot_time_s']:7.1f} "
-            f"{out['wall_time_s']:6.1f} {out['first_order']['max_abs_error_deg']:8.4f}")
+            f"{out['wall_time_s']:6.1f} {oo_txt:>8} "
+            f"{out['first_order']['max_abs_error_deg']:8.4f}")
 
 
 HEAD = (f"{'run':>7} {'max|err|':>9} {'max sig':>8} {'2sig':>5} {'before':>8} {'after':>8} "
-        f"{'height':>8} {'obs':>4} {'moves':>5} {'med':>5} {'medR':>5} {'inc max':>7} "
-        f"{'robot s':>7} {'wall s':>6} {'1st-ord':>8}\n"
-        f"{'':>7} {'deg':>9} {'deg':>8} {'':>5} {'mm':>8} {'mm':>8} {'mm':>8} {'':>4} "
-        f"{'':>5} {'/obs':>5} {'/obs':>5} {'deg':>7} {'':>7} {'':>6} {'deg':>8}")
+        f"{'abs':>7} {'height':>8} {'obs':>4} {'moves':>5} {'med':>5} {'medR':>5} "
+        f"{'inc max':>7} {'robot s':>7} {'wall s':>6} {'off-only':>8} {'1st-ord':>8}\n"
+        f"{'':>7} {'deg':>9} {'deg':>8} {'':>5} {'mm':>8} {'mm':>8} {'mm':>7} {'mm':>8} "
+        f"{'':>4} {'':>5} {'/obs':>5} {'/obs':>5} {'deg':>7} {'':>7} {'':>6} {'deg':>8} "
+        f"{'deg':>8}")
 
 
-def summary(name: str, runs: list[dict[str, Any]]) -> None:
+def summary(name: str, runs: list[dict[str, Any]], failures: list[str]) -> None:
+    print(f"\n{name}: {len(runs)} runs succeeded, {len(failures)} failed")
+    for f in failures:
+        print(f"  failed: {f}")
+    if not runs:
+        return
     err = np.array([r["offset_error_deg"] for r in runs])
     sig = np.array([r["offset_sigma_deg"] for r in runs])
     after = np.array([r["verification"]["after_max_mm"] for r in runs])
@@ -88,13 +135,29 @@ def summary(name: str, runs: list[dict[str, Any]]) -> None:
     budget = np.array([[r["budget"][k] for k in ("travel_s", "search_s", "settle_s", "pulse_s")]
                        for r in runs])
     within = float(np.mean(np.abs(err) <= 2 * sig))
-    print(f"\n{name}: {len(runs)} runs")
-    print(f"  max joint error              {np.abs(err).max():.5f} deg   (requirement <= 0.01)")
+    vf = np.array([next(k["value"] for k in r["checks"] if k["name"] == "variance factor")
+                   for r in runs])
+    print(f"  max joint error              {np.abs(err).max():.5f} deg   (requirement <= 0.01, "
+          "aim 0.005)")
+    oo = [r["offsets_only"] for r in runs]
+    oo_err = np.array([o["offset_error_deg"] for o in oo if "refused" not in o])
+    oo_sig = np.array([o["offset_sigma_deg"] for o in oo if "refused" not in o])
+    if len(oo_err):
+        print(f"  offsets-only fit beside it   max {np.abs(oo_err).max():.4f} deg, "
+              f"{100 * np.mean(np.abs(oo_err) <= 2 * oo_sig):.1f} % within 2 sigma, refused "
+              f"{len(oo) - len(oo_err)} of {len(oo)} (same observations)")
+    else:
+        print(f"  offsets-only fit beside it   refused in all {len(oo)} runs")
     fo = np.array([r["first_order"]["offset_error_deg"] for r in runs])
     print(f"  first-order step beside it   max {np.abs(fo).max():.4f} deg, median of runs "
           f"{np.median(np.abs(fo).max(axis=1)):.4f} deg (the paper's Taylor step, same data)")
-    print(f"  max deviation, 20 poses      {after.max():.4f} mm    (requirement <= 0.1; "
-          "3-D, real tool point, from the truth)")
+    abs_mm = np.array([r["verification"]["after_max_abs_mm"] for r in runs])
+    print(f"  max deviation, 20 poses      {after.max():.4f} mm against the block "
+          f"(requirement <= 0.1; 3-D, real tool point, from the truth); {abs_mm.max():.4f} mm "
+          "in the base frame")
+    print(f"  variance factor test         passed in {len(runs)} of {len(runs) + len(failures)} "
+          f"(the chi-square test of every identification; factor median {np.median(vf):.2f}, "
+          f"max {vf.max():.2f})")
     print(f"  max measured height error    {height.max():.4f} mm    (through the devices)")
     print(f"  errors within 2 sigma        {100 * within:.1f} % of {err.size} "
           "(requirement >= 90 %)")
@@ -119,7 +182,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--no-paper", action="store_true")
     ap.add_argument("--noise", default="realistic", choices=("realistic", "none"))
+    ap.add_argument("--model-errors", default=None, choices=("none", "factory", "worn"),
+                    help="the emulated arm's D-H errors (default: factory)")
     args = ap.parse_args()
+    truth = args.model_errors or ("factory" if args.noise == "realistic" else "none")
+    print(f"truth: {truth} D-H errors, block levelled within the cell's tolerance, squint and "
+          f"yaw within the cell's tolerances; fit: {load_cell().identification.model}")
     t0 = time.perf_counter()
     if not args.no_paper:
         t2 = paper_table("paper_table2_joint_space.csv")
@@ -130,10 +198,13 @@ def main() -> None:
               "puts the old teach poses 13-17 deg off\nnormal and the transducer inside the "
               "block)\n" + HEAD)
         paper_runs = []
+        paper_failed: list[str] = []
         rows = []
         for i, a in enumerate(PAPER_OFFSETS_DEG):
-            out = run_demo(DemoRequest(offsets_deg=(float(a),) * 6, seed=100 + i,
-                                       noise=args.noise, reteach=True))
+            out = run(DemoRequest(offsets_deg=(float(a),) * 6, seed=100 + i, noise=args.noise,
+                                  reteach=True, model_errors=args.model_errors), paper_failed)
+            if out is None:
+                continue
             paper_runs.append(out)
             print(line(f"{a:+.0f} deg", out), flush=True)
             rows.append((a, out))
@@ -151,14 +222,18 @@ def main() -> None:
                   + " ".join(f"{v:7.2f}" for v in b) + " || after "
                   + " ".join(f"{v:5.2f}" for v in p[3:]) + " | "
                   + " ".join(f"{v:7.4f}" for v in af))
-        summary("paper groups", paper_runs)
+        summary("paper groups", paper_runs, paper_failed)
     print(f"\n{args.seeds} seeded offset sets in +-5 deg, noise {args.noise}\n" + HEAD)
     runs = []
+    failed: list[str] = []
     for seed in range(args.seeds):
-        out = run_demo(DemoRequest(seed=seed, noise=args.noise))
+        out = run(DemoRequest(seed=seed, noise=args.noise, model_errors=args.model_errors),
+                  failed)
+        if out is None:
+            continue
         runs.append(out)
         print(line(str(seed), out), flush=True)
-    summary("seeded sets", runs)
+    summary("seeded sets", runs, failed)
     print(f"\n(benchmark wall time {time.perf_counter() - t0:.0f} s)")
 
 

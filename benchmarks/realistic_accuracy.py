@@ -1,7 +1,9 @@
 """Accuracy under the `realistic` noise profile: 20 seeded cells, offsets drawn in +-5 deg.
 
 Each seed draws a cell (joint offsets, block position, beam squint, face position,
-thermometer error) and runs the whole `uscald demo` procedure on it. Printed: the exact
+thermometer error) on the nominal arm (`--model-errors none`: the zero alone;
+benchmarks/device_accuracy.py has the default truth, with D-H errors) and runs the whole
+`uscald demo` procedure on it. Printed: the exact
 method's largest joint error, the largest deviation at the 20 verification poses, the
 share of errors within 2 sigma; and the paper's first-order method on the same seeds.
 
@@ -25,7 +27,8 @@ def main() -> None:
     print(f"{'seed':>4} {'max|err| deg':>12} {'max sigma':>10} {'before mm':>10} "
           f"{'after mm':>9} {'obs':>4} | {'first-order max|err|':>20} {'after mm':>9}")
     for seed in range(args.seeds):
-        ex = run_demo(DemoRequest(seed=seed, noise="realistic", method="exact"))
+        ex = run_demo(DemoRequest(seed=seed, noise="realistic", method="exact",
+                                  model_errors="none"))
         fo = run_demo(DemoRequest(seed=seed, noise="realistic", method="first-order"))
         e = np.array(ex["offset_error_deg"])
         errs.append(e)

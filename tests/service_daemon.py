@@ -29,7 +29,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 8,
+def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 20,
                  devices: str = 'mode = "embedded"\n') -> Path:
     fine = "" if fine_poses is None else f"[calibration]\nfine_poses = {fine_poses}\n"
     path.write_text(f'[server]\nhost = "127.0.0.1"\nport = {port}\n[state]\n'

@@ -32,10 +32,9 @@ from uscald.calibration import (
     open_devices,
     run_calibration,
 )
-from uscald.config import CellConfig
+from uscald.config import CellConfig, load_cell
 from uscald.geometry import CalibrationBlock
 from uscald.kinematics import RobotModel
-from uscald.procedure import FINE
 from uscald.sim.cell import EmulatedCell
 
 
@@ -73,13 +72,16 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
     taken: list[MeasuredObservation] = []
     events: list[ProgressEvent] = []
     async with emulated(robot, cell, 11) as (emu, devices):
-        # The run gets the three clients and the nominal config: nothing else.
-        run = await run_calibration(robot, cell, devices, RunOptions(seed=11),
+        # The run gets the three clients and the nominal config: nothing else. The
+        # emulated arm has its own D-H table (factory errors), the block is levelled
+        # within 0.05 deg: the cell config's extended identification, by default.
+        assert emu.world.truth.robot is not None
+        run = await run_calibration(robot, cell, devices, RunOptions.for_cell(cell, seed=11),
                                     sink=taken.append, progress=events.append)
-        truth = emu.world.truth.offsets_deg
-        err = run.result.offsets_deg - truth
-        assert np.max(np.abs(err)) < 0.01
-        assert np.all(np.abs(err) < 3 * run.result.offset_sigma_deg + 0.002)
+        assert run.result.identifiable  # the extended fit's identifiable set
+        err = run.result.offsets_deg - emu.world.truth.true_offsets_deg(robot)
+        assert np.max(np.abs(err)) < 0.005
+        assert np.all(np.abs(err) < 3 * run.result.offset_sigma_deg)
         # Sunk one by one as taken, in order; every observation of the result among them.
         assert [m.index for m in taken] == list(range(len(run.peaks)))
         assert len(taken) == run.result.n_observations
@@ -101,11 +103,15 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
 
 async def test_a_dry_run_writes_nothing_and_predicts_the_verification(robot, cell) -> None:  # type: ignore[no-untyped-def]
     async with emulated(robot, cell, 12) as (emu, devices):
-        run = await run_calibration(robot, cell, devices, RunOptions(seed=12, dry_run=True))
+        run = await run_calibration(robot, cell, devices,
+                                    RunOptions.for_cell(cell, seed=12, dry_run=True))
         assert run.correction_written is None
         assert_left_safe(emu)
         assert run.verification is not None and not run.verification.measured
-        assert run.verification.max_abs_height_error_mm < 0.05
+        # 2 sigma of the height from the offsets' sigmas alone (their correlations with
+        # the D-H deltas left out: conservative), within the cell's limit
+        assert run.verification.passed
+        assert run.verification.max_abs_height_error_mm < cell.checks.max_verification_height_mm
 
 
 def _failing(robot: RobotModel, cell: CellConfig, seed: int, phase: Phase, words: str,
@@ -136,7 +142,7 @@ SEEDS = range(3)
 
 def SHORT(seed: int) -> RunOptions:  # noqa: N802
     """A run with a short fine round: the failures, not the accuracy, are under test."""
-    return RunOptions(seed=seed, fine=dataclasses.replace(FINE, n_poses=6))
+    return RunOptions.for_cell(load_cell(), seed=seed, fine_poses=6)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

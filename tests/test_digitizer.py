@@ -86,7 +86,7 @@ async def test_burst_measures_the_water_path(rig) -> None:  # type: ignore[no-un
     assert {r.status for r in burst.results} == {GateStatus.ECHO}
     counters = [r.pulse_counter for r in burst.results]
     assert counters == list(range(counters[0], counters[0] + 64))
-    geo = echo_geometry(world.robot, world.truth.mount, world.truth.block,
+    geo = echo_geometry(world.truth_robot, world.truth.mount, world.truth.block,
                         world.true_joints_rad())
     assert geo is not None
     tof_s = np.array([r.time_of_flight_ns for r in burst.results]) * 1e-9

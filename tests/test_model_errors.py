@@ -204,3 +204,48 @@ def test_the_cell_states_its_tolerances(tmp_path) -> None:  # type: ignore[no-un
     bad.write_text(text)
     with pytest.raises(ConfigError, match="yaw_tol_deg"):
         load_cell(str(bad))
+
+
+def test_the_emulated_cell_differs_from_the_model_by_default(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """What `uscald demo`, `uscald sim` and the embedded daemon run: with realistic noise
+    the arm has factory D-H errors, the block is levelled within the cell's tolerance and
+    the squint and yaw no measurement sees are within the cell's stated tolerances; the
+    nominal arm only when asked for (or without noise)."""
+    from uscald.sim.world import CellWorld
+
+    lev, yaw = cell.block.levelling_tol_deg, cell.block.yaw_tol_deg
+    sq = cell.transducer.squint_out_of_plane_tol_deg
+    assert lev > 0 and yaw > 0 and sq > 0
+    tilts, yaws, squints = [], [], []
+    for seed in range(12):
+        t = CellWorld.build(robot, cell, seed).truth
+        assert t.robot is not None  # its own D-H table
+        d = [a.d_mm - b.d_mm for a, b in zip(t.robot.links, robot.links, strict=True)]
+        assert 0 < np.max(np.abs(d)) <= 0.1
+        tilt = np.degrees(t.block.tilt_rad)
+        tilts.append(np.abs(tilt[:2]).max())
+        yaws.append(abs(tilt[2]))
+        squints.append(abs(t.squint_deg[1]))
+    assert 0 < max(tilts) <= lev and max(tilts) > lev / 2
+    assert 0 < max(yaws) <= yaw and 0 < max(squints) <= sq
+    assert CellWorld.build(robot, cell, 0, model="none").truth.robot is None
+    ideal = CellWorld.build(robot, cell, 0, noise="none").truth
+    assert ideal.robot is None and not np.any(ideal.block.tilt_rad)
+
+
+def test_a_run_fits_what_the_cell_config_asks_for(cell) -> None:  # type: ignore[no-untyped-def]
+    from uscald.calibration import EXTENDED_FINE_POSES, RunOptions, identification_options
+    from uscald.procedure import FINE
+
+    o = identification_options(cell)
+    assert o.extended and o.estimate_block_tilt == ("x", "y")
+    assert o.squint_out_of_plane_tol_deg == cell.transducer.squint_out_of_plane_tol_deg
+    assert o.block_yaw_tol_deg == cell.block.yaw_tol_deg
+    run = RunOptions.for_cell(cell, seed=3)
+    assert run.fine.extended and run.fine.n_poses == EXTENDED_FINE_POSES and run.seed == 3
+    assert not run.steering.extended and run.steering.gross_error_alpha == 0.0
+    assert RunOptions.for_cell(cell, fine_poses=7).fine.n_poses == 7
+    plain = cell.model_copy(update={"identification": cell.identification.model_copy(
+        update={"model": "offsets"})})
+    assert not identification_options(plain).extended
+    assert RunOptions.for_cell(plain).fine == FINE

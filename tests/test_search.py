@@ -63,7 +63,7 @@ def true_tilt_deg(emu: EmulatedCell, face: int) -> float:
 
 def true_incidence_deg(emu: EmulatedCell) -> tuple[int, float]:
     w = emu.world
-    g = echo_geometry(w.robot, w.truth.mount, w.truth.block, w.true_joints_rad())
+    g = echo_geometry(w.truth_robot, w.truth.mount, w.truth.block, w.true_joints_rad())
     assert g is not None
     return g.face, math.degrees(g.incidence_rad)
 
@@ -106,7 +106,7 @@ async def test_first_acquisition_from_up_to_10_deg_off_normal(robot, cell, seed:
         if off > 0.7:
             assert peak.acquired
         w = emu.world
-        g = echo_geometry(w.robot, w.truth.mount, w.truth.block, w.true_joints_rad())
+        g = echo_geometry(w.truth_robot, w.truth.mount, w.truth.block, w.true_joints_rad())
         assert g is not None
         assert abs(peak.water_path_mm - g.water_path_mm) < 0.01 + 0.05 * abs(
             w.truth.thermometer_error_k)  # the thermometer's error scales the path

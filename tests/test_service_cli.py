@@ -37,7 +37,7 @@ from uscald.cli import (
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    with running_daemon(tmp_path_factory.mktemp("cli"), fine_poses=6) as d:
+    with running_daemon(tmp_path_factory.mktemp("cli"), fine_poses=20) as d:
         yield d
 
 

@@ -372,7 +372,8 @@ def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) 
     port = free_port()
     cfg = write_config(tmp_path / "auto.toml", tmp_path / "state", port)
     with cfg.open("a") as fh:
-        fh.write("[apply]\nauto_max_offset_deg = 6.0\n")
+        # the bounds, not the precision of a short run, under test
+        fh.write("[apply]\nauto_max_offset_deg = 6.0\nauto_max_sigma_deg = 0.02\n")
     d = Daemon(cfg, port)
     daemons.append(d)
     d.wait_ready()

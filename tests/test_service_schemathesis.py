@@ -31,7 +31,7 @@ OPEN = {f"{API}/health"}
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     # runs as short as the procedure allows: a generated trigger starts a real one
-    with running_daemon(tmp_path_factory.mktemp("schemathesis"), fine_poses=3) as d:
+    with running_daemon(tmp_path_factory.mktemp("schemathesis"), fine_poses=20) as d:
         yield d
 
 

@@ -54,7 +54,7 @@ from uscald.devices.digitizer import Digitizer
 from uscald.devices.pulser import PulserReceiver
 from uscald.errors import DeviceError, NoEchoError, UscaldError
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.exact import identify
+from uscald.identification.exact import identify, predicted_height_sigma_mm
 from uscald.identification.first_order import taylor_step_offsets
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import (
@@ -71,10 +71,15 @@ from uscald.identification.sequential import (
 )
 from uscald.identification.weighting import identify_weighted
 from uscald.kinematics import Array, JointLimitError, RobotModel
-from uscald.planning import SINGULAR_COS_J5, PlanSettings, plan_poses
+from uscald.planning import EXTENDED_FINE, SINGULAR_COS_J5, PlanSettings, plan_poses
 from uscald.procedure import COARSE, FINE
 from uscald.search import Budget, EchoPeak, EchoSearch, SearchSettings
-from uscald.verification import top_face, verification_plan
+from uscald.verification import (
+    calibrated_robot,
+    estimated_block,
+    top_face,
+    verification_plan,
+)
 
 log = logging.getLogger("uscald.calibration")
 
@@ -108,6 +113,27 @@ class CellDevices:
     digitizer: Digitizer
 
 
+# The extended fine round through the devices. With factory D-H errors in the truth, 45
+# poses leave the block-frame deviation at the verification points up to 0.12 mm (the
+# length scale and the parallel joints' d are pinned by the D-H lengths fixed at nominal,
+# and fewer poses keep fewer of them); 66 bring it to ~0.04 mm for ~50 s more robot time.
+EXTENDED_FINE_POSES = 66
+
+
+def identification_options(cell: CellConfig) -> IdentificationOptions:
+    """The identification the cell config asks for (`[identification] model`), told the
+    tolerances the cell states for what it cannot see (the squint out of plane, the
+    block's yaw) and, when the block is levelled only within a tolerance, estimating the
+    levelling."""
+    return IdentificationOptions(
+        extended=cell.identification.model == "extended",
+        estimate_block_tilt=("x", "y") if cell.block.levelling_tol_deg > 0 else (),
+        squint_out_of_plane_tol_deg=cell.transducer.squint_out_of_plane_tol_deg,
+        block_yaw_tol_deg=cell.block.yaw_tol_deg,
+        offset_prior_deg=cell.checks.max_zero_error_deg,
+    )
+
+
 @dataclass(frozen=True)
 class RunOptions:
     dry_run: bool = False  # write no correction; the verification is predicted
@@ -117,6 +143,31 @@ class RunOptions:
     fine: PlanSettings = FINE
     identification: IdentificationOptions = field(default_factory=IdentificationOptions)
     verification_pulses: int = 16
+
+    @classmethod
+    def for_cell(cls, cell: CellConfig, *, fine_poses: int | None = None,
+                 **kw: Any) -> RunOptions:
+        """The options the cell config asks for: its identification (extended or
+        offsets only) and that identification's fine plan, `fine_poses` poses if given.
+
+        The extended plan (planning.EXTENDED_FINE: its spread, the full roll, the D-H
+        deltas in the information) with EXTENDED_FINE_POSES poses: the echo-peak search
+        finds normal incidence to ~0.002 deg, five times better than the twin's ideal
+        search draws (0.01 deg, for which EXTENDED_FINE takes 90), and each pose costs
+        ~3.5 s of robot time (benchmarks/device_accuracy.py; docs/method.md, section 11)."""
+        ident = identification_options(cell)
+        fine = (replace(EXTENDED_FINE, n_poses=EXTENDED_FINE_POSES) if ident.extended
+                else FINE)
+        if fine_poses is not None:
+            fine = replace(fine, n_poses=fine_poses)
+        return cls(identification=ident, fine=fine, **kw)
+
+    @property
+    def steering(self) -> IdentificationOptions:
+        """The fits that only steer the run (the provisional zero, the coarse fit): the
+        offsets with the mount's and the block's unknowns, no chi-square test (the final
+        identification runs them all)."""
+        return replace(self.identification, extended=False, gross_error_alpha=0.0)
 
 
 @dataclass(frozen=True)
@@ -275,7 +326,7 @@ class _Run:
     def check_reach(self) -> None:
         """Before any motion: from each taught pose, the configured face must be where the
         beam can find it, allowing for the worst zero error (3 sigma of the prediction)."""
-        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.identification,
+        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.steering,
                              self.prior)
         m = self.mount
         for t in self.cell.teach:
@@ -304,7 +355,7 @@ class _Run:
 
     def zero(self) -> ProvisionalZero:
         return provisional_zero(self.robot, self.mount, self.block, self.observations(),
-                                self.opt.identification, self.prior)
+                                self.opt.steering, self.prior)
 
     async def measure(self, q_deg: Array, face: int, *, required: bool,
                       taught: bool = False) -> EchoPeak | None:
@@ -346,7 +397,7 @@ class _Run:
     def teach_order(self) -> list[TeachPose]:
         """The taught poses, the one the zero's uncertainty moves least first: its search
         has the smallest cone, and what it finds narrows the others'."""
-        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.identification,
+        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.steering,
                              self.prior)
 
         def spread(t: TeachPose) -> float:
@@ -373,7 +424,7 @@ class _Run:
         self.phase = phase
         plan = await asyncio.to_thread(
             plan_poses, self.robot, self.mount, self.block, taught, settings,
-            self.opt.identification, measured=measured, prior_offsets_deg=prior_deg)
+            self.opt.steering, measured=measured, prior_offsets_deg=prior_deg)
         for i, pose in enumerate(plan.poses):
             self.progress(f"{phase.value}: pose {i + 1} of {len(plan.poses)}")
             await self.measure(pose.joints_deg, pose.face, required=False)
@@ -428,25 +479,30 @@ class _Run:
     async def verify(self, result: CalibrationResult, applied: bool) -> Verification:
         self.phase = Phase.VERIFY
         self.progress("verifying at 20 points 30 mm above the top face", 0.5)
-        plan = await asyncio.to_thread(verification_plan, self.robot, self.mount, self.block,
+        # The poses as a cell that sends joints computes them: the calibrated model's
+        # inverse kinematics (the D-H deltas an extended fit estimated), the points above
+        # the block as it was estimated (its faces and levelling).
+        arm = calibrated_robot(self.robot, result)
+        est = estimated_block(self.block, result)
+        plan = await asyncio.to_thread(verification_plan, arm, self.mount, est,
                                        np.array(self.cell.verification_reference_deg))
         n = len(plan.targets_mm)
         if not applied:
-            # Predicted: 2 sigma of the tool point's height from the offsets' sigmas.
-            J = self.robot.jacobian(np.radians(plan.joints_deg), self.mount.face_mm)
-            k = top_face(self.block)
-            nk = self.block.face_normals[k]
-            dh = np.einsum("i,nij->nj", nk, J[:, :3, :])
-            sig = np.sqrt(np.sum((dh * np.radians(result.offset_sigma_deg)) ** 2, axis=1))
+            # Predicted: 2 sigma of the tool point's height above the top face, from the
+            # fit's whole covariance, at the readings the poses will have once the
+            # correction is written (true = reading + offset).
+            sig = await asyncio.to_thread(
+                predicted_height_sigma_mm, self.robot, self.mount, self.block,
+                self.observations(), self.weights, result,
+                plan.joints_deg - result.offsets_deg, top_face(self.block))
             h = 2.0 * sig
             m = float(np.max(h))
             return Verification(False, n, h, np.ones(n), m,
                                 m <= self.cell.checks.max_verification_height_mm)
         assert self.search is not None
-        k = top_face(self.block)
-        nk = self.block.face_normals[k]
+        k = top_face(est)
+        nk, ck = est.face_normals[k], float(est.face_offsets_mm[k])
         values = {p.name: p.value for p in result.parameters}
-        ck = values.get(f"face_{k}_offset", float(self.block.face_offsets_mm[k]))
         scale = values.get("sound_speed_scale", 1.0)
         heights = np.empty(n)
         ratios = np.empty(n)
@@ -479,8 +535,9 @@ async def run_calibration(
 ) -> CalibrationRun:
     """A whole calibration through the devices. Raises CalibrationFailedError (with the phase
     and the reason) on any failure, after stopping the arm; re-raises cancellation after
-    stopping the arm. No correction is written unless validation passed."""
-    opt = options or RunOptions()
+    stopping the arm. No correction is written unless validation passed. Without
+    `options`, those the cell config asks for (RunOptions.for_cell)."""
+    opt = options or RunOptions.for_cell(cell)
     run = _Run(robot, cell, devices, opt, sink, progress)
     written: Correction | None = None
     try:
@@ -493,7 +550,7 @@ async def run_calibration(
         try:
             coarse = (await asyncio.to_thread(
                 identify, robot, run.mount, run.block, [*taught, *coarse_obs],
-                opt.identification)).offsets_deg
+                opt.steering)).offsets_deg
         except IdentificationError:
             coarse = (await asyncio.to_thread(run.zero)).offsets_deg
         await run.round(Phase.FINE, replace(opt.fine, seed=opt.seed + 1), taught, coarse_obs,

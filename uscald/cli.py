@@ -159,6 +159,9 @@ def _build_parser() -> _Parser:
     demo.add_argument("--seed", type=_seed, default=0, help="seed of every random draw (>= 0)")
     demo.add_argument("--noise", choices=("none", "realistic"), default="realistic")
     demo.add_argument("--method", choices=("exact", "first-order"), default="exact")
+    demo.add_argument("--model-errors", choices=("none", "factory", "worn"), default=None,
+                      help="the emulated arm's D-H errors, the truth's own kinematics (default: "
+                      "factory with realistic noise, none without)")
     demo.add_argument("--cell", default="demo_cell", help="cell config name or file")
     demo.add_argument("--reteach", action="store_true",
                       help="the operator re-taught the poses by jogging the real arm after the "
@@ -183,6 +186,9 @@ def _build_parser() -> _Parser:
     sim.add_argument("--offsets", type=_offsets, default=None, metavar="A,B,C,D,E,F",
                      help="the arm's true joint offsets, deg (default: drawn from the seed)")
     sim.add_argument("--noise", choices=("none", "realistic"), default="realistic")
+    sim.add_argument("--model-errors", choices=("none", "factory", "worn"), default=None,
+                     help="the emulated arm's D-H errors, the truth's own kinematics (default: "
+                     "factory with realistic noise, none without)")
     sim.add_argument("--cell", default="demo_cell", help="cell config name or file")
     sim.add_argument("--state-dir", default=None, metavar="DIR",
                      help="where the emulated controller persists its correction "
@@ -364,7 +370,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     save = (None if args.save_observations is None
             else _check_writable(args.save_observations, "--save-observations"))
     req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell,
-                      reteach=args.reteach)
+                      reteach=args.reteach, model_errors=args.model_errors)
     # Progress on standard error: a bar where it is a terminal, a line per phase elsewhere.
     bar = tqdm(total=1000, file=sys.stderr, unit="", leave=False, disable=None,
                bar_format="{desc:<34.34}|{bar}| {percentage:3.0f}% [{elapsed}]")
@@ -429,6 +435,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     async def run() -> None:
         emu = EmulatedCell(robot, cell, args.seed, offsets_deg=offsets, noise=args.noise,
                            time_scale=1.0 if args.real_time else 0.0,
+                           model=args.model_errors,
                            can_interface="udp_multicast", can_port=args.can_port,
                            controller_data=None if args.state_dir is None
                            else Path(args.state_dir) / "emulated-controller.json")
@@ -483,6 +490,7 @@ def _cmd_correction(args: argparse.Namespace) -> int:
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
+    from uscald.calibration import identification_options
     from uscald.config import load_cell
     from uscald.identification.weighting import identify_weighted
     from uscald.records import load_observations
@@ -493,8 +501,10 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         # numpy/scipy warnings are no text for a field engineer: one line, below.
         warnings.simplefilter("always")
+        # what the cell config asks for, as a run through the devices solves
         result, _ = identify_weighted(robot, cell.transducer.to_mount(),
-                                      cell.block.to_block(), observations)
+                                      cell.block.to_block(), observations,
+                                      identification_options(cell))
     if caught:
         result.warnings.append(f"{len(caught)} numeric warning(s) during the solve, "
                                f"first: {str(caught[0].message).splitlines()[0]}")

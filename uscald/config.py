@@ -166,6 +166,10 @@ class BlockConfig(_Strict):
     # The block's yaw about base z, within which its fixture holds it: no measurement of
     # this kind can tell it from joint 1's offset (a systematic term of joint 1's sigma).
     yaw_tol_deg: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+    # How level the block sits (about base x and y), as it was set up: above zero the
+    # identification estimates the levelling with the offsets (left out, +-0.05 deg
+    # costs joint 2 up to 0.05 deg: docs/method.md, section 6).
+    levelling_tol_deg: Annotated[float, Field(ge=0, le=2, allow_inf_nan=False)] = 0.0
 
     @field_validator("normals")
     @classmethod
@@ -233,6 +237,17 @@ class RunChecks(_Strict):
         return self
 
 
+class IdentificationConfig(_Strict):
+    """What the calibration estimates. "extended" (the default: a real arm's D-H table is
+    never the nominal one) fits the joint offsets with the D-H deltas, the block's
+    levelling, the squint and the sound speed, reduced to what the observations can
+    identify (the paper's "other parameters", section 5.2), on the longer fine plan
+    (planning.EXTENDED_FINE); "offsets" fits the offsets with the mount's and the
+    block's unknowns only, on the plain plan, for an arm whose table is known."""
+
+    model: Literal["extended", "offsets"] = "extended"
+
+
 class CellConfig(_Strict):
     name: str
     robot: str = DEFAULT_ROBOT
@@ -243,6 +258,7 @@ class CellConfig(_Strict):
     verification_reference_deg: Vec6
     pulser: PulserConfig = PulserConfig()
     checks: RunChecks = RunChecks()
+    identification: IdentificationConfig = IdentificationConfig()
 
 
 # ---------------------------------------------------------------- loading

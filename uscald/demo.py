@@ -54,6 +54,8 @@ class DemoRequest:
     cell: str = "demo_cell"
     robot: str | None = None
     reteach: bool = False  # the operator re-taught the poses on the real arm (jogging)
+    # the truth's D-H errors (uscald.sim.twin.MODEL_ERRORS; None: the emulators' default)
+    model_errors: str | None = None
 
 
 # How close the emulated operator's jog gets to normal incidence and to the face's centre.
@@ -107,7 +109,7 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
                         else list(run.correction_written.values_deg)},
             checks=[{"name": k.name, "value": k.value, "limit": k.limit, "passed": k.passed}
                     for k in run.checks],
-            first_order=_first_order(run, truth),
+            first_order=_first_order(run, truth, robot),
             measured_verification=None if ver is None else {
                 "measured": ver.measured,
                 "max_abs_height_error_mm": ver.max_abs_height_error_mm,
@@ -175,14 +177,16 @@ class _DeviceRun:
 async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel,
                            offsets: Array | None,
                            events: ProgressSink | None) -> _DeviceRun:
-    emu = EmulatedCell(robot, cell, req.seed, offsets_deg=offsets, noise=req.noise)
+    emu = EmulatedCell(robot, cell, req.seed, offsets_deg=offsets, noise=req.noise,
+                       model=req.model_errors)
     ends = await emu.start()
     if req.reteach:
         cell = _reteach(robot, cell, emu, req.seed)
     try:
         devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
         try:
-            run = await run_calibration(robot, cell, devices, RunOptions(seed=req.seed),
+            run = await run_calibration(robot, cell, devices,
+                                        RunOptions.for_cell(cell, seed=req.seed),
                                         progress=events)
         finally:
             await close_devices(devices)
@@ -195,12 +199,13 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
         await emu.close()
 
 
-def _first_order(run: CalibrationRun, truth: HiddenTruth) -> dict[str, Any] | None:
+def _first_order(run: CalibrationRun, truth: HiddenTruth,
+                 robot: RobotModel) -> dict[str, Any] | None:
     """The paper's one Taylor step on the run's own observations, scored beside the
     exact result (the JSON's `offset_error_deg`)."""
     if run.first_order_offsets_deg is None:
         return None
-    err = run.first_order_offsets_deg - truth.offsets_deg
+    err = run.first_order_offsets_deg - truth.true_offsets_deg(robot)
     return {"estimated_offsets_deg": _floats(run.first_order_offsets_deg),
             "offset_error_deg": _floats(err), "max_abs_error_deg": float(np.abs(err).max())}
 
@@ -226,7 +231,7 @@ def _incidence_errors_deg(robot: RobotModel, truth: HiddenTruth,
                           peaks: list[EchoPeak]) -> Array:
     """The real angle between the beam and each face's normal at each observation."""
     q = np.radians(np.array([p.joints_deg for p in peaks]) + truth.offsets_deg)
-    R = robot.flange(q)[:, :3, :3]
+    R = truth.kinematics(robot).flange(q)[:, :3, :3]
     u = R @ truth.mount.beam
     n = truth.block.face_normals[[p.face for p in peaks]]
     cos = np.clip(-np.einsum("ij,ij->i", u, n), -1.0, 1.0)

@@ -604,3 +604,42 @@ def _refuse_unknown_offsets(names: list[str], cov_unit: Array, s2: float,
         f"{limit_deg:g} deg; {why}",
         sorted(set(offs) | {p for g in groups for p in g}),
     )
+
+
+def predicted_height_sigma_mm(
+    robot: RobotModel,
+    mount: TransducerMount,
+    block: CalibrationBlock,
+    observations: list[Observation],
+    options: IdentificationOptions,
+    result: CalibrationResult,
+    readings_deg: Array,
+    face: int,
+) -> Array:
+    """1 sigma of the transducer face's height above face `face` (n . p - c, the distance
+    residual's geometric part, eq. 6's plane) at new encoder readings (n, 6), from the
+    fit's whole covariance: the offsets with every other parameter it estimated (D-H
+    deltas, the face's position, the levelling) and their correlations. `options` are
+    those the result was computed with (identify_weighted's). The offsets' sigmas alone
+    leave the correlations out: with an extended fit they overstate the height's sigma
+    several times."""
+    opts = fitted_options(options, result)
+    q = np.atleast_2d(np.asarray(readings_deg, dtype=float))
+    # the reading's own water path does not enter the height (any value within range)
+    L = 0.5 * (mount.water_path_min_mm + mount.water_path_max_mm)
+    new = [Observation(row, face, L) for row in q]
+    model = build_model(robot, mount, block, [*observations, *new], opts)
+    names = [p.name for p in result.parameters]
+    if list(model.layout.names) != names:
+        raise ValueError("predicted_height_sigma_mm: the observations are not the result's")
+    x = np.array([p.value / model.layout.report_scale(p.name) for p in result.parameters])
+    _, J = model.evaluate(x)
+    assert J is not None
+    n_fit = 3 * len(observations)
+    Jf = J[:n_fit]
+    cov = np.linalg.pinv(Jf.T @ Jf) * result.variance_factor
+    g = J[n_fit:].reshape(len(new), 3, -1)[:, 2, :] * opts.distance_sigma_mm  # un-whitened
+    if "sound_speed_scale" in model.layout.index:
+        g[:, model.layout.index["sound_speed_scale"]] = 0.0  # the -s L term: the reading's
+    out: Array = np.sqrt(np.einsum("ni,ij,nj->n", g, cov, g))
+    return out

@@ -14,7 +14,6 @@ import asyncio
 import collections
 import contextlib
 import contextvars
-import dataclasses
 import logging
 import time
 import uuid
@@ -39,7 +38,6 @@ from uscald.devices.controller import Correction, zero_adjustment_lines
 from uscald.errors import DeviceError, RobotRejectedError
 from uscald.identification.observations import JOINT_NAMES
 from uscald.kinematics import RobotModel
-from uscald.procedure import FINE
 from uscald.protocols.digitizer_can import GateConfig
 from uscald.protocols.simple_message import checksum
 from uscald.service.settings import ServiceSettings
@@ -244,8 +242,8 @@ class Runner:
     # ------------------------------------------------------------ runs
     def run_options(self, dry_run: bool) -> RunOptions:
         c = self.settings.calibration
-        fine = FINE if c.fine_poses is None else dataclasses.replace(FINE, n_poses=c.fine_poses)
-        return RunOptions(dry_run=True, seed=c.seed, fine=fine)
+        return RunOptions.for_cell(self.cell, dry_run=True, seed=c.seed,
+                                   fine_poses=c.fine_poses)
 
     async def start(self, options: dict[str, Any], who: str) -> ActiveRun:
         """Reserve the one run slot (before any await: no two requests can both get it),

@@ -59,6 +59,9 @@ class EmulatedSettings(_Strict):
         ge=-CONTROLLER_CORRECTION_LIMIT_DEG, le=CONTROLLER_CORRECTION_LIMIT_DEG)]],
         Field(min_length=6, max_length=6)] | None = None
     noise: Literal["none", "realistic"] = "realistic"
+    # the emulated arm's D-H errors (uscald.sim.twin.MODEL_ERRORS); None: "factory" with
+    # realistic noise, "none" without
+    model_errors: Literal["none", "factory", "worn"] | None = None
 
 
 class ControllerEndpoint(_Strict):

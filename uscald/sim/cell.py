@@ -51,12 +51,15 @@ class EmulatedCell:
                  offsets_deg: Array | None = None, noise: str = "realistic",
                  time_scale: float = 0.0, can_interface: str = "virtual",
                  can_channel: str | None = None, can_port: int = UDP_MULTICAST_PORT,
-                 controller_data: Path | None = None) -> None:
+                 controller_data: Path | None = None, model: str | None = None,
+                 within_tolerances: bool = True) -> None:
         if can_interface not in ("virtual", "udp_multicast"):
             raise ValueError(f"can_interface {can_interface!r}: the emulated digitizer runs "
                              "on 'virtual' or 'udp_multicast'")
+        # the truth: CellWorld.build's (D-H errors and the cell's tolerances by default)
         self.world = CellWorld.build(robot, cell, seed, offsets_deg=offsets_deg, noise=noise,
-                                     time_scale=time_scale)
+                                     time_scale=time_scale, model=model,
+                                     within_tolerances=within_tolerances)
         # controller_data: the file the emulated controller persists its correction in
         self.controller = ControllerEmulator(self.world, data_file=controller_data)
         self.pulser = PulserEmulator(self.world)

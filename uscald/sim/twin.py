@@ -77,7 +77,10 @@ MODEL_ERRORS: dict[str, ModelErrors] = {
     "factory": ModelErrors("factory", 0.1, 0.005),  # a well-made arm
     "worn": ModelErrors("worn", 0.3, 0.02),
 }
-DEFAULT_MODEL_ERRORS = "none"
+# The emulated cell's arm, by default (uscald.sim.world.CellWorld): a well-made one, not
+# the nominal table the daemon fits (a truth that shares the fit's model would hide a
+# model error).
+DEFAULT_MODEL_ERRORS = "factory"
 
 
 def model_errors(name: str) -> ModelErrors:
@@ -118,12 +121,16 @@ class MountErrors:
     block_tilt_max_deg: float = 0.0  # about base x and y: how level the block sits
     block_yaw_max_deg: float = 0.0  # about base z
 
-    def within(self, *, squint_out_of_plane_tol_deg: float,
-               yaw_tol_deg: float) -> MountErrors:
+    def within(self, *, squint_out_of_plane_tol_deg: float, yaw_tol_deg: float,
+               levelling_tol_deg: float | None = None) -> MountErrors:
         """The same, with the unobservable errors drawn within the cell's stated
-        tolerances (the holder's certificate, the block's fixture)."""
-        return replace(self, squint_out_of_plane_max_deg=squint_out_of_plane_tol_deg,
-                       block_yaw_max_deg=yaw_tol_deg)
+        tolerances (the holder's certificate, the block's fixture) and, given, the
+        block's levelling within its stated tolerance."""
+        out = replace(self, squint_out_of_plane_max_deg=squint_out_of_plane_tol_deg,
+                      block_yaw_max_deg=yaw_tol_deg)
+        if levelling_tol_deg is not None:
+            out = replace(out, block_tilt_max_deg=levelling_tol_deg)
+        return out
 
 
 MOUNT_ERRORS: dict[str, MountErrors] = {

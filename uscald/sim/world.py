@@ -83,21 +83,27 @@ class CellWorld:
         offsets_deg: Array | None = None,
         noise: str = "realistic",
         time_scale: float = 0.0,
-        model: str = DEFAULT_MODEL_ERRORS,
-        within_tolerances: bool = False,
+        model: str | None = None,
+        within_tolerances: bool = True,
     ) -> CellWorld:
-        """`model` names the truth's D-H error profile (twin.MODEL_ERRORS);
-        `within_tolerances` draws the out-of-plane squint and the block's yaw inside the
-        cell's stated tolerances (else zero: a run that is not told the tolerances,
-        IdentificationOptions.squint_out_of_plane_tol_deg and block_yaw_tol_deg, would
-        report sigmas without their systematic part)."""
+        """The truth differs from the model the daemon fits, as a real cell does: with
+        realistic noise, by default, the arm has D-H errors (`model`, a twin.MODEL_ERRORS
+        profile; None: DEFAULT_MODEL_ERRORS, "factory"), the block sits within the cell's
+        stated levelling tolerance and the out-of-plane squint and the block's yaw (which
+        no measurement of this kind sees) within its stated tolerances
+        (`within_tolerances`; False: those three at zero). With noise "none" the cell is
+        ideal unless `model` says otherwise: the nominal arm, levelled, no squint."""
         rng = np.random.default_rng(seed)
         prof = noise_profile(noise)
-        errors = MOUNT_ERRORS["realistic" if noise == "realistic" else "none"]
-        if within_tolerances and noise == "realistic":
+        realistic = noise == "realistic"
+        errors = MOUNT_ERRORS["realistic" if realistic else "none"]
+        if within_tolerances and realistic:
             errors = errors.within(
                 squint_out_of_plane_tol_deg=cell.transducer.squint_out_of_plane_tol_deg,
-                yaw_tol_deg=cell.block.yaw_tol_deg)
+                yaw_tol_deg=cell.block.yaw_tol_deg,
+                levelling_tol_deg=cell.block.levelling_tol_deg)
+        if model is None:
+            model = DEFAULT_MODEL_ERRORS if realistic else "none"
         truth = HiddenTruth.draw(
             rng, cell.block.to_block(), cell.transducer.to_mount(), offsets_deg=offsets_deg,
             errors=errors, noise=prof, water_temperature_c=cell.water_temperature_c,
