@@ -111,18 +111,21 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
     if d.mode == "embedded":
         import numpy as np
 
+        from uscald.service.embedded import EmbeddedCell
         from uscald.sim.cell import EmulatedCell
 
         cell, robot = app.state.cell, app.state.robot
         e = d.emulated
-        emu = EmulatedCell(robot, cell, e.seed, noise=e.noise,
-                           offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
-                           can_interface="virtual",
-                           can_channel=f"uscald-embedded-{secrets.token_hex(4)}",
-                           # as the VAL3 application keeps its data on the controller's
-                           # disk: a persisted correction survives the daemon's restart
-                           controller_data=settings.state_directory()
-                           / "emulated-controller.json")
+        channel = f"uscald-embedded-{secrets.token_hex(4)}"
+        # in a thread with its own loop (uscald.service.embedded): the emulators'
+        # physics off the daemon's loop
+        emu = EmbeddedCell(lambda: EmulatedCell(
+            robot, cell, e.seed, noise=e.noise,
+            offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
+            can_interface="virtual", can_channel=channel,
+            # as the VAL3 application keeps its data on the controller's
+            # disk: a persisted correction survives the daemon's restart
+            controller_data=settings.state_directory() / "emulated-controller.json"))
         ends = await emu.start()
         log.info("embedded emulated cell (seed %d) on %s", e.seed, ends.as_dict())
         return DeviceEndpoints.of(ends.as_dict()), emu
