@@ -100,8 +100,7 @@ class _Connections:
             w.close()
 
 
-async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: float
-                ) -> list[Any]:
+async def _load(host: str, port: int, rate: float, seconds: float) -> list[Any]:
     n = int(rate * seconds)
     out: list[Any] = []
     conns = _Connections(host, port)
@@ -118,7 +117,9 @@ async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: floa
             status = type(exc).__name__
         out.append((due - start + t0_wall, time.perf_counter() - due, status))
 
-    start = time.perf_counter()
+    # wall time for the run windows; monotonic (one clock for every process here) for
+    # the daemon's per-second stall figures, which are keyed by int(time.monotonic())
+    start, t0_wall, t0_mono = time.perf_counter(), time.time(), time.monotonic()
     tasks = []
     for i in range(n):
         due = start + i / rate
@@ -128,6 +129,7 @@ async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: floa
         tasks.append(asyncio.create_task(one(i, due)))
     await asyncio.gather(*tasks)
     out.append(("elapsed", time.perf_counter() - start))
+    out.append(("start_monotonic", t0_mono))
     conns.close()
     return out
 
@@ -141,18 +143,19 @@ def control_process(seconds: float, q: Any) -> None:
 
     logging.getLogger("uscald.service.daemon").setLevel(logging.ERROR)  # the figure only
 
-    async def run() -> float:
+    async def run() -> tuple[float, float, int]:
         m = LoopLagMonitor()
         task = asyncio.create_task(m.run())
         await asyncio.sleep(seconds)
         task.cancel()
-        return m.snapshot().max_ms
+        snap = m.snapshot()
+        return snap.max_ms, snap.max_on_cpu_ms, snap.over_20ms
 
     q.put(asyncio.run(run()))
 
 
 def load_process(port: int, rate: float, seconds: float, q: Any) -> None:
-    q.put(asyncio.run(_load("127.0.0.1", port, rate, seconds, time.time())))
+    q.put(asyncio.run(_load("127.0.0.1", port, rate, seconds)))
 
 
 # ---------------------------------------------------------------- the runs
@@ -257,14 +260,14 @@ def main() -> None:
         control = mp.get_context("spawn").Process(target=control_process,
                                                   args=(args.seconds, cq))
         control.start()
-        t_load = time.time()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
-        loader.join()
-        control_max_ms = cq.get(timeout=60.0)
-        control.join()
-        t_end = time.time()
+        # at once: the daemon's per-second figures reach back 120 s
         lag = httpx.get(base + API + "/health").json()["loop_lag"]
+        t_lag_mono = time.monotonic()
+        loader.join()
+        control_max_ms, control_cpu_ms, control_over = cq.get(timeout=60.0)
+        control.join()
         busy_rss = rss_mb(daemon.pid)
         runs.stop.set()
         if not args.idle:
@@ -279,12 +282,14 @@ def main() -> None:
                     proc.kill()
 
     elapsed = next(r[1] for r in results if r[0] == "elapsed")
-    rows = [r for r in results if r[0] != "elapsed"]
+    start_mono = next(r[1] for r in results if r[0] == "start_monotonic")
+    rows = [r for r in results if r[0] not in ("elapsed", "start_monotonic")]
     lat_ms = np.array([r[1] for r in rows]) * 1e3
     ok = [r for r in rows if r[2] == 200]
     errors = collections.Counter(str(r[2]) for r in rows if r[2] != 200)
     during = sum(1 for r in rows if any(a <= r[0] <= b for a, b, _ in runs.windows))
-    window_s = int(np.ceil(t_end - t_load)) + 1
+    # the completed seconds of the daemon's monitor from the load's first one on
+    window_s = int(t_lag_mono) - int(start_mono)
     recent = lag["recent_max_ms"][-window_s:]
     recent_cpu = lag["recent_on_cpu_max_ms"][-window_s:]
     p50, p99 = np.percentile(lat_ms, [50, 99])
@@ -300,20 +305,23 @@ def main() -> None:
     print(f"latency from the scheduled time: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max "
           f"{lat_ms.max():.1f} ms (requirement: p99 < 20 ms) -> "
           f"{'PASS' if p99 < 20.0 else 'FAIL'}")
-    print(f"event loop: seconds of the load with a stall over 20 ms: "
+    worst, worst_cpu = max(recent, default=float("nan")), max(recent_cpu, default=float("nan"))
+    print(f"event loop, in the load's {len(recent)} s (the daemon's monitor, a 10 ms sleep's "
+          f"overshoot):")
+    print(f"  longest stall, all causes: {worst:.1f} ms; seconds with one over 20 ms: "
           f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}")
-    print(f"event loop, longest stall in the load's window ({len(recent)} s): "
-          f"{max(recent, default=float('nan')):.1f} ms; stalls over 20 ms since the start: "
-          f"{lag['over_20ms']} (longest {lag['max_ms']:.1f} ms, start-up included) "
-          f"(requirement: never > 20 ms) -> "
-          f"{'PASS' if max(recent, default=0.0) <= 20.0 else 'FAIL'}")
-    print(f"event loop, of a stall the part computing on the loop (our own blocking, not "
-          f"waiting for a CPU or the GIL): longest {max(recent_cpu, default=float('nan')):.1f}"
-          f" ms in the load's window; seconds over 20 ms: "
-          f"{sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}")
-    print(f"control: a bare asyncio process beside the load stalled up to "
-          f"{control_max_ms:.1f} ms (the machine's share: {os.cpu_count()} cores, load "
-          f"average {os.getloadavg()[0]:.1f})")
+    print(f"  longest part of a stall computing on the loop's thread (our own blocking; "
+          f"the rest is waiting for a CPU or the GIL): {worst_cpu:.1f} ms; seconds over "
+          f"20 ms: {sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}")
+    print(f"  control, a bare asyncio process with the same probe beside the load: longest "
+          f"stall {control_max_ms:.1f} ms ({control_cpu_ms:.1f} ms computing), "
+          f"{control_over} over 20 ms (the machine: {os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.1f})")
+    print(f"  requirement 'the event loop never blocked > 20 ms', judged on the longest "
+          f"stall (all causes): {'PASS' if worst <= 20.0 else 'FAIL'}; on the part "
+          f"computing on the loop: {'PASS' if worst_cpu <= 20.0 else 'FAIL'}")
+    print(f"  since the daemon's start (start-up included): {lag['over_20ms']} stalls over "
+          f"20 ms, longest {lag['max_ms']:.1f} ms ({lag['max_on_cpu_ms']:.1f} ms computing)")
     print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
           f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
     print(f"daemon log: {log_path}")

@@ -17,7 +17,7 @@ from typing import Any
 
 import uvicorn
 
-from uscald.service.app import create_app
+from uscald.service.app import API, create_app
 from uscald.service.models import LoopLag
 from uscald.service.runner import Runner
 from uscald.service.sdnotify import notify, watchdog_interval_s
@@ -81,6 +81,36 @@ class LoopLagMonitor:
                             "loop)", lag * 1e3, on_cpu * 1e3)
 
 
+async def warm_routes(app: Any) -> None:
+    """FastAPI builds a router's routes (their fields, validators) at the first request
+    that reaches it: ~25-35 ms computing on the loop, which came as the first stall after
+    "listening". Here, before the lifespan and the socket, one in-process request for a
+    path under /api/v1 that no route serves, straight to the app's router: matching it
+    builds every route, and it runs no endpoint and no middleware (not counted in the
+    metrics, not audited). Its 404 is the router's own (no "app" in the scope)."""
+    path = f"{API}/"
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+             "method": "GET", "scheme": "http", "path": path, "raw_path": path.encode(),
+             "query_string": b"", "root_path": "", "headers": [],
+             "client": ("127.0.0.1", 0), "server": None}
+    status: list[int] = []
+
+    async def receive() -> dict[str, Any]:
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message: dict[str, Any]) -> None:
+        if message["type"] == "http.response.start":
+            status.append(message["status"])
+
+    try:
+        await app.router(scope, receive, send)
+    except Exception as exc:  # only a warm-up: the daemon starts without it
+        log.warning("warming the routes failed: %s: %s", type(exc).__name__, exc)
+        return
+    if status != [404]:
+        log.warning("warming the routes: GET %s answered %s, not 404", path, status)
+
+
 class _Server(uvicorn.Server):
     def __init__(self, config: uvicorn.Config, app: Any) -> None:
         super().__init__(config)
@@ -96,10 +126,15 @@ class _Server(uvicorn.Server):
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         self.loop = asyncio.get_running_loop()
+        if self.loop.get_debug():
+            # PYTHONASYNCIODEBUG=1: asyncio logs the handle of each callback that holds
+            # the loop past what the lag monitor warns of (finding a stall's cause)
+            self.loop.slow_callback_duration = _LAG_LOG_S
         if os.environ.get(LOOP_LAG_ENV, "") not in ("", "0"):
             monitor = LoopLagMonitor()
             self.app.state.loop_lag = monitor
             self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
+        await warm_routes(self.app)
         await super().startup(sockets)
         if self.started and not self.should_exit:
             port = self.servers[0].sockets[0].getsockname()[1] if self.servers else None
