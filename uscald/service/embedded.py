@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import threading
 from collections.abc import Callable
@@ -57,10 +58,8 @@ class EmbeddedCell:
         loop, stop = self._loop, self._stop
         if loop is not None and stop is not None and not self._ended.done():
             # the loop may have ended meanwhile (a start that failed): nothing to tell it
-            try:
+            with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(stop.set)
-            except RuntimeError:
-                pass
         try:
             await asyncio.wait_for(asyncio.wrap_future(self._ended), _JOIN_TIMEOUT_S)
         except TimeoutError:
@@ -79,7 +78,7 @@ class EmbeddedCell:
     def _main(self) -> None:
         try:
             asyncio.run(self._serve())
-        except BaseException as exc:  # noqa: BLE001 - handed to the daemon's loop
+        except BaseException as exc:
             if not self._started.done():
                 self._started.set_exception(exc)
             if not self._ended.done():
