@@ -58,6 +58,12 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+def cpu_s(pid: int) -> float:
+    """The process's user + system CPU time so far (all its threads)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 # ---------------------------------------------------------------- the load process
 class _Connections:
     """Keep-alive HTTP/1.1 GETs over asyncio streams: the load generator has to cost far
@@ -143,13 +149,13 @@ def control_process(seconds: float, q: Any) -> None:
 
     logging.getLogger("uscald.service.daemon").setLevel(logging.ERROR)  # the figure only
 
-    async def run() -> tuple[float, float, int]:
-        m = LoopLagMonitor()
+    async def run() -> tuple[float, float, int, list[float]]:
+        m = LoopLagMonitor(keep_s=int(seconds) + 10)
         task = asyncio.create_task(m.run())
         await asyncio.sleep(seconds)
         task.cancel()
         snap = m.snapshot()
-        return snap.max_ms, snap.max_on_cpu_ms, snap.over_20ms
+        return snap.max_ms, snap.max_on_cpu_ms, snap.over_20ms, snap.recent_max_ms
 
     q.put(asyncio.run(run()))
 
@@ -260,13 +266,16 @@ def main() -> None:
         control = mp.get_context("spawn").Process(target=control_process,
                                                   args=(args.seconds, cq))
         control.start()
+        cpu0 = {p.pid: cpu_s(p.pid) for p in (daemon, sim) if p is not None}
+        t_cpu0 = time.monotonic()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
         # at once: the daemon's per-second figures reach back 120 s
         lag = httpx.get(base + API + "/health").json()["loop_lag"]
         t_lag_mono = time.monotonic()
+        cpu_used = {pid: cpu_s(pid) - c for pid, c in cpu0.items()}
         loader.join()
-        control_max_ms, control_cpu_ms, control_over = cq.get(timeout=60.0)
+        control_max_ms, control_cpu_ms, control_over, control_seconds = cq.get(timeout=60.0)
         control.join()
         busy_rss = rss_mb(daemon.pid)
         runs.stop.set()
@@ -309,19 +318,26 @@ def main() -> None:
     print(f"event loop, in the load's {len(recent)} s (the daemon's monitor, a 10 ms sleep's "
           f"overshoot):")
     print(f"  longest stall, all causes: {worst:.1f} ms; seconds with one over 20 ms: "
-          f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}")
+          f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}; each second's longest: "
+          f"median {np.median(recent):.1f} ms, p90 {np.percentile(recent, 90):.1f} ms")
     print(f"  longest part of a stall computing on the loop's thread (our own blocking; "
           f"the rest is waiting for a CPU or the GIL): {worst_cpu:.1f} ms; seconds over "
           f"20 ms: {sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}")
     print(f"  control, a bare asyncio process with the same probe beside the load: longest "
           f"stall {control_max_ms:.1f} ms ({control_cpu_ms:.1f} ms computing), "
-          f"{control_over} over 20 ms (the machine: {os.cpu_count()} cores, load average "
-          f"{os.getloadavg()[0]:.1f})")
+          f"{control_over} over 20 ms; each second's longest: median "
+          f"{np.median(control_seconds):.1f} ms, p90 {np.percentile(control_seconds, 90):.1f} "
+          f"ms (the machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")
     print(f"  requirement 'the event loop never blocked > 20 ms', judged on the longest "
           f"stall (all causes): {'PASS' if worst <= 20.0 else 'FAIL'}; on the part "
           f"computing on the loop: {'PASS' if worst_cpu <= 20.0 else 'FAIL'}")
     print(f"  since the daemon's start (start-up included): {lag['over_20ms']} stalls over "
           f"20 ms, longest {lag['max_ms']:.1f} ms ({lag['max_on_cpu_ms']:.1f} ms computing)")
+    span_s = t_lag_mono - t_cpu0
+    print(f"CPU over the load ({span_s:.0f} s): the daemon {cpu_used[daemon.pid]:.1f} s "
+          f"({100 * cpu_used[daemon.pid] / span_s:.0f} % of one core)"
+          + ("" if sim is None else f", the `uscald sim` process {cpu_used[sim.pid]:.1f} s "
+             f"({100 * cpu_used[sim.pid] / span_s:.0f} %)"))
     print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
           f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
     print(f"daemon log: {log_path}")
