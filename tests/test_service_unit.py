@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -191,5 +193,46 @@ def test_loop_lag_monitor_measures_a_blocked_loop_and_what_blocked_it() -> None:
     assert waited.interval_ms == 10.0
     assert waited.max_ms >= 70.0 and waited.over_20ms >= 1, waited
     assert waited.max_on_cpu_ms < 40.0, waited  # a wait, not our own blocking
+    # asleep: neither computing nor waiting for a CPU (a busy machine may add a little)
+    assert waited.max_gil_wait_ms >= 40.0 and waited.max_cpu_wait_ms < 40.0, waited
     assert computed.max_on_cpu_ms >= 70.0 and computed.max_ms >= computed.max_on_cpu_ms
     assert computed.over_20ms >= waited.over_20ms + 1
+    for snap in (waited, computed):  # each second's parts, none longer than its stall
+        assert len(snap.recent_max_ms) == len(snap.recent_gil_wait_max_ms)
+        for total, *parts in zip(snap.recent_max_ms, snap.recent_on_cpu_max_ms,
+                                 snap.recent_cpu_wait_max_ms, snap.recent_gil_wait_max_ms,
+                                 strict=True):
+            assert all(0.0 <= p <= total + 1e-9 for p in parts)
+
+
+def test_loop_lag_monitor_tells_a_thread_holding_the_gil_from_computing_on_the_loop(
+        ) -> None:
+    """Another thread of the process running Python with a long switch interval: the
+    loop's thread waits for the interpreter's lock, off the CPU."""
+    async def main() -> Any:
+        m = LoopLagMonitor()
+        task = asyncio.create_task(m.run())
+        await asyncio.sleep(0.05)
+
+        def hold_the_gil() -> None:
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < 0.3:
+                pass
+
+        before = sys.getswitchinterval()
+        sys.setswitchinterval(0.1)  # the holder keeps the lock ~100 ms at a time
+        try:
+            holder = threading.Thread(target=hold_the_gil)
+            holder.start()
+            await asyncio.sleep(0.35)
+            holder.join()
+        finally:
+            sys.setswitchinterval(before)
+        await asyncio.sleep(0.03)
+        task.cancel()
+        return m.snapshot()
+
+    snap = asyncio.run(main())
+    assert snap.max_ms >= 50.0, snap
+    assert snap.max_gil_wait_ms >= 40.0, snap
+    assert snap.max_on_cpu_ms < 20.0, snap  # the loop itself computed nothing

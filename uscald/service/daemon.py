@@ -13,6 +13,7 @@ import os
 import socket
 import time
 import types
+from collections.abc import Callable
 from typing import Any
 
 import uvicorn
@@ -32,53 +33,87 @@ _LAG_INTERVAL_S = 0.010
 _LAG_LOG_S = 0.020  # a stall past this is logged as it happens
 
 
+def _run_queue_s() -> Callable[[], float] | None:
+    """The loop thread's time spent runnable but waiting for a CPU (Linux schedstat's
+    second field, ns) as a reader bound to the calling thread; None where unavailable."""
+    try:
+        fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+    except OSError:
+        return None
+
+    def read() -> float:
+        return int(os.pread(fd, 128, 0).split()[1]) * 1e-9
+
+    try:
+        read()
+    except (OSError, IndexError, ValueError):
+        os.close(fd)
+        return None
+    return read
+
+
 class LoopLagMonitor:
     """A task that sleeps 10 ms and records how late it woke: the longest time any
     callback held the loop (solver, plotting and SQLite belong off it). Seen in
     /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms.
 
-    A stall is also split by the loop thread's own CPU time over the sleep: the part
-    spent computing on the loop (a blocking call of ours) apart from the part the
-    thread waited for a CPU or for the GIL (a busy machine, or a worker thread)."""
+    A stall is split, over the sleep, into the loop thread's own CPU time (computing on
+    the loop: a blocking call of ours), its time runnable but waiting for a CPU (the
+    machine's cores taken: other processes, or our worker threads), and the rest, off
+    the CPU and not runnable: in this process, waiting for the interpreter's lock that
+    another thread holds (the solver's, the embedded emulators'), or a blocking call."""
 
     def __init__(self, keep_s: int = 120) -> None:
         self.samples = 0
         self.max_s = 0.0
         self.max_on_cpu_s = 0.0
+        self.max_cpu_wait_s = 0.0
+        self.max_gil_wait_s = 0.0
         self.over = 0
-        # per whole second, its longest stall (and on-CPU part): a benchmark reads its
-        # load's window without the start-up's stalls
-        self.per_second: collections.deque[tuple[float, float]] = collections.deque(
-            maxlen=keep_s)
+        # per whole second, its longest stall and the longest of each part: a benchmark
+        # reads its load's window without the start-up's stalls
+        self.per_second: collections.deque[tuple[float, float, float, float]] = (
+            collections.deque(maxlen=keep_s))
         self._second = int(time.monotonic())
-        self._second_max = (0.0, 0.0)
+        self._second_max = (0.0, 0.0, 0.0, 0.0)
 
     def snapshot(self) -> LoopLag:
+        ms = [[v * 1e3 for v in col] for col in zip(*self.per_second, strict=True)] or [
+            [], [], [], []]
         return LoopLag(interval_ms=_LAG_INTERVAL_S * 1e3, samples=self.samples,
                        max_ms=self.max_s * 1e3, max_on_cpu_ms=self.max_on_cpu_s * 1e3,
-                       over_20ms=self.over,
-                       recent_max_ms=[v * 1e3 for v, _ in self.per_second],
-                       recent_on_cpu_max_ms=[c * 1e3 for _, c in self.per_second])
+                       max_cpu_wait_ms=self.max_cpu_wait_s * 1e3,
+                       max_gil_wait_ms=self.max_gil_wait_s * 1e3, over_20ms=self.over,
+                       recent_max_ms=ms[0], recent_on_cpu_max_ms=ms[1],
+                       recent_cpu_wait_max_ms=ms[2], recent_gil_wait_max_ms=ms[3])
 
     async def run(self) -> None:
+        run_queue = _run_queue_s() or (lambda: 0.0)
         while True:
-            t0, c0 = time.perf_counter(), time.thread_time()
+            t0, c0, r0 = time.perf_counter(), time.thread_time(), run_queue()
             await asyncio.sleep(_LAG_INTERVAL_S)
-            lag = time.perf_counter() - t0 - _LAG_INTERVAL_S
+            lag = max(0.0, time.perf_counter() - t0 - _LAG_INTERVAL_S)
             on_cpu = min(lag, time.thread_time() - c0)
+            cpu_wait = min(lag - on_cpu, run_queue() - r0)
+            gil_wait = lag - on_cpu - cpu_wait
             self.samples += 1
             self.max_s = max(self.max_s, lag)
             self.max_on_cpu_s = max(self.max_on_cpu_s, on_cpu)
+            self.max_cpu_wait_s = max(self.max_cpu_wait_s, cpu_wait)
+            self.max_gil_wait_s = max(self.max_gil_wait_s, gil_wait)
             second = int(time.monotonic())
             if second != self._second:
                 self.per_second.append(self._second_max)
-                self._second, self._second_max = second, (0.0, 0.0)
-            self._second_max = (max(self._second_max[0], lag),
-                                max(self._second_max[1], on_cpu))
+                self._second, self._second_max = second, (0.0, 0.0, 0.0, 0.0)
+            self._second_max = tuple(  # type: ignore[assignment]
+                max(m, v) for m, v in zip(self._second_max, (lag, on_cpu, cpu_wait, gil_wait),
+                                          strict=True))
             if lag > _LAG_LOG_S:
                 self.over += 1
                 log.warning("event loop blocked %.1f ms (%.1f ms of it computing on the "
-                            "loop)", lag * 1e3, on_cpu * 1e3)
+                            "loop, %.1f ms waiting for a CPU, %.1f ms off the CPU: the "
+                            "GIL)", lag * 1e3, on_cpu * 1e3, cpu_wait * 1e3,
+                            gil_wait * 1e3)
 
 
 async def warm_routes(app: Any) -> None:
@@ -89,10 +124,10 @@ async def warm_routes(app: Any) -> None:
     builds every route, and it runs no endpoint and no middleware (not counted in the
     metrics, not audited). Its 404 is the router's own (no "app" in the scope)."""
     path = f"{API}/"
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
-             "method": "GET", "scheme": "http", "path": path, "raw_path": path.encode(),
-             "query_string": b"", "root_path": "", "headers": [],
-             "client": ("127.0.0.1", 0), "server": None}
+    scope: dict[str, Any] = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET",
+        "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"",
+        "root_path": "", "headers": [], "client": ("127.0.0.1", 0), "server": None}
     status: list[int] = []
 
     async def receive() -> dict[str, Any]:

@@ -85,9 +85,15 @@ class LoopLag(BaseModel):
     max_ms: float  # since the daemon started
     # of a stall, the time the loop's thread was computing (not waiting for a CPU/GIL)
     max_on_cpu_ms: float
+    # ... runnable but waiting for a CPU (the machine's cores taken; 0 without schedstat)
+    max_cpu_wait_ms: float = 0.0
+    # ... the rest, off the CPU: waiting for the GIL another thread holds (or blocked)
+    max_gil_wait_ms: float = 0.0
     over_20ms: int
     recent_max_ms: list[float]  # the longest stall of each of the last whole seconds
-    recent_on_cpu_max_ms: list[float]
+    recent_on_cpu_max_ms: list[float]  # and of each part
+    recent_cpu_wait_max_ms: list[float] = []
+    recent_gil_wait_max_ms: list[float] = []
 
 
 class Health(BaseModel):
