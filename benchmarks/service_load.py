@@ -149,13 +149,14 @@ def control_process(seconds: float, q: Any) -> None:
 
     logging.getLogger("uscald.service.daemon").setLevel(logging.ERROR)  # the figure only
 
-    async def run() -> tuple[float, float, int, list[float]]:
+    async def run() -> tuple[float, float, float, float, int, list[float]]:
         m = LoopLagMonitor(keep_s=int(seconds) + 10)
         task = asyncio.create_task(m.run())
         await asyncio.sleep(seconds)
         task.cancel()
         snap = m.snapshot()
-        return snap.max_ms, snap.max_on_cpu_ms, snap.over_20ms, snap.recent_max_ms
+        return (snap.max_ms, snap.max_on_cpu_ms, snap.max_cpu_wait_ms, snap.max_gil_wait_ms,
+                snap.over_20ms, snap.recent_max_ms)
 
     q.put(asyncio.run(run()))
 
@@ -275,7 +276,8 @@ def main() -> None:
         t_lag_mono = time.monotonic()
         cpu_used = {pid: cpu_s(pid) - c for pid, c in cpu0.items()}
         loader.join()
-        control_max_ms, control_cpu_ms, control_over, control_seconds = cq.get(timeout=60.0)
+        (control_max_ms, control_cpu_ms, control_wait_ms, control_gil_ms, control_over,
+         control_seconds) = cq.get(timeout=60.0)
         control.join()
         busy_rss = rss_mb(daemon.pid)
         runs.stop.set()
@@ -301,6 +303,8 @@ def main() -> None:
     window_s = int(t_lag_mono) - int(start_mono)
     recent = lag["recent_max_ms"][-window_s:]
     recent_cpu = lag["recent_on_cpu_max_ms"][-window_s:]
+    recent_wait = lag["recent_cpu_wait_max_ms"][-window_s:]
+    recent_gil = lag["recent_gil_wait_max_ms"][-window_s:]
     p50, p99 = np.percentile(lat_ms, [50, 99])
     states = [s for _, _, s in runs.windows]
     where = "a `uscald sim` process" if args.external else "the daemon (embedded)"
@@ -320,11 +324,15 @@ def main() -> None:
     print(f"  longest stall, all causes: {worst:.1f} ms; seconds with one over 20 ms: "
           f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}; each second's longest: "
           f"median {np.median(recent):.1f} ms, p90 {np.percentile(recent, 90):.1f} ms")
-    print(f"  longest part of a stall computing on the loop's thread (our own blocking; "
-          f"the rest is waiting for a CPU or the GIL): {worst_cpu:.1f} ms; seconds over "
-          f"20 ms: {sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}")
+    print(f"  longest part of a stall computing on the loop's thread (our own blocking): "
+          f"{worst_cpu:.1f} ms, seconds over 20 ms: "
+          f"{sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}; waiting for a CPU "
+          f"(the machine's cores taken): {max(recent_wait, default=float('nan')):.1f} ms; off "
+          f"the CPU (the GIL held by another of its threads): "
+          f"{max(recent_gil, default=float('nan')):.1f} ms")
     print(f"  control, a bare asyncio process with the same probe beside the load: longest "
-          f"stall {control_max_ms:.1f} ms ({control_cpu_ms:.1f} ms computing), "
+          f"stall {control_max_ms:.1f} ms (parts: {control_cpu_ms:.1f} computing, "
+          f"{control_wait_ms:.1f} waiting for a CPU, {control_gil_ms:.1f} off the CPU), "
           f"{control_over} over 20 ms; each second's longest: median "
           f"{np.median(control_seconds):.1f} ms, p90 {np.percentile(control_seconds, 90):.1f} "
           f"ms (the machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")

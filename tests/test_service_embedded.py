@@ -1,17 +1,24 @@
-"""The embedded mode's emulated cell in a thread with its own event loop
+"""The embedded mode's emulated cell in a child process with its own event loop
 (uscald.service.embedded): the daemon's loop runs none of the emulators, the devices
-answer through it, and no thread is left behind on shutdown or on a failed start."""
+answer through it, and no process is left behind on shutdown, on a failed start, or
+when the daemon is killed."""
 
 from __future__ import annotations
 
 import asyncio
-import threading
+import contextlib
+import functools
+import multiprocessing
+import os
+import signal
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
+from service_daemon import Daemon, free_port, write_config
 
 import uscald.service.app as app_module
 from uscald.calibration import DeviceEndpoints, close_devices, open_devices
@@ -19,13 +26,23 @@ from uscald.config import CellConfig
 from uscald.devices.digitizer import GateConfig
 from uscald.kinematics import RobotModel
 from uscald.service.app import API, create_app
-from uscald.service.embedded import THREAD_NAME, EmbeddedCell
+from uscald.service.embedded import PROCESS_NAME, EmbeddedCell, free_udp_port
 from uscald.service.settings import ServiceSettings
 from uscald.sim.cell import EmulatedCell
 
 
-def cell_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name == THREAD_NAME]
+def cells() -> list[Any]:
+    """This process's embedded cells (multiprocessing reaps the ended ones here)."""
+    return [p for p in multiprocessing.active_children() if p.name == PROCESS_NAME]
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+    return out
 
 
 def emulator_tasks() -> list[str]:
@@ -52,12 +69,11 @@ def _no_state_directory_env(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.mark.parametrize("seed", [0, 3])
 async def test_the_daemon_reaches_the_cell_in_its_thread_and_closes_it(
         tmp_path: Path, seed: int) -> None:
-    assert cell_threads() == []
+    assert cells() == []
     app = create_app(embedded_settings(tmp_path, seed))
     async with app.router.lifespan_context(app):
-        threads = cell_threads()
-        assert len(threads) == 1 and threads[0].is_alive()
-        assert threads[0] is not threading.current_thread()
+        children = cells()
+        assert len(children) == 1 and children[0].is_alive()
         # nothing of the emulated cell on the daemon's loop (it used to run all of it)
         assert emulator_tasks() == []
         async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
@@ -67,7 +83,7 @@ async def test_the_daemon_reaches_the_cell_in_its_thread_and_closes_it(
             # a request answered by the controller emulator in the other thread
             offsets = await c.get(API + "/offsets")
             assert offsets.status_code == 200 and offsets.json()["version"] == 0
-    assert cell_threads() == []
+    assert cells() == []
 
 
 async def test_a_start_that_fails_after_the_cell_started_closes_it(
@@ -81,19 +97,20 @@ async def test_a_start_that_fails_after_the_cell_started_closes_it(
         async with app.router.lifespan_context(app):
             pass
     assert app.state.startup_error == "digitizer: no such bus"
-    assert cell_threads() == []
+    assert cells() == []
 
 
 def _unbindable(robot: RobotModel, cell: CellConfig) -> EmulatedCell:
-    emu = EmulatedCell(robot, cell, 0, can_channel="uscald-test-unbindable")
+    emu = EmulatedCell(robot, cell, 0, can_interface="udp_multicast",
+                       can_port=free_udp_port())
     emu.controller.host = "256.0.0.1"  # no such address: the TCP server cannot start
     return emu
 
 
-BUILDS: dict[str, tuple[Callable[[RobotModel, CellConfig], EmulatedCell], type,
-                         str | None]] = {
+# made in the child, so picklable: functools.partial, module-level functions
+BUILDS: dict[str, tuple[Callable[..., EmulatedCell], type, str | None]] = {
     "building the world": (
-        lambda r, c: EmulatedCell(r, c, 0, can_interface="socketcan"), ValueError,
+        functools.partial(EmulatedCell, can_interface="socketcan"), ValueError,
         "can_interface 'socketcan'"),
     "starting the servers": (_unbindable, OSError, None),
 }
@@ -103,18 +120,20 @@ BUILDS: dict[str, tuple[Callable[[RobotModel, CellConfig], EmulatedCell], type,
 async def test_a_cell_that_cannot_start_says_why_and_leaves_no_thread(
         robot: RobotModel, cell: CellConfig, where: str) -> None:
     build, error, message = BUILDS[where]
-    emu = EmbeddedCell(lambda: build(robot, cell))
+    emu = EmbeddedCell(functools.partial(build, robot, cell, 0) if where == "building the world"
+                       else functools.partial(build, robot, cell))
     with pytest.raises(error, match=message):
         await emu.start()
-    assert not emu.alive and cell_threads() == []
+    assert not emu.alive and cells() == []
     await emu.close()  # closing again: nothing left to do, no error
 
 
-async def test_the_cells_own_devices_work_across_the_threads(
+async def test_the_cells_own_devices_work_across_the_processes(
         robot: RobotModel, cell: CellConfig) -> None:
-    """TCP, socket:// and python-can's virtual bus, from this loop to the cell's."""
-    emu = EmbeddedCell(lambda: EmulatedCell(robot, cell, 0,
-                                            can_channel="uscald-test-across-threads"))
+    """TCP, socket:// and python-can's udp_multicast bus, to the cell's process."""
+    emu = EmbeddedCell(functools.partial(EmulatedCell, robot, cell, 0,
+                                         can_interface="udp_multicast",
+                                         can_port=free_udp_port()))
     ends = await emu.start()
     try:
         devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
@@ -129,4 +148,34 @@ async def test_the_cells_own_devices_work_across_the_threads(
             await close_devices(devices)
     finally:
         await emu.close()
-    assert cell_threads() == []
+    assert cells() == []
+
+
+def running(pid: int) -> bool:
+    try:  # a zombie has ended (its new parent reaps it)
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_the_cell_ends_when_the_daemon_is_killed(tmp_path: Path) -> None:
+    """kill -9: no shutdown at all; the child reads end-of-file on its pipe and ends."""
+    port = free_port()
+    d = Daemon(write_config(tmp_path / "serve.toml", tmp_path / "state", port), port)
+    children: list[int] = []
+    try:
+        d.wait_ready()
+        # the cell, and multiprocessing's resource tracker: both must end
+        children = children_of(d.p.pid)
+        cmdlines = [Path(f"/proc/{c}/cmdline").read_bytes() for c in children]
+        assert sum(b"spawn_main" in c for c in cmdlines) == 1, cmdlines
+        d.p.kill()
+        d.p.wait(10)
+        deadline = time.monotonic() + 15.0
+        while any(map(running, children)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(map(running, children)), f"left behind: {children}"
+    finally:
+        d.stop()
+        for c in filter(running, children):
+            os.kill(c, signal.SIGKILL)

@@ -3,6 +3,7 @@
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import multiprocessing
@@ -111,18 +112,17 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
     if d.mode == "embedded":
         import numpy as np
 
-        from uscald.service.embedded import EmbeddedCell
+        from uscald.service.embedded import EmbeddedCell, free_udp_port
         from uscald.sim.cell import EmulatedCell
 
         cell, robot = app.state.cell, app.state.robot
         e = d.emulated
-        channel = f"uscald-embedded-{secrets.token_hex(4)}"
-        # in a thread with its own loop (uscald.service.embedded): the emulators'
-        # physics off the daemon's loop
-        emu = EmbeddedCell(lambda: EmulatedCell(
-            robot, cell, e.seed, noise=e.noise,
+        # in a child process of its own (uscald.service.embedded): the emulators' physics
+        # off the daemon's loop and its interpreter lock; so the bus is udp_multicast
+        emu = EmbeddedCell(functools.partial(
+            EmulatedCell, robot, cell, e.seed, noise=e.noise,
             offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
-            can_interface="virtual", can_channel=channel,
+            can_interface="udp_multicast", can_port=free_udp_port(),
             # as the VAL3 application keeps its data on the controller's
             # disk: a persisted correction survives the daemon's restart
             controller_data=settings.state_directory() / "emulated-controller.json"))

@@ -1,97 +1,144 @@
-"""The embedded mode's emulated cell, hosted off the daemon's event loop: a thread of its
-own running its own asyncio loop, in which the EmulatedCell is built, started and
-closed. On the daemon's loop the emulators' physics (the controller's motion and state
-stream, the pulser, the digitizer's waveform synthesis and echo model) stalled the
-status requests by up to ~30 ms; in their own thread they only share the interpreter's
-lock. The daemon reaches them exactly as an external `uscald sim`: TCP, the pyserial
-socket:// URL, and python-can's `virtual` bus (shared by the threads of one process)."""
+"""The embedded mode's emulated cell, hosted off the daemon's event loop and out of its
+interpreter: a child process of its own (spawned) running its own asyncio loop, in
+which the EmulatedCell is built, started and closed. The daemon reaches it exactly as
+an external `uscald sim`: TCP, the pyserial socket:// URL, and python-can's
+`udp_multicast` bus (between processes of this machine; a port of its own per cell).
+
+Why a process: on the daemon's loop the emulators' physics (the controller's motion and
+state stream, the pulser, the digitizer's waveform synthesis and echo model) stalled
+the status requests by up to ~30 ms; in a thread of the daemon they still held the
+interpreter's lock, and the loop waited for it by up to ~100 ms (a lower
+sys.setswitchinterval did not help: docs/deploy.md, "Load and event-loop lag").
+
+The child ends with the daemon: when told to (close()), on SIGTERM (systemd stops the
+whole control group), and when the daemon dies without a word (kill -9): its end of the
+pipe then reads end-of-file. Ctrl-C at a terminal reaches the child too: it leaves the
+stop to the daemon."""
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import logging
-import threading
+import multiprocessing
+import multiprocessing.connection
+import signal
+import socket
 from collections.abc import Callable
+from typing import Any
 
 from uscald.sim.cell import EmulatedCell, Endpoints
 
 log = logging.getLogger("uscald.service.embedded")
 
-THREAD_NAME = "uscald-emulated-cell"
-_JOIN_TIMEOUT_S = 10.0
+PROCESS_NAME = "uscald-emulated-cell"
+_START_TIMEOUT_S = 60.0  # the child imports numpy, scipy and the emulators first
+_STOP_TIMEOUT_S = 10.0
+
+
+def free_udp_port() -> int:
+    """A UDP port nothing on this machine has bound right now: the embedded cell's
+    udp_multicast bus, apart from any other cell's (and `uscald sim`'s default)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("0.0.0.0", 0))
+        return int(s.getsockname()[1])
 
 
 class EmbeddedCell:
-    """`build` makes the EmulatedCell (called in the cell's thread, so that building its
-    world does not hold the daemon's loop either). `start()` hands back its endpoints
-    or raises what the cell raised (with the thread gone); `close()` closes the cell in
-    its own loop and joins the thread. Both are awaited on the daemon's loop."""
+    """`build` makes the EmulatedCell in the child, so it must pickle (a
+    functools.partial of EmulatedCell and its arguments). `start()` hands back its
+    endpoints or raises what the cell raised (with the child gone); `close()` closes
+    the cell in the child and waits for it to end. Both are awaited on the daemon's
+    loop; the waits run in worker threads."""
 
     def __init__(self, build: Callable[[], EmulatedCell]) -> None:
         self._build = build
-        self._thread: threading.Thread | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._started: concurrent.futures.Future[Endpoints] = concurrent.futures.Future()
-        self._ended: concurrent.futures.Future[None] = concurrent.futures.Future()
-        self.cell: EmulatedCell | None = None
+        self._proc: Any = None  # multiprocessing's SpawnProcess
+        self._conn: multiprocessing.connection.Connection | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else int(self._proc.pid)
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and bool(self._proc.is_alive())
 
     async def start(self) -> Endpoints:
-        if self._thread is not None:
+        if self._proc is not None:
             raise RuntimeError("the embedded cell was started already")
-        # daemon=True only as a last resort: close() always joins it; a thread hung in
-        # the cell must not also keep the process from exiting
-        self._thread = threading.Thread(target=self._main, name=THREAD_NAME, daemon=True)
-        self._thread.start()
+        ctx = multiprocessing.get_context("spawn")  # the daemon has threads: no fork
+        ours, theirs = ctx.Pipe()
+        # daemon=True: a last resort, multiprocessing stops it when the daemon exits
+        self._proc = ctx.Process(target=_child_main, args=(self._build, theirs),
+                                 name=PROCESS_NAME, daemon=True)
+        self._conn = ours
         try:
-            return await asyncio.wrap_future(self._started)
+            await asyncio.to_thread(self._proc.start)
+            theirs.close()
+            kind, value = await asyncio.to_thread(self._first_message)
+            if kind == "error":
+                raise value
+            assert isinstance(value, Endpoints)
+            return value
         except BaseException:
             await self.close()
             raise
 
+    def _first_message(self) -> tuple[str, Any]:
+        assert self._conn is not None
+        if not self._conn.poll(_START_TIMEOUT_S):
+            return "error", TimeoutError(
+                f"the emulated cell's process did not start in {_START_TIMEOUT_S:g} s")
+        try:
+            msg: tuple[str, Any] = self._conn.recv()
+            return msg
+        except EOFError:
+            self._proc.join(_STOP_TIMEOUT_S)
+            return "error", RuntimeError(
+                f"the emulated cell's process ended at start (exit code "
+                f"{self._proc.exitcode})")
+
     async def close(self) -> None:
-        thread = self._thread
-        if thread is None:
+        proc, conn = self._proc, self._conn
+        if proc is None:
             return
-        loop, stop = self._loop, self._stop
-        if loop is not None and stop is not None and not self._ended.done():
-            # the loop may have ended meanwhile (a start that failed): nothing to tell it
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(stop.set)
-        try:
-            await asyncio.wait_for(asyncio.wrap_future(self._ended), _JOIN_TIMEOUT_S)
-        except TimeoutError:
-            log.error("the embedded emulated cell did not close in %.0f s", _JOIN_TIMEOUT_S)
-        except Exception as exc:  # said, not raised: the daemon is stopping anyway
-            log.error("closing the embedded emulated cell: %s: %s", type(exc).__name__, exc)
-        # it has returned from its loop (or is hung): the join is immediate or bounded
-        await asyncio.to_thread(thread.join, _JOIN_TIMEOUT_S)
-        self._thread = None
+        if conn is not None:
+            conn.close()  # the child reads end-of-file: it closes the cell and ends
+            self._conn = None
+        if proc.pid is not None:  # started (a failed spawn leaves nothing to wait for)
+            await asyncio.to_thread(proc.join, _STOP_TIMEOUT_S)
+            if proc.is_alive():
+                log.error("the embedded emulated cell did not end in %.0f s: killed",
+                          _STOP_TIMEOUT_S)
+                proc.kill()
+                await asyncio.to_thread(proc.join, _STOP_TIMEOUT_S)
+            elif proc.exitcode != 0:
+                log.error("the embedded emulated cell ended with exit code %s",
+                          proc.exitcode)
+            with contextlib.suppress(ValueError):  # still running after the kill
+                proc.close()
+        self._proc = None
 
-    @property
-    def alive(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
 
-    # ------------------------------------------------------------ in the cell's thread
-    def _main(self) -> None:
-        try:
-            asyncio.run(self._serve())
-        except BaseException as exc:
-            if not self._started.done():
-                self._started.set_exception(exc)
-            if not self._ended.done():
-                self._ended.set_exception(exc)
-        else:
-            if not self._started.done():  # cannot happen: _serve sets one or raises
-                self._started.set_exception(RuntimeError("the embedded cell did not start"))
-            self._ended.set_result(None)
+# ------------------------------------------------------------------ in the child
+def _child_main(build: Callable[[], EmulatedCell],
+                conn: multiprocessing.connection.Connection) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon stops it, through the pipe
+    from uscald.service.logs import setup_logging
 
-    async def _serve(self) -> None:
-        self._loop = asyncio.get_running_loop()
-        self._stop = asyncio.Event()
-        cell = self.cell = self._build()
+    setup_logging()
+    asyncio.run(_child_serve(build, conn))
+
+
+async def _child_serve(build: Callable[[], EmulatedCell],
+                       conn: multiprocessing.connection.Connection) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    loop.add_signal_handler(signal.SIGTERM, stop.set)
+    loop.add_reader(conn.fileno(), stop.set)  # end-of-file: the daemon closed it, or died
+    try:
+        cell = build()
         try:
             ends = await cell.start()
         except BaseException:
@@ -100,8 +147,23 @@ class EmbeddedCell:
             except Exception as exc:
                 log.debug("closing a cell that failed to start: %s", exc)
             raise
-        self._started.set_result(ends)
-        try:
-            await self._stop.wait()
-        finally:
-            await cell.close()
+    except Exception as exc:
+        _send(conn, ("error", exc))
+        return
+    _send(conn, ("ready", ends))
+    try:
+        await stop.wait()
+    finally:
+        loop.remove_reader(conn.fileno())
+        await cell.close()
+
+
+def _send(conn: multiprocessing.connection.Connection, msg: tuple[str, Any]) -> None:
+    try:
+        conn.send(msg)
+    except (OSError, ValueError):
+        pass  # the daemon is gone: nobody to tell
+    except Exception as exc:  # an error that does not pickle: told as text
+        with contextlib.suppress(OSError, ValueError):
+            conn.send(("error", RuntimeError(f"{type(msg[1]).__name__}: {msg[1]}")))
+        log.debug("could not send %r: %s", msg[0], exc)
