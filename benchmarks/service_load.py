@@ -58,6 +58,40 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+def children_rss_mb(pid: int) -> dict[str, float]:
+    """The RSS of the daemon's child processes, by what they are (the embedded mode's
+    emulated cell; multiprocessing's resource tracker)."""
+    out: dict[str, float] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != pid:
+                continue
+            cmd = (stat.parent / "cmdline").read_bytes()
+            name = ("the emulated cell" if b"spawn_main" in cmd else
+                    "the resource tracker" if b"resource_tracker" in cmd else "another child")
+            out[name] = out.get(name, 0.0) + rss_mb(int(stat.parent.name))
+        except (OSError, RuntimeError, ValueError, IndexError):
+            continue
+    return out
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def steal_s() -> float:
+    """The machine's steal time so far (a VM's CPUs taken by its host), all CPUs."""
+    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def cpu_s(pid: int) -> float:
     """The process's user + system CPU time so far (all its threads)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -253,6 +287,7 @@ def main() -> None:
                 time.sleep(0.1)
         time.sleep(2.0)  # settled: the first link check done
         idle_rss = rss_mb(daemon.pid)
+        idle_children = children_rss_mb(daemon.pid)
 
         runs = Calibrations(base)
         if not args.idle:
@@ -267,14 +302,16 @@ def main() -> None:
         control = mp.get_context("spawn").Process(target=control_process,
                                                   args=(args.seconds, cq))
         control.start()
-        cpu0 = {p.pid: cpu_s(p.pid) for p in (daemon, sim) if p is not None}
-        t_cpu0 = time.monotonic()
+        cell_pids = [] if args.external else children_of(daemon.pid)
+        cpu0 = {p: cpu_s(p) for p in [daemon.pid, *cell_pids, *([sim.pid] if sim else [])]}
+        t_cpu0, steal0 = time.monotonic(), steal_s()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
         # at once: the daemon's per-second figures reach back 120 s
         lag = httpx.get(base + API + "/health").json()["loop_lag"]
         t_lag_mono = time.monotonic()
         cpu_used = {pid: cpu_s(pid) - c for pid, c in cpu0.items()}
+        stolen_s = steal_s() - steal0
         loader.join()
         (control_max_ms, control_cpu_ms, control_wait_ms, control_gil_ms, control_over,
          control_seconds) = cq.get(timeout=60.0)
@@ -342,12 +379,14 @@ def main() -> None:
     print(f"  since the daemon's start (start-up included): {lag['over_20ms']} stalls over "
           f"20 ms, longest {lag['max_ms']:.1f} ms ({lag['max_on_cpu_ms']:.1f} ms computing)")
     span_s = t_lag_mono - t_cpu0
+    emu_cpu = sum(cpu_used[p] for p in cell_pids) + (0.0 if sim is None else cpu_used[sim.pid])
     print(f"CPU over the load ({span_s:.0f} s): the daemon {cpu_used[daemon.pid]:.1f} s "
-          f"({100 * cpu_used[daemon.pid] / span_s:.0f} % of one core)"
-          + ("" if sim is None else f", the `uscald sim` process {cpu_used[sim.pid]:.1f} s "
-             f"({100 * cpu_used[sim.pid] / span_s:.0f} %)"))
+          f"({100 * cpu_used[daemon.pid] / span_s:.0f} % of one core), the emulated cell's "
+          f"process(es) {emu_cpu:.1f} s ({100 * emu_cpu / span_s:.0f} %); the machine's "
+          f"steal time (its CPUs taken by the VM's host) {stolen_s:.2f} s")
     print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
-          f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
+          f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB"
+          + "".join(f"; {k} (its child) {v:.1f} MB idle" for k, v in idle_children.items()))
     print(f"daemon log: {log_path}")
     stalls = [ln for ln in log_path.read_text().splitlines() if "event loop blocked" in ln]
     if stalls:

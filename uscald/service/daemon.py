@@ -60,8 +60,9 @@ class LoopLagMonitor:
     A stall is split, over the sleep, into the loop thread's own CPU time (computing on
     the loop: a blocking call of ours), its time runnable but waiting for a CPU (the
     machine's cores taken: other processes, or our worker threads), and the rest, off
-    the CPU and not runnable: in this process, waiting for the interpreter's lock that
-    another thread holds (the solver's, the embedded emulators'), or a blocking call."""
+    the CPU and not runnable: waiting for the interpreter's lock that another thread
+    holds (the solver's), or a blocking call; in a virtual machine also the time its
+    host took the CPU from it (steal), which the guest's scheduler does not see."""
 
     def __init__(self, keep_s: int = 120) -> None:
         self.samples = 0
@@ -112,8 +113,8 @@ class LoopLagMonitor:
                 self.over += 1
                 log.warning("event loop blocked %.1f ms (%.1f ms of it computing on the "
                             "loop, %.1f ms waiting for a CPU, %.1f ms off the CPU: the "
-                            "GIL)", lag * 1e3, on_cpu * 1e3, cpu_wait * 1e3,
-                            gil_wait * 1e3)
+                            "GIL, or a VM's CPU taken by its host)", lag * 1e3,
+                            on_cpu * 1e3, cpu_wait * 1e3, gil_wait * 1e3)
 
 
 async def warm_routes(app: Any) -> None:

@@ -87,7 +87,8 @@ class LoopLag(BaseModel):
     max_on_cpu_ms: float
     # ... runnable but waiting for a CPU (the machine's cores taken; 0 without schedstat)
     max_cpu_wait_ms: float = 0.0
-    # ... the rest, off the CPU: waiting for the GIL another thread holds (or blocked)
+    # ... the rest, off the CPU: waiting for the GIL another thread holds, a blocking
+    # call, or (in a VM) its host holding the CPU
     max_gil_wait_ms: float = 0.0
     over_20ms: int
     recent_max_ms: list[float]  # the longest stall of each of the last whole seconds
