@@ -365,7 +365,7 @@ def main() -> None:
           f"{worst_cpu:.1f} ms, seconds over 20 ms: "
           f"{sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}; waiting for a CPU "
           f"(the machine's cores taken): {max(recent_wait, default=float('nan')):.1f} ms; off "
-          f"the CPU (the GIL held by another of its threads): "
+          f"the CPU (the GIL held by another thread, or the host's steal): "
           f"{max(recent_gil, default=float('nan')):.1f} ms")
     print(f"  control, a bare asyncio process with the same probe beside the load: longest "
           f"stall {control_max_ms:.1f} ms (parts: {control_cpu_ms:.1f} computing, "
