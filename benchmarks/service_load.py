@@ -26,6 +26,7 @@ import collections
 import json
 import multiprocessing as mp
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -242,6 +243,10 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=200.0, help="status requests per second")
     ap.add_argument("--idle", action="store_true",
                     help="no calibration during the load (the baseline)")
+    ap.add_argument("--asyncio-debug", action="store_true",
+                    help="the daemon in asyncio's debug mode, which names every single "
+                    "callback that held its loop over 20 ms (slower: its figures are an "
+                    "upper bound)")
     ap.add_argument("--external", action="store_true",
                     help="the emulated cell in a `uscald sim` process of its own (as a real "
                     "cell is outside the daemon) instead of inside the daemon")
@@ -255,6 +260,8 @@ def main() -> None:
            and k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
     env.update(USCALD_SERVER__PORT=str(port), STATE_DIRECTORY=state,
                USCALD_API_TOKEN=TOKEN, USCALD_LOOP_LAG_MONITOR="1")
+    if args.asyncio_debug:
+        env["PYTHONASYNCIODEBUG"] = "1"  # the daemon only, not the load or the control
     config = ROOT / "config" / "emulated.toml"
     sim = None
     if args.external:
@@ -387,6 +394,14 @@ def main() -> None:
     print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
           f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB"
           + "".join(f"; {k} (its child) {v:.1f} MB idle" for k, v in idle_children.items()))
+    if args.asyncio_debug:
+        text = log_path.read_text()
+        served = text[text.find("listening on"):]
+        slow = [(float(m.group(2)) * 1e3, m.group(1)) for m in re.finditer(
+            r"Executing (.*?) took (\d+\.\d+) seconds", served)]
+        longest = max(slow, default=(0.0, ""))
+        print(f"asyncio debug: single callbacks that held the loop over 20 ms after "
+              f"listening: {len(slow)}, longest {longest[0]:.1f} ms {longest[1][:160]}")
     print(f"daemon log: {log_path}")
     stalls = [ln for ln in log_path.read_text().splitlines() if "event loop blocked" in ln]
     if stalls:
