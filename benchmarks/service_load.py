@@ -2,9 +2,10 @@
 status requests/s for 60 s during a calibration, p99 latency < 20 ms, the event loop
 never blocked > 20 ms, idle RSS < 150 MB).
 
-`uscald serve --config config/emulated.toml` (the emulated cell inside the daemon) is
-started as a subprocess with its loop-lag monitor on (USCALD_LOOP_LAG_MONITOR=1). Its
-idle RSS is read from /proc/PID/status once it answers, before any run. Then a thread
+`uscald serve --config config/emulated.toml` (the emulated cell started by the daemon,
+in a child process of its own; `--external`: in a `uscald sim` process) is started as
+a subprocess with its loop-lag monitor on (USCALD_LOOP_LAG_MONITOR=1). Its idle RSS
+is read from /proc/PID/status once it answers, before any run. Then a thread
 keeps a calibration running (one after the other, each followed over its events) while
 a separate process sends the status requests on an open-loop schedule: request i is due
 at t0 + i/rate whatever the earlier ones are doing, and its latency is counted from
@@ -12,10 +13,13 @@ that due time, so a stall of the daemon shows in the figures instead of quietly 
 the requests after it (coordinated omission). The requests alternate between
 GET /api/v1/health and GET /api/v1/calibrations?limit=1 (the token's, through the
 history). Printed: p50/p99/max latency, the achieved rate, how much of the load fell
-during a run, the event loop's longest stall in the load's window (the daemon's own
-measurement: a 10 ms sleep's overshoot), and the idle RSS.
+during a run, the event loop's stalls in the load's window (the daemon's own
+measurement: a 10 ms sleep's overshoot, split into computing on the loop, waiting for
+a CPU, and off the CPU), the same probe's figures in a bare asyncio process beside the
+load (the machine's share), the CPU used, and the idle RSS (the daemon's; its children's).
 
-Usage: python benchmarks/service_load.py [--seconds 60] [--rate 200]
+Usage: python benchmarks/service_load.py [--seconds 60] [--rate 200] [--external]
+       [--idle] [--asyncio-debug]
 """
 
 from __future__ import annotations
@@ -351,7 +355,8 @@ def main() -> None:
     recent_gil = lag["recent_gil_wait_max_ms"][-window_s:]
     p50, p99 = np.percentile(lat_ms, [50, 99])
     states = [s for _, _, s in runs.windows]
-    where = "a `uscald sim` process" if args.external else "the daemon (embedded)"
+    where = ("a `uscald sim` process" if args.external
+             else "a child process of the daemon (embedded)")
     during_what = "no calibration (--idle)" if args.idle else "calibrations back to back"
     print(f"emulated cell in {where}; {during_what}")
     print(f"load: {len(rows)} status requests in {elapsed:.1f} s, open loop at "
