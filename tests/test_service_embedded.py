@@ -11,11 +11,12 @@ import functools
 import multiprocessing
 import os
 import signal
+import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import can
 import httpx
 import pytest
 from service_daemon import Daemon, free_port, write_config
@@ -26,7 +27,7 @@ from uscald.config import CellConfig
 from uscald.devices.digitizer import GateConfig
 from uscald.kinematics import RobotModel
 from uscald.service.app import API, create_app
-from uscald.service.embedded import PROCESS_NAME, EmbeddedCell, free_udp_port
+from uscald.service.embedded import PROCESS_NAME, THREAD_NAME, CellProcess, EmbeddedCell
 from uscald.service.settings import ServiceSettings
 from uscald.sim.cell import EmulatedCell
 
@@ -100,42 +101,68 @@ async def test_a_start_that_fails_after_the_cell_started_closes_it(
     assert cells() == []
 
 
-def _unbindable(robot: RobotModel, cell: CellConfig) -> EmulatedCell:
-    emu = EmulatedCell(robot, cell, 0, can_interface="udp_multicast",
-                       can_port=free_udp_port())
+def _unbindable(robot: RobotModel, cell: CellConfig, **can_args: Any) -> EmulatedCell:
+    emu = EmulatedCell(robot, cell, 0, **can_args)
     emu.controller.host = "256.0.0.1"  # no such address: the TCP server cannot start
     return emu
 
 
-# made in the child, so picklable: functools.partial, module-level functions
-BUILDS: dict[str, tuple[Callable[..., EmulatedCell], type, str | None]] = {
-    "building the world": (
-        functools.partial(EmulatedCell, can_interface="socketcan"), ValueError,
-        "can_interface 'socketcan'"),
-    "starting the servers": (_unbindable, OSError, None),
-}
+def _no_multicast(robot: RobotModel, cell: CellConfig, **can_args: Any) -> EmulatedCell:
+    """As on a machine with only a loopback interface up: no multicast route."""
+    if can_args["can_interface"] == "udp_multicast":
+        raise can.CanInitializationError("could not create or configure socket")
+    return EmulatedCell(robot, cell, 0, **can_args)
 
 
-@pytest.mark.parametrize("where", list(BUILDS))
-async def test_a_cell_that_cannot_start_says_why_and_leaves_no_thread(
-        robot: RobotModel, cell: CellConfig, where: str) -> None:
-    build, error, message = BUILDS[where]
-    emu = EmbeddedCell(functools.partial(build, robot, cell, 0) if where == "building the world"
-                       else functools.partial(build, robot, cell))
-    with pytest.raises(error, match=message):
+def threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == THREAD_NAME]
+
+
+async def test_a_cell_whose_world_cannot_be_built_says_why_and_leaves_no_process(
+        robot: RobotModel, cell: CellConfig) -> None:
+    host = CellProcess(functools.partial(EmulatedCell, robot, cell, 0,
+                                         can_interface="socketcan"))
+    with pytest.raises(ValueError, match="can_interface 'socketcan'"):
+        await host.start()
+    assert not host.alive and cells() == []
+    await host.close()  # closing again: nothing left to do, no error
+
+
+async def test_a_cell_whose_servers_cannot_start_says_why_and_leaves_nothing(
+        robot: RobotModel, cell: CellConfig) -> None:
+    emu = EmbeddedCell(functools.partial(_unbindable, robot, cell))
+    with pytest.raises(OSError):
         await emu.start()
-    assert not emu.alive and cells() == []
-    await emu.close()  # closing again: nothing left to do, no error
+    assert not emu.alive and cells() == [] and threads() == []
+    await emu.close()
+
+
+async def test_without_multicast_the_cell_runs_in_a_thread_on_a_virtual_bus(
+        robot: RobotModel, cell: CellConfig, caplog: pytest.LogCaptureFixture) -> None:
+    emu = EmbeddedCell(functools.partial(_no_multicast, robot, cell))
+    ends = await emu.start()
+    try:
+        assert emu.hosted_in == "thread" and ends.can_interface == "virtual"
+        assert cells() == [] and len(threads()) == 1
+        assert "cannot be udp_multicast here" in caplog.text
+        assert emulator_tasks() == []  # its own loop, not this one
+        devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
+        try:
+            assert (await devices.controller.read_correction()).version == 0
+        finally:
+            await close_devices(devices)
+    finally:
+        await emu.close()
+    assert threads() == [] and not emu.alive
 
 
 async def test_the_cells_own_devices_work_across_the_processes(
         robot: RobotModel, cell: CellConfig) -> None:
     """TCP, socket:// and python-can's udp_multicast bus, to the cell's process."""
-    emu = EmbeddedCell(functools.partial(EmulatedCell, robot, cell, 0,
-                                         can_interface="udp_multicast",
-                                         can_port=free_udp_port()))
+    emu = EmbeddedCell(functools.partial(EmulatedCell, robot, cell, 0))
     ends = await emu.start()
     try:
+        assert emu.hosted_in == "process" and ends.can_interface == "udp_multicast"
         devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
         try:
             correction = await devices.controller.read_correction()

@@ -112,22 +112,22 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
     if d.mode == "embedded":
         import numpy as np
 
-        from uscald.service.embedded import EmbeddedCell, free_udp_port
+        from uscald.service.embedded import EmbeddedCell
         from uscald.sim.cell import EmulatedCell
 
         cell, robot = app.state.cell, app.state.robot
         e = d.emulated
         # in a child process of its own (uscald.service.embedded): the emulators' physics
-        # off the daemon's loop and its interpreter lock; so the bus is udp_multicast
+        # off the daemon's loop and its interpreter lock; the bus is the host's choice
         emu = EmbeddedCell(functools.partial(
             EmulatedCell, robot, cell, e.seed, noise=e.noise,
             offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
-            can_interface="udp_multicast", can_port=free_udp_port(),
             # as the VAL3 application keeps its data on the controller's
             # disk: a persisted correction survives the daemon's restart
             controller_data=settings.state_directory() / "emulated-controller.json"))
         ends = await emu.start()
-        log.info("embedded emulated cell (seed %d) on %s", e.seed, ends.as_dict())
+        log.info("embedded emulated cell (seed %d, in a %s) on %s", e.seed, emu.hosted_in,
+                 ends.as_dict())
         return DeviceEndpoints.of(ends.as_dict()), emu
     dig = d.digitizer
     opts = (("port", dig.port),) if dig.port is not None else ()

@@ -10,6 +10,10 @@ the status requests by up to ~30 ms; in a thread of the daemon they still held t
 interpreter's lock, and the loop waited for it by up to ~100 ms (a lower
 sys.setswitchinterval did not help: docs/deploy.md, "Load and event-loop lag").
 
+Where udp_multicast cannot work (a machine with no multicast route: only a loopback
+interface up), the cell falls back to a thread of the daemon with its own loop and
+python-can's `virtual` bus, said in a warning: off the loop still, but sharing the lock.
+
 The child ends with the daemon: when told to (close()), on SIGTERM (systemd stops the
 whole control group), and when the daemon dies without a word (kill -9): its end of the
 pipe then reads end-of-file. Ctrl-C at a terminal reaches the child too: it leaves the
@@ -18,22 +22,28 @@ stop to the daemon."""
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
+import functools
 import logging
 import multiprocessing
 import multiprocessing.connection
+import secrets
 import signal
 import socket
+import threading
 from collections.abc import Callable
 from typing import Any
+
+import can
 
 from uscald.sim.cell import EmulatedCell, Endpoints
 
 log = logging.getLogger("uscald.service.embedded")
 
-PROCESS_NAME = "uscald-emulated-cell"
-_START_TIMEOUT_S = 60.0  # the child imports numpy, scipy and the emulators first
+PROCESS_NAME = THREAD_NAME = "uscald-emulated-cell"
 _STOP_TIMEOUT_S = 10.0
+_START_TIMEOUT_S = 60.0  # the child imports numpy, scipy and the emulators first
 
 
 def free_udp_port() -> int:
@@ -45,11 +55,50 @@ def free_udp_port() -> int:
 
 
 class EmbeddedCell:
-    """`build` makes the EmulatedCell in the child, so it must pickle (a
-    functools.partial of EmulatedCell and its arguments). `start()` hands back its
-    endpoints or raises what the cell raised (with the child gone); `close()` closes
-    the cell in the child and waits for it to end. Both are awaited on the daemon's
-    loop; the waits run in worker threads."""
+    """The embedded mode's emulated cell: `build` makes it given the bus (a picklable
+    functools.partial of EmulatedCell without `can_*` arguments). `start()` hands back
+    its endpoints or raises what the cell raised (with nothing left running); `close()`
+    closes it and waits for its process or thread to end. `hosted_in` says which."""
+
+    def __init__(self, build: Callable[..., EmulatedCell]) -> None:
+        self._build = build
+        self._host: CellProcess | CellThread | None = None
+        self.hosted_in: str | None = None
+
+    @property
+    def alive(self) -> bool:
+        return self._host is not None and self._host.alive
+
+    async def start(self) -> Endpoints:
+        if self._host is not None:
+            raise RuntimeError("the embedded cell was started already")
+        proc = CellProcess(functools.partial(self._build, can_interface="udp_multicast",
+                                             can_port=free_udp_port()))
+        try:
+            ends = await proc.start()
+            self._host, self.hosted_in = proc, "process"
+            return ends
+        except can.CanInitializationError as exc:
+            log.warning("the emulated cell's bus cannot be udp_multicast here (%s): the "
+                        "cell runs in a thread of the daemon instead, on a virtual bus "
+                        "(sharing the daemon's interpreter lock)", exc)
+        thread = CellThread(functools.partial(
+            self._build, can_interface="virtual",
+            can_channel=f"uscald-embedded-{secrets.token_hex(4)}"))
+        ends = await thread.start()
+        self._host, self.hosted_in = thread, "thread"
+        return ends
+
+    async def close(self) -> None:
+        if self._host is not None:
+            await self._host.close()
+            self._host = None
+
+
+class CellProcess:
+    """The first choice: a child process (spawned). `build` makes the EmulatedCell in
+    the child, so it must pickle (a functools.partial of EmulatedCell and its
+    arguments). The waits run in worker threads."""
 
     def __init__(self, build: Callable[[], EmulatedCell]) -> None:
         self._build = build
@@ -119,6 +168,90 @@ class EmbeddedCell:
             with contextlib.suppress(ValueError):  # still running after the kill
                 proc.close()
         self._proc = None
+
+
+
+class CellThread:
+    """The fallback host: a thread of the daemon with its own asyncio loop (python-can's
+    `virtual` bus, shared by the threads of one process). Off the daemon's loop, but
+    sharing its interpreter lock. `build` is called in the thread."""
+
+    def __init__(self, build: Callable[[], EmulatedCell]) -> None:
+        self._build = build
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._started: concurrent.futures.Future[Endpoints] = concurrent.futures.Future()
+        self._ended: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self.cell: EmulatedCell | None = None
+
+    async def start(self) -> Endpoints:
+        if self._thread is not None:
+            raise RuntimeError("the embedded cell was started already")
+        # daemon=True only as a last resort: close() always joins it; a thread hung in
+        # the cell must not also keep the process from exiting
+        self._thread = threading.Thread(target=self._main, name=THREAD_NAME, daemon=True)
+        self._thread.start()
+        try:
+            return await asyncio.wrap_future(self._started)
+        except BaseException:
+            await self.close()
+            raise
+
+    async def close(self) -> None:
+        thread = self._thread
+        if thread is None:
+            return
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None and not self._ended.done():
+            # the loop may have ended meanwhile (a start that failed): nothing to tell it
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(stop.set)
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(self._ended), _STOP_TIMEOUT_S)
+        except TimeoutError:
+            log.error("the embedded emulated cell did not close in %.0f s", _STOP_TIMEOUT_S)
+        except Exception as exc:  # said, not raised: the daemon is stopping anyway
+            log.error("closing the embedded emulated cell: %s: %s", type(exc).__name__, exc)
+        # it has returned from its loop (or is hung): the join is immediate or bounded
+        await asyncio.to_thread(thread.join, _STOP_TIMEOUT_S)
+        self._thread = None
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------ in the cell's thread
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as exc:
+            if not self._started.done():
+                self._started.set_exception(exc)
+            if not self._ended.done():
+                self._ended.set_exception(exc)
+        else:
+            if not self._started.done():  # cannot happen: _serve sets one or raises
+                self._started.set_exception(RuntimeError("the embedded cell did not start"))
+            self._ended.set_result(None)
+
+    async def _serve(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        cell = self.cell = self._build()
+        try:
+            ends = await cell.start()
+        except BaseException:
+            try:  # what did start, closed; the start's error is the one to tell
+                await cell.close()
+            except Exception as exc:
+                log.debug("closing a cell that failed to start: %s", exc)
+            raise
+        self._started.set_result(ends)
+        try:
+            await self._stop.wait()
+        finally:
+            await cell.close()
 
 
 # ------------------------------------------------------------------ in the child
