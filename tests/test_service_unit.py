@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import sys
 import threading
 import time
@@ -16,6 +17,7 @@ import httpx
 import pytest
 
 from uscald.config import ConfigError
+from uscald.service.app import create_app
 from uscald.service.client import (
     ClientError,
     DaemonClient,
@@ -23,8 +25,9 @@ from uscald.service.client import (
     DaemonUnreachableError,
     resolve_target,
 )
-from uscald.service.daemon import LoopLagMonitor
+from uscald.service.daemon import LoopLagMonitor, warm_routes
 from uscald.service.models import CalibrationRequest, RunOut
+from uscald.service.settings import ServiceSettings
 
 API = "/api/v1"
 
@@ -236,3 +239,21 @@ def test_loop_lag_monitor_tells_a_thread_holding_the_gil_from_computing_on_the_l
     assert snap.max_ms >= 50.0, snap
     assert snap.max_gil_wait_ms >= 40.0, snap
     assert snap.max_on_cpu_ms < 20.0, snap  # the loop itself computed nothing
+
+
+async def test_the_routes_are_warmed_before_serving_without_being_counted(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """warm_routes: one in-process request straight to the router, answered 404 by it
+    (no endpoint run, no middleware: the metrics do not count it, nothing is audited)."""
+    app = create_app(ServiceSettings.model_validate(
+        {"state": {"directory": str(tmp_path / "state")}}))
+    with caplog.at_level(logging.WARNING, logger="uscald.service.daemon"):
+        await warm_routes(app)
+    assert "warming the routes" not in caplog.text  # it answered 404 and raised nothing
+    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                 base_url="http://t") as c:
+        before = (await c.get("/metrics")).text
+        assert (await c.get("/api/v1/health")).status_code == 200
+        after = (await c.get("/metrics")).text
+    assert "uscald_http_requests_total{" not in before  # the warm-up was not counted
+    assert 'route="/api/v1/health",status="200"} 1.0' in after  # a real request is
