@@ -2,9 +2,10 @@
 status requests/s for 60 s during a calibration, p99 latency < 20 ms, the event loop
 never blocked > 20 ms, idle RSS < 150 MB).
 
-`uscald serve --config config/emulated.toml` (the emulated cell inside the daemon) is
-started as a subprocess with its loop-lag monitor on (USCALD_LOOP_LAG_MONITOR=1). Its
-idle RSS is read from /proc/PID/status once it answers, before any run. Then a thread
+`uscald serve --config config/emulated.toml` (the emulated cell started by the daemon,
+in a child process of its own; `--external`: in a `uscald sim` process) is started as
+a subprocess with its loop-lag monitor on (USCALD_LOOP_LAG_MONITOR=1). Its idle RSS
+is read from /proc/PID/status once it answers, before any run. Then a thread
 keeps a calibration running (one after the other, each followed over its events) while
 a separate process sends the status requests on an open-loop schedule: request i is due
 at t0 + i/rate whatever the earlier ones are doing, and its latency is counted from
@@ -12,10 +13,13 @@ that due time, so a stall of the daemon shows in the figures instead of quietly 
 the requests after it (coordinated omission). The requests alternate between
 GET /api/v1/health and GET /api/v1/calibrations?limit=1 (the token's, through the
 history). Printed: p50/p99/max latency, the achieved rate, how much of the load fell
-during a run, the event loop's longest stall in the load's window (the daemon's own
-measurement: a 10 ms sleep's overshoot), and the idle RSS.
+during a run, the event loop's stalls in the load's window (the daemon's own
+measurement: a 10 ms sleep's overshoot, split into computing on the loop, waiting for
+a CPU, and off the CPU), the same probe's figures in a bare asyncio process beside the
+load (the machine's share), the CPU used, and the idle RSS (the daemon's; its children's).
 
-Usage: python benchmarks/service_load.py [--seconds 60] [--rate 200]
+Usage: python benchmarks/service_load.py [--seconds 60] [--rate 200] [--external]
+       [--idle] [--asyncio-debug]
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import collections
 import json
 import multiprocessing as mp
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -56,6 +61,46 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def children_rss_mb(pid: int) -> dict[str, float]:
+    """The RSS of the daemon's child processes, by what they are (the embedded mode's
+    emulated cell; multiprocessing's resource tracker)."""
+    out: dict[str, float] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != pid:
+                continue
+            cmd = (stat.parent / "cmdline").read_bytes()
+            name = ("the emulated cell" if b"spawn_main" in cmd else
+                    "the resource tracker" if b"resource_tracker" in cmd else "another child")
+            out[name] = out.get(name, 0.0) + rss_mb(int(stat.parent.name))
+        except (OSError, RuntimeError, ValueError, IndexError):
+            continue
+    return out
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def steal_s() -> float:
+    """The machine's steal time so far (a VM's CPUs taken by its host), all CPUs."""
+    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
+def cpu_s(pid: int) -> float:
+    """The process's user + system CPU time so far (all its threads)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # ---------------------------------------------------------------- the load process
@@ -100,8 +145,7 @@ class _Connections:
             w.close()
 
 
-async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: float
-                ) -> list[Any]:
+async def _load(host: str, port: int, rate: float, seconds: float) -> list[Any]:
     n = int(rate * seconds)
     out: list[Any] = []
     conns = _Connections(host, port)
@@ -118,7 +162,9 @@ async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: floa
             status = type(exc).__name__
         out.append((due - start + t0_wall, time.perf_counter() - due, status))
 
-    start = time.perf_counter()
+    # wall time for the run windows; monotonic (one clock for every process here) for
+    # the daemon's per-second stall figures, which are keyed by int(time.monotonic())
+    start, t0_wall, t0_mono = time.perf_counter(), time.time(), time.monotonic()
     tasks = []
     for i in range(n):
         due = start + i / rate
@@ -128,6 +174,7 @@ async def _load(host: str, port: int, rate: float, seconds: float, t0_wall: floa
         tasks.append(asyncio.create_task(one(i, due)))
     await asyncio.gather(*tasks)
     out.append(("elapsed", time.perf_counter() - start))
+    out.append(("start_monotonic", t0_mono))
     conns.close()
     return out
 
@@ -141,18 +188,20 @@ def control_process(seconds: float, q: Any) -> None:
 
     logging.getLogger("uscald.service.daemon").setLevel(logging.ERROR)  # the figure only
 
-    async def run() -> float:
-        m = LoopLagMonitor()
+    async def run() -> tuple[float, float, float, float, int, list[float]]:
+        m = LoopLagMonitor(keep_s=int(seconds) + 10)
         task = asyncio.create_task(m.run())
         await asyncio.sleep(seconds)
         task.cancel()
-        return m.snapshot().max_ms
+        snap = m.snapshot()
+        return (snap.max_ms, snap.max_on_cpu_ms, snap.max_cpu_wait_ms, snap.max_gil_wait_ms,
+                snap.over_20ms, snap.recent_max_ms)
 
     q.put(asyncio.run(run()))
 
 
 def load_process(port: int, rate: float, seconds: float, q: Any) -> None:
-    q.put(asyncio.run(_load("127.0.0.1", port, rate, seconds, time.time())))
+    q.put(asyncio.run(_load("127.0.0.1", port, rate, seconds)))
 
 
 # ---------------------------------------------------------------- the runs
@@ -198,6 +247,10 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=200.0, help="status requests per second")
     ap.add_argument("--idle", action="store_true",
                     help="no calibration during the load (the baseline)")
+    ap.add_argument("--asyncio-debug", action="store_true",
+                    help="the daemon in asyncio's debug mode, which names every single "
+                    "callback that held its loop over 20 ms (slower: its figures are an "
+                    "upper bound)")
     ap.add_argument("--external", action="store_true",
                     help="the emulated cell in a `uscald sim` process of its own (as a real "
                     "cell is outside the daemon) instead of inside the daemon")
@@ -211,6 +264,8 @@ def main() -> None:
            and k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
     env.update(USCALD_SERVER__PORT=str(port), STATE_DIRECTORY=state,
                USCALD_API_TOKEN=TOKEN, USCALD_LOOP_LAG_MONITOR="1")
+    if args.asyncio_debug:
+        env["PYTHONASYNCIODEBUG"] = "1"  # the daemon only, not the load or the control
     config = ROOT / "config" / "emulated.toml"
     sim = None
     if args.external:
@@ -243,6 +298,7 @@ def main() -> None:
                 time.sleep(0.1)
         time.sleep(2.0)  # settled: the first link check done
         idle_rss = rss_mb(daemon.pid)
+        idle_children = children_rss_mb(daemon.pid)
 
         runs = Calibrations(base)
         if not args.idle:
@@ -257,14 +313,20 @@ def main() -> None:
         control = mp.get_context("spawn").Process(target=control_process,
                                                   args=(args.seconds, cq))
         control.start()
-        t_load = time.time()
+        cell_pids = [] if args.external else children_of(daemon.pid)
+        cpu0 = {p: cpu_s(p) for p in [daemon.pid, *cell_pids, *([sim.pid] if sim else [])]}
+        t_cpu0, steal0 = time.monotonic(), steal_s()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
-        loader.join()
-        control_max_ms = cq.get(timeout=60.0)
-        control.join()
-        t_end = time.time()
+        # at once: the daemon's per-second figures reach back 120 s
         lag = httpx.get(base + API + "/health").json()["loop_lag"]
+        t_lag_mono = time.monotonic()
+        cpu_used = {pid: cpu_s(pid) - c for pid, c in cpu0.items()}
+        stolen_s = steal_s() - steal0
+        loader.join()
+        (control_max_ms, control_cpu_ms, control_wait_ms, control_gil_ms, control_over,
+         control_seconds) = cq.get(timeout=60.0)
+        control.join()
         busy_rss = rss_mb(daemon.pid)
         runs.stop.set()
         if not args.idle:
@@ -279,17 +341,22 @@ def main() -> None:
                     proc.kill()
 
     elapsed = next(r[1] for r in results if r[0] == "elapsed")
-    rows = [r for r in results if r[0] != "elapsed"]
+    start_mono = next(r[1] for r in results if r[0] == "start_monotonic")
+    rows = [r for r in results if r[0] not in ("elapsed", "start_monotonic")]
     lat_ms = np.array([r[1] for r in rows]) * 1e3
     ok = [r for r in rows if r[2] == 200]
     errors = collections.Counter(str(r[2]) for r in rows if r[2] != 200)
     during = sum(1 for r in rows if any(a <= r[0] <= b for a, b, _ in runs.windows))
-    window_s = int(np.ceil(t_end - t_load)) + 1
+    # the completed seconds of the daemon's monitor from the load's first one on
+    window_s = int(t_lag_mono) - int(start_mono)
     recent = lag["recent_max_ms"][-window_s:]
     recent_cpu = lag["recent_on_cpu_max_ms"][-window_s:]
+    recent_wait = lag["recent_cpu_wait_max_ms"][-window_s:]
+    recent_gil = lag["recent_gil_wait_max_ms"][-window_s:]
     p50, p99 = np.percentile(lat_ms, [50, 99])
     states = [s for _, _, s in runs.windows]
-    where = "a `uscald sim` process" if args.external else "the daemon (embedded)"
+    where = ("a `uscald sim` process" if args.external
+             else "a child process of the daemon (embedded)")
     during_what = "no calibration (--idle)" if args.idle else "calibrations back to back"
     print(f"emulated cell in {where}; {during_what}")
     print(f"load: {len(rows)} status requests in {elapsed:.1f} s, open loop at "
@@ -300,22 +367,46 @@ def main() -> None:
     print(f"latency from the scheduled time: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max "
           f"{lat_ms.max():.1f} ms (requirement: p99 < 20 ms) -> "
           f"{'PASS' if p99 < 20.0 else 'FAIL'}")
-    print(f"event loop: seconds of the load with a stall over 20 ms: "
-          f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}")
-    print(f"event loop, longest stall in the load's window ({len(recent)} s): "
-          f"{max(recent, default=float('nan')):.1f} ms; stalls over 20 ms since the start: "
-          f"{lag['over_20ms']} (longest {lag['max_ms']:.1f} ms, start-up included) "
-          f"(requirement: never > 20 ms) -> "
-          f"{'PASS' if max(recent, default=0.0) <= 20.0 else 'FAIL'}")
-    print(f"event loop, of a stall the part computing on the loop (our own blocking, not "
-          f"waiting for a CPU or the GIL): longest {max(recent_cpu, default=float('nan')):.1f}"
-          f" ms in the load's window; seconds over 20 ms: "
-          f"{sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}")
-    print(f"control: a bare asyncio process beside the load stalled up to "
-          f"{control_max_ms:.1f} ms (the machine's share: {os.cpu_count()} cores, load "
-          f"average {os.getloadavg()[0]:.1f})")
+    worst, worst_cpu = max(recent, default=float("nan")), max(recent_cpu, default=float("nan"))
+    print(f"event loop, in the load's {len(recent)} s (the daemon's monitor, a 10 ms sleep's "
+          f"overshoot):")
+    print(f"  longest stall, all causes: {worst:.1f} ms; seconds with one over 20 ms: "
+          f"{sum(1 for v in recent if v > 20.0)} of {len(recent)}; each second's longest: "
+          f"median {np.median(recent):.1f} ms, p90 {np.percentile(recent, 90):.1f} ms")
+    print(f"  longest part of a stall computing on the loop's thread (our own blocking): "
+          f"{worst_cpu:.1f} ms, seconds over 20 ms: "
+          f"{sum(1 for v in recent_cpu if v > 20.0)} of {len(recent_cpu)}; waiting for a CPU "
+          f"(the machine's cores taken): {max(recent_wait, default=float('nan')):.1f} ms; off "
+          f"the CPU (the GIL held by another thread, or the host's steal): "
+          f"{max(recent_gil, default=float('nan')):.1f} ms")
+    print(f"  control, a bare asyncio process with the same probe beside the load: longest "
+          f"stall {control_max_ms:.1f} ms (parts: {control_cpu_ms:.1f} computing, "
+          f"{control_wait_ms:.1f} waiting for a CPU, {control_gil_ms:.1f} off the CPU), "
+          f"{control_over} over 20 ms; each second's longest: median "
+          f"{np.median(control_seconds):.1f} ms, p90 {np.percentile(control_seconds, 90):.1f} "
+          f"ms (the machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")
+    print(f"  requirement 'the event loop never blocked > 20 ms', judged on the longest "
+          f"stall (all causes): {'PASS' if worst <= 20.0 else 'FAIL'}; on the part "
+          f"computing on the loop: {'PASS' if worst_cpu <= 20.0 else 'FAIL'}")
+    print(f"  since the daemon's start (start-up included): {lag['over_20ms']} stalls over "
+          f"20 ms, longest {lag['max_ms']:.1f} ms ({lag['max_on_cpu_ms']:.1f} ms computing)")
+    span_s = t_lag_mono - t_cpu0
+    emu_cpu = sum(cpu_used[p] for p in cell_pids) + (0.0 if sim is None else cpu_used[sim.pid])
+    print(f"CPU over the load ({span_s:.0f} s): the daemon {cpu_used[daemon.pid]:.1f} s "
+          f"({100 * cpu_used[daemon.pid] / span_s:.0f} % of one core), the emulated cell's "
+          f"process(es) {emu_cpu:.1f} s ({100 * emu_cpu / span_s:.0f} %); the machine's "
+          f"steal time (its CPUs taken by the VM's host) {stolen_s:.2f} s")
     print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
-          f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
+          f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB"
+          + "".join(f"; {k} (its child) {v:.1f} MB idle" for k, v in idle_children.items()))
+    if args.asyncio_debug:
+        text = log_path.read_text()
+        served = text[text.find("listening on"):]
+        slow = [(float(m.group(2)) * 1e3, m.group(1)) for m in re.finditer(
+            r"Executing (.*?) took (\d+\.\d+) seconds", served)]
+        longest = max(slow, default=(0.0, ""))
+        print(f"asyncio debug: single callbacks that held the loop over 20 ms after "
+              f"listening: {len(slow)}, longest {longest[0]:.1f} ms {longest[1][:160]}")
     print(f"daemon log: {log_path}")
     stalls = [ln for ln in log_path.read_text().splitlines() if "event loop blocked" in ln]
     if stalls:

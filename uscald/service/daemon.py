@@ -13,11 +13,12 @@ import os
 import socket
 import time
 import types
+from collections.abc import Callable
 from typing import Any
 
 import uvicorn
 
-from uscald.service.app import create_app
+from uscald.service.app import API, create_app
 from uscald.service.models import LoopLag
 from uscald.service.runner import Runner
 from uscald.service.sdnotify import notify, watchdog_interval_s
@@ -32,53 +33,118 @@ _LAG_INTERVAL_S = 0.010
 _LAG_LOG_S = 0.020  # a stall past this is logged as it happens
 
 
+def _run_queue_s() -> Callable[[], float] | None:
+    """The loop thread's time spent runnable but waiting for a CPU (Linux schedstat's
+    second field, ns) as a reader bound to the calling thread; None where unavailable."""
+    try:
+        fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+    except OSError:
+        return None
+
+    def read() -> float:
+        return int(os.pread(fd, 128, 0).split()[1]) * 1e-9
+
+    try:
+        read()
+    except (OSError, IndexError, ValueError):
+        os.close(fd)
+        return None
+    return read
+
+
 class LoopLagMonitor:
     """A task that sleeps 10 ms and records how late it woke: the longest time any
     callback held the loop (solver, plotting and SQLite belong off it). Seen in
     /api/v1/health's `loop_lag` and as a warning line per stall over 20 ms.
 
-    A stall is also split by the loop thread's own CPU time over the sleep: the part
-    spent computing on the loop (a blocking call of ours) apart from the part the
-    thread waited for a CPU or for the GIL (a busy machine, or a worker thread)."""
+    A stall is split, over the sleep, into the loop thread's own CPU time (computing on
+    the loop: a blocking call of ours), its time runnable but waiting for a CPU (the
+    machine's cores taken: other processes, or our worker threads), and the rest, off
+    the CPU and not runnable: waiting for the interpreter's lock that another thread
+    holds (the solver's), or a blocking call; in a virtual machine also the time its
+    host took the CPU from it (steal), which the guest's scheduler does not see."""
 
     def __init__(self, keep_s: int = 120) -> None:
         self.samples = 0
         self.max_s = 0.0
         self.max_on_cpu_s = 0.0
+        self.max_cpu_wait_s = 0.0
+        self.max_gil_wait_s = 0.0
         self.over = 0
-        # per whole second, its longest stall (and on-CPU part): a benchmark reads its
-        # load's window without the start-up's stalls
-        self.per_second: collections.deque[tuple[float, float]] = collections.deque(
-            maxlen=keep_s)
+        # per whole second, its longest stall and the longest of each part: a benchmark
+        # reads its load's window without the start-up's stalls
+        self.per_second: collections.deque[tuple[float, float, float, float]] = (
+            collections.deque(maxlen=keep_s))
         self._second = int(time.monotonic())
-        self._second_max = (0.0, 0.0)
+        self._second_max = (0.0, 0.0, 0.0, 0.0)
 
     def snapshot(self) -> LoopLag:
+        ms = [[v * 1e3 for v in col] for col in zip(*self.per_second, strict=True)] or [
+            [], [], [], []]
         return LoopLag(interval_ms=_LAG_INTERVAL_S * 1e3, samples=self.samples,
                        max_ms=self.max_s * 1e3, max_on_cpu_ms=self.max_on_cpu_s * 1e3,
-                       over_20ms=self.over,
-                       recent_max_ms=[v * 1e3 for v, _ in self.per_second],
-                       recent_on_cpu_max_ms=[c * 1e3 for _, c in self.per_second])
+                       max_cpu_wait_ms=self.max_cpu_wait_s * 1e3,
+                       max_gil_wait_ms=self.max_gil_wait_s * 1e3, over_20ms=self.over,
+                       recent_max_ms=ms[0], recent_on_cpu_max_ms=ms[1],
+                       recent_cpu_wait_max_ms=ms[2], recent_gil_wait_max_ms=ms[3])
 
     async def run(self) -> None:
+        run_queue = _run_queue_s() or (lambda: 0.0)
         while True:
-            t0, c0 = time.perf_counter(), time.thread_time()
+            t0, c0, r0 = time.perf_counter(), time.thread_time(), run_queue()
             await asyncio.sleep(_LAG_INTERVAL_S)
-            lag = time.perf_counter() - t0 - _LAG_INTERVAL_S
+            lag = max(0.0, time.perf_counter() - t0 - _LAG_INTERVAL_S)
             on_cpu = min(lag, time.thread_time() - c0)
+            cpu_wait = min(lag - on_cpu, run_queue() - r0)
+            gil_wait = lag - on_cpu - cpu_wait
             self.samples += 1
             self.max_s = max(self.max_s, lag)
             self.max_on_cpu_s = max(self.max_on_cpu_s, on_cpu)
+            self.max_cpu_wait_s = max(self.max_cpu_wait_s, cpu_wait)
+            self.max_gil_wait_s = max(self.max_gil_wait_s, gil_wait)
             second = int(time.monotonic())
             if second != self._second:
                 self.per_second.append(self._second_max)
-                self._second, self._second_max = second, (0.0, 0.0)
-            self._second_max = (max(self._second_max[0], lag),
-                                max(self._second_max[1], on_cpu))
+                self._second, self._second_max = second, (0.0, 0.0, 0.0, 0.0)
+            self._second_max = tuple(  # type: ignore[assignment]
+                max(m, v) for m, v in zip(self._second_max, (lag, on_cpu, cpu_wait, gil_wait),
+                                          strict=True))
             if lag > _LAG_LOG_S:
                 self.over += 1
                 log.warning("event loop blocked %.1f ms (%.1f ms of it computing on the "
-                            "loop)", lag * 1e3, on_cpu * 1e3)
+                            "loop, %.1f ms waiting for a CPU, %.1f ms off the CPU: the "
+                            "GIL, or a VM's CPU taken by its host)", lag * 1e3,
+                            on_cpu * 1e3, cpu_wait * 1e3, gil_wait * 1e3)
+
+
+async def warm_routes(app: Any) -> None:
+    """FastAPI builds a router's routes (their fields, validators) at the first request
+    that reaches it: ~25-35 ms computing on the loop, which came as the first stall after
+    "listening". Here, before the lifespan and the socket, one in-process request for a
+    path under /api/v1 that no route serves, straight to the app's router: matching it
+    builds every route, and it runs no endpoint and no middleware (not counted in the
+    metrics, not audited). Its 404 is the router's own (no "app" in the scope)."""
+    path = f"{API}/"
+    scope: dict[str, Any] = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET",
+        "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"",
+        "root_path": "", "headers": [], "client": ("127.0.0.1", 0), "server": None}
+    status: list[int] = []
+
+    async def receive() -> dict[str, Any]:
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message: dict[str, Any]) -> None:
+        if message["type"] == "http.response.start":
+            status.append(message["status"])
+
+    try:
+        await app.router(scope, receive, send)
+    except Exception as exc:  # only a warm-up: the daemon starts without it
+        log.warning("warming the routes failed: %s: %s", type(exc).__name__, exc)
+        return
+    if status != [404]:
+        log.warning("warming the routes: GET %s answered %s, not 404", path, status)
 
 
 class _Server(uvicorn.Server):
@@ -96,10 +162,15 @@ class _Server(uvicorn.Server):
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         self.loop = asyncio.get_running_loop()
+        if self.loop.get_debug():
+            # PYTHONASYNCIODEBUG=1: asyncio logs the handle of each callback that holds
+            # the loop past what the lag monitor warns of (finding a stall's cause)
+            self.loop.slow_callback_duration = _LAG_LOG_S
         if os.environ.get(LOOP_LAG_ENV, "") not in ("", "0"):
             monitor = LoopLagMonitor()
             self.app.state.loop_lag = monitor
             self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
+        await warm_routes(self.app)
         await super().startup(sockets)
         if self.started and not self.should_exit:
             port = self.servers[0].sockets[0].getsockname()[1] if self.servers else None
