@@ -155,9 +155,9 @@ def summary(name: str, runs: list[dict[str, Any]], failures: list[str]) -> None:
     print(f"  max deviation, 20 poses      {after.max():.4f} mm against the block "
           f"(requirement <= 0.1; 3-D, real tool point, from the truth); {abs_mm.max():.4f} mm "
           "in the base frame")
-    print(f"  variance factor test         passed in {len(runs)} of {len(runs) + len(failures)} "
-          f"(the chi-square test of every identification; factor median {np.median(vf):.2f}, "
-          f"max {vf.max():.2f})")
+    print(f"  variance factor test         passed in {len(runs)} of {len(runs)} runs that "
+          f"identified (the chi-square test of every identification; factor median "
+          f"{np.median(vf):.2f}, max {vf.max():.2f}; a failed run says why above)")
     print(f"  max measured height error    {height.max():.4f} mm    (through the devices)")
     print(f"  errors within 2 sigma        {100 * within:.1f} % of {err.size} "
           "(requirement >= 90 %)")

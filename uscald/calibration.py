@@ -409,7 +409,7 @@ class _Run:
 
     async def teach(self) -> list[Observation]:
         taught: list[Observation] = []
-        for i, t in enumerate(self.teach_order()):
+        for i, t in enumerate(await asyncio.to_thread(self.teach_order)):
             self.phase = Phase.PREFLIGHT if i == 0 else Phase.TEACH
             self.progress(f"finding the echo of face {self.block.face_name(t.face)} "
                           f"({i + 1} of {len(self.cell.teach)} taught poses)")

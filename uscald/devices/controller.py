@@ -432,12 +432,13 @@ class StaubliController:
                 if task.done():
                     break
                 self._heartbeat()
-                if self.state_age_s > s.stale_after_s:
+                age = self.state_age_s
+                if age > s.stale_after_s:
                     self.counters.stale_stops += 1
-                    await self._stop_quietly()
+                    await self._stop_quietly()  # a state may arrive meanwhile: said as it was
                     task.cancel()
                     raise RobotStateStaleError(
-                        f"{self.where}: state stream silent for {self.state_age_s:.2f} s "
+                        f"{self.where}: state stream silent for {age:.2f} s "
                         f"during {mt.name}: motion stopped")
                 silent = time.monotonic() - max(started, self._motion_rx_at)
                 if silent > s.motion_silent_s:

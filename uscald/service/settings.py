@@ -51,7 +51,8 @@ class CellSettings(_Strict):
 
 
 class EmulatedSettings(_Strict):
-    """The emulated cell started inside the daemon (devices.mode = "embedded")."""
+    """The emulated cell the daemon starts and owns (devices.mode = "embedded"): in a
+    child process of its own (uscald.service.embedded), ended with the daemon."""
 
     seed: Annotated[int, Field(ge=0)] = 0
     # the controller could not correct more (PROTOCOL.md), so neither is emulated
