@@ -21,6 +21,7 @@ from uscald.devices.digitizer import (
     DigitizerBusError,
     DigitizerSettings,
 )
+from uscald.protocols.digitizer_can import GateConfig
 from uscald.sim.digitizer import DigitizerEmulator
 from uscald.sim.world import CellWorld
 
@@ -141,6 +142,35 @@ async def test_a_burst_failed_midway_leaves_none_of_its_frames_to_the_next(
     rng = random.Random(seed)
     async with rig(robot, cell, seed) as r:
         r.relay.error_probability = 0.8
+        with pytest.raises(DigitizerBusError, match="error frames since the last burst"):
+            await r.client.acquire(200)
+        r.relay.error_probability = 0.0
+        for _ in range(3):
+            count = rng.randint(4, 16)
+            burst = await r.client.acquire(count)
+            last = r.emu.counter
+            fired = {(last - k) & 0xFFFF for k in range(count)}
+            assert {x.pulse_counter for x in burst.results} == fired
+            assert burst.missing == 0 and not burst.quiet_tail
+
+
+@pytest.mark.parametrize("gate_known", [False, True], ids=["gate-unknown", "gate-known"])
+@pytest.mark.parametrize("seed", SEEDS)
+async def test_frames_of_a_failed_burst_held_back_on_the_way_are_not_taken_by_the_next(
+        robot, cell, seed: int, gate_known: bool) -> None:  # type: ignore[no-untyped-def]
+    """The path to the host stalls (in order) right after the error frame that fails a
+    burst, as a loaded host's reading does: the stopped burst's last frames reach the
+    host well after it stopped, after any quiet time a timer would wait. The next bursts
+    still get exactly their own pulses: the stopped burst's end is marked by the device's
+    answer after the STOP (a GateConfigAck when the gate in force is known, else the
+    A-scan and its counter), not by a silence."""
+    rng = random.Random(seed)
+    async with rig(robot, cell, seed) as r:
+        if gate_known:
+            await r.client.configure_gate(GateConfig(20_000.0, 190_000.0, 10.0, 1))
+        r.relay.error_probability = 0.8
+        r.relay.stall_after_error_frames = r.client.settings.error_frames_tolerated + 1
+        r.relay.stall_s = 0.1
         with pytest.raises(DigitizerBusError, match="error frames since the last burst"):
             await r.client.acquire(200)
         r.relay.error_probability = 0.0

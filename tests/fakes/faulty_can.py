@@ -1,6 +1,7 @@
 """A CAN relay between two python-can virtual channels that drops frames, repeats them
-(repeated pulse counters), raises error frames and goes bus-off; and a virtual bus whose
-controller fails as a real one does (CanOperationError on send or receive). Seeded."""
+(repeated pulse counters), raises error frames, stalls (frames held back, in order) and
+goes bus-off; and a virtual bus whose controller fails as a real one does
+(CanOperationError on send or receive). Seeded."""
 
 from __future__ import annotations
 
@@ -26,6 +27,10 @@ class FaultyCanRelay:
         self.repeat_probability = 0.0
         self.error_probability = 0.0  # an error frame before a forwarded frame
         self.bus_off = False
+        # Once, after that many error frames: the path to the host stalls for stall_s, the
+        # device's frames waiting in order (a loaded host reading late, a full socket buffer)
+        self.stall_after_error_frames: int | None = None
+        self.stall_s = 0.0
         self.dropped = 0
         self.repeated = 0
         self.error_frames_sent = 0
@@ -51,6 +56,8 @@ class FaultyCanRelay:
                 return
             if self.rng.random() < self.error_probability:
                 self._error_frame()
+                if self.error_frames_sent == self.stall_after_error_frames:
+                    time.sleep(self.stall_s)  # this thread forwards all: the rest wait
             self.host_side.send(msg)
             if gate:
                 self.forwarded.append(counter)

@@ -70,6 +70,7 @@ class DigitizerSettings:
     request_timeout_s: float = 0.5
     error_frames_tolerated: int = 8  # per burst
     send_timeout_s: float = 0.1  # bus.send's own timeout, on the send thread
+    ascan_timeout_s: float = 2.0  # an A-scan read to close a stopped burst
 
 
 @dataclass
@@ -133,7 +134,7 @@ class _Window:
 
 
 class Digitizer:
-    SETTLE_S = 0.02  # a frame sent before the device saw our STOP is here well within it
+    STOP_ATTEMPTS = 3  # STOPs sent before a device still BUSY fails the call
 
     def __init__(self, settings: DigitizerSettings | None = None,
                  bus: can.BusABC | None = None) -> None:
@@ -150,6 +151,9 @@ class Digitizer:
         self._next: int | None = None  # the counter of the device's next pulse, when known
         self._prev: tuple[int, int] | None = None  # last burst: (anchor, highest offset)
         self._errors = 0  # error frames since the last burst ended
+        # A burst was stopped midway and the device's answer marking the end of its frames
+        # has not come yet (see _close_stopped_burst): the next call waits for it first.
+        self._stopped_open = False
         self._gate_id = frame_id("GateResult")
         self._ack_id = frame_id("GateConfigAck")
 
@@ -231,8 +235,10 @@ class Digitizer:
         if msg.is_error_frame:
             c.error_frames += 1
             self._errors += 1
-            if self._window is not None and self._errors > self.settings.error_frames_tolerated:
-                self._fail(self._bus_error())
+            w = self._window
+            if (w is not None and not w.done.done()
+                    and self._errors > self.settings.error_frames_tolerated):
+                self._fail(self._bus_error())  # not once failed: its STOP's answer is awaited
             return
         try:
             if msg.arbitration_id == self._gate_id:
@@ -304,17 +310,9 @@ class Digitizer:
             raw = cfg.encode()
         except cantools.database.EncodeError as exc:
             raise DigitizerError(f"{self.where}: gate configuration {cfg}: {exc}") from None
-        self._ack = asyncio.get_running_loop().create_future()
-        try:
-            await self._send("GateConfig", raw)
-            try:
-                ack = await asyncio.wait_for(self._ack, self.settings.request_timeout_s)
-            except TimeoutError:
-                raise DigitizerTimeoutError(
-                    f"{self.where}: no GateConfigAck within {self.settings.request_timeout_s} s"
-                ) from None
-        finally:
-            self._ack = None
+        ack = await self._gate_request(raw)
+        if ack.status == AckStatus.OK:
+            self._stopped_open = False  # not BUSY: any burst stopped before is over
         if ack.status != AckStatus.OK:
             raise DigitizerError(f"{self.where}: gate configuration {cfg} refused: "
                                  f"{ack.status.name}")
@@ -322,6 +320,20 @@ class Digitizer:
         if ack.applied != want:
             raise DigitizerError(f"{self.where}: gate applied as {ack.applied}, sent {want}")
         return ack.applied
+
+    async def _gate_request(self, raw: bytes) -> GateConfigAck:
+        """Send a GateConfig and wait for its GateConfigAck."""
+        self._ack = asyncio.get_running_loop().create_future()
+        try:
+            await self._send("GateConfig", raw)
+            try:
+                return await asyncio.wait_for(self._ack, self.settings.request_timeout_s)
+            except TimeoutError:
+                raise DigitizerTimeoutError(
+                    f"{self.where}: no GateConfigAck within {self.settings.request_timeout_s} s"
+                ) from None
+        finally:
+            self._ack = None
 
     async def acquire(self, count: int) -> Burst:
         """Fire `count` pulses and collect their gate results.
@@ -344,10 +356,18 @@ class Digitizer:
             exc = self._bus_error()
             self._errors = 0
             raise exc
+        if self._stopped_open:
+            try:
+                await self._close_stopped_burst()
+            except DigitizerError as exc:
+                raise DigitizerError(f"{self.where}: acquire({count}): the burst stopped "
+                                     f"before is not known to be over: {exc}") from None
         loop = asyncio.get_running_loop()
         w = _Window(count, loop.create_future(), last_at=time.monotonic())
         self._window = w
-        ended = "failed"  # or "complete" (the last pulse's frame arrived), or "quiet"
+        # or "complete" (the last pulse's frame arrived), "quiet", or "stopped" (failed
+        # midway, then closed by the device's answer: _next is set by that)
+        ended = "failed"
         try:
             await self._send("Control", Control(Command.ACQUIRE, count).encode(),
                              f"ACQUIRE {count}")
@@ -361,8 +381,8 @@ class Digitizer:
                     try:
                         w.done.result()  # raises the error the dispatch set
                     except DigitizerError:
-                        await self._stop_burst()
-                        await self._settle(w)
+                        if await self._after_failure():
+                            ended = "stopped"
                         raise
                     ended = "complete"
                     break
@@ -380,7 +400,9 @@ class Digitizer:
             # whose first pulse was known and which went quiet (the device fires them
             # all); not after a failure, when a STOP may have cut the burst short.
             known = ended == "complete" or (ended == "quiet" and w.exact)
-            self._next = (w.anchor + count) & 0xFFFF if known and w.anchor is not None else None
+            if ended != "stopped":
+                self._next = ((w.anchor + count) & 0xFFFF if known and w.anchor is not None
+                              else None)
         missing = count - len(w.results)
         self.counters.missing += missing
         if ended == "complete":
@@ -394,16 +416,48 @@ class Digitizer:
                     count)
         return Burst(w.results, missing, w.repeated, True)
 
-    async def _settle(self, w: _Window) -> None:
-        """After a STOP in mid-burst: the burst keeps the frames still on their way (until
-        none came for SETTLE_S, at most the watchdog time), so that none is taken by the
-        next burst."""
-        end = time.monotonic() + self.settings.watchdog_s
-        while (now := time.monotonic()) < end:
-            quiet = now - w.last_at
-            if quiet >= self.SETTLE_S:
-                break
-            await asyncio.sleep(self.SETTLE_S - quiet)
+    async def _after_failure(self) -> bool:
+        """A burst failed midway (its window still open, so that the frames still on
+        their way stay with it): close it; True if closed. If not (no reader, no answer),
+        the next acquire closes it first; the burst's own error is the one raised."""
+        self._stopped_open = True
+        if self._listener is None or self._listener.failed.done():
+            await self._stop_burst()  # the reader is down: the next call starts one
+            return False
+        try:
+            await self._close_stopped_burst()
+        except DigitizerError as exc:
+            log.warning("%s: the stopped burst is not known to be over: %s", self.where, exc)
+            return False
+        return True
+
+    async def _close_stopped_burst(self) -> None:
+        """STOP, then a request the device answers only after that STOP: its answer marks
+        the end of the stopped burst's frames, however late they come. Frames reach the
+        host in the order the device sent them, and a GateResult (0x181) wins the bus over
+        the answer (0x281, 0x781) if both wait. Not a quiet time: a host that reads late
+        (a loaded machine) would take the stopped burst's last frames for the next one's.
+
+        With the gate in force known (the last GateConfigAck), it is sent again: an `OK`
+        says no burst runs (`BUSY`: STOP again), nothing changes, and the next burst
+        starts at its first frame. Otherwise the A-scan is asked for: its pulse counter is
+        the stopped burst's last pulse, so the next burst's window is known exactly."""
+        for _ in range(self.STOP_ATTEMPTS):
+            await self._send("Control", Control(Command.STOP).encode(), "STOP")
+            if self.last_ack is None:
+                counter, _, _ = await self.read_ascan(self.settings.ascan_timeout_s)
+                self._next = (counter + 1) & 0xFFFF
+            else:
+                ack = await self._gate_request(self.last_ack.applied.encode())
+                if ack.status == AckStatus.BUSY:
+                    continue
+                if ack.status != AckStatus.OK:
+                    raise DigitizerError(f"{self.where}: gate in force {self.last_ack.applied}"
+                                         f" sent again, refused: {ack.status.name}")
+                self._next = None
+            self._stopped_open = False
+            return
+        raise DigitizerError(f"{self.where}: still BUSY after {self.STOP_ATTEMPTS} STOPs")
 
     async def _stop_burst(self) -> None:
         """STOP, in case the device is still firing; a failure to send it is logged only,

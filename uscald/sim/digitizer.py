@@ -109,7 +109,10 @@ class DigitizerEmulator:
         ctl = Control.decode(data)
         if ctl.command == Command.STOP:
             if self._burst is not None:
+                # STOP ends the burst now: the task, cancelled at its next await, sends
+                # nothing more, and a GateConfig or ACQUIRE right behind is not BUSY
                 self._burst.cancel()
+                self._burst = None
         elif ctl.command == Command.ACQUIRE:
             if self._burst is None or self._burst.done():
                 self._burst = asyncio.create_task(self._fire(ctl.count))
