@@ -183,6 +183,32 @@ async def test_frames_of_a_failed_burst_held_back_on_the_way_are_not_taken_by_th
             assert burst.missing == 0 and not burst.quiet_tail
 
 
+@pytest.mark.parametrize("seed", SEEDS[:10])
+async def test_a_stopped_burst_whose_end_is_not_answered_is_ended_by_the_next_call(
+        robot, cell, seed: int, caplog: pytest.LogCaptureFixture) -> None:  # type: ignore[no-untyped-def]
+    """The stall outlasts the request timeout: the failing burst raises its own error
+    without knowing where its frames end (a warning says so). The next acquire stops and
+    asks again first, and its bursts still get exactly their own pulses."""
+    rng = random.Random(seed)
+    async with rig(robot, cell, seed) as r:
+        await r.client.configure_gate(GateConfig(20_000.0, 190_000.0, 10.0, 1))
+        r.relay.error_probability = 0.8
+        r.relay.stall_after_error_frames = r.client.settings.error_frames_tolerated + 1
+        r.relay.stall_s = r.client.settings.request_timeout_s + 0.2
+        with pytest.raises(DigitizerBusError, match="error frames since the last burst"):
+            await r.client.acquire(200)
+        assert "the stopped burst is not known to be over: " in caplog.text
+        assert "no GateConfigAck within 0.5 s" in caplog.text
+        r.relay.error_probability = 0.0
+        for _ in range(3):
+            count = rng.randint(4, 16)
+            burst = await r.client.acquire(count)
+            last = r.emu.counter
+            fired = {(last - k) & 0xFFFF for k in range(count)}
+            assert {x.pulse_counter for x in burst.results} == fired
+            assert burst.missing == 0 and not burst.quiet_tail
+
+
 async def test_bus_off_on_send_fails_the_burst_naming_it_then_recovers(
         robot, cell) -> None:  # type: ignore[no-untyped-def]
     """The host's controller goes bus-off: send raises CanOperationError (socketcan:

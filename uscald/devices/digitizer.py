@@ -361,7 +361,8 @@ class Digitizer:
                 await self._close_stopped_burst()
             except DigitizerError as exc:
                 raise DigitizerError(f"{self.where}: acquire({count}): the burst stopped "
-                                     f"before is not known to be over: {exc}") from None
+                                     f"before is not known to be over ({exc}); configuring "
+                                     f"the gate ends it") from None
         loop = asyncio.get_running_loop()
         w = _Window(count, loop.create_future(), last_at=time.monotonic())
         self._window = w
