@@ -311,11 +311,10 @@ class Digitizer:
         except cantools.database.EncodeError as exc:
             raise DigitizerError(f"{self.where}: gate configuration {cfg}: {exc}") from None
         ack = await self._gate_request(raw)
-        if ack.status == AckStatus.OK:
-            self._stopped_open = False  # not BUSY: any burst stopped before is over
         if ack.status != AckStatus.OK:
             raise DigitizerError(f"{self.where}: gate configuration {cfg} refused: "
                                  f"{ack.status.name}")
+        self._stopped_open = False  # not BUSY: a burst stopped before is over, frames too
         want = GateConfig.decode(raw)  # the values as the DBC's scaling carries them
         if ack.applied != want:
             raise DigitizerError(f"{self.where}: gate applied as {ack.applied}, sent {want}")
@@ -344,7 +343,8 @@ class Digitizer:
         last frames are lost ends after the watchdog time in silence (`quiet_tail`). A
         burst in which no frame at all arrives fails (DigitizerQuietError); so does one
         with more error frames since the last burst than tolerated (DigitizerBusError),
-        and the count then starts again.
+        and the count then starts again. A burst failed midway is stopped, and its frames
+        end at the device's answer to a request after the STOP (_close_stopped_burst).
         """
         if not 0 < count <= 65535:
             raise DigitizerError(f"{self.where}: pulse count {count}: must be 1..65535")
