@@ -20,7 +20,17 @@ from uscald.devices.digitizer import (
     DigitizerQuietError,
     DigitizerSettings,
 )
-from uscald.protocols.digitizer_can import GateConfig, GateResult, GateStatus, database
+from uscald.protocols.digitizer_can import (
+    AckStatus,
+    Command,
+    Control,
+    GateConfig,
+    GateConfigAck,
+    GateResult,
+    GateStatus,
+    database,
+    frame_id,
+)
 from uscald.sim.digitizer import DigitizerEmulator
 from uscald.sim.echo import echo_geometry
 from uscald.sim.world import CellWorld
@@ -249,3 +259,47 @@ async def test_over_udp_multicast(robot, cell) -> None:  # type: ignore[no-untyp
         await client.close()
         await emu.close()
         emu.bus.shutdown()
+
+
+async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_behind_it(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The emulator against DIGITIZER.md, frames sent by hand: STOP, GateConfig and
+    ACQUIRE back to back in a running burst. The GateConfig is answered OK (not BUSY),
+    every GateResult of the stopped burst comes before that answer, and the ACQUIRE fires
+    its pulses, consecutive from where the stopped burst ended."""
+    ch = f"dig-raw-{next(_ids)}"
+    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    at_normal(world)
+    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=ch))
+    await emu.start()
+    host = can.Bus(interface="virtual", channel=ch)
+    reader = can.AsyncBufferedReader()
+    notifier = can.Notifier(host, [reader], loop=asyncio.get_running_loop())
+    gate_id, ack_id = frame_id("GateResult"), frame_id("GateConfigAck")
+
+    def send(name: str, data: bytes) -> None:
+        host.send(can.Message(arbitration_id=frame_id(name), data=data, is_extended_id=False))
+
+    try:
+        send("Control", Control(Command.ACQUIRE, 1000).encode())
+        first = await asyncio.wait_for(reader.get_message(), 2.0)
+        assert first.arbitration_id == gate_id
+        send("Control", Control(Command.STOP).encode())
+        send("GateConfig", emu.config.encode())
+        send("Control", Control(Command.ACQUIRE, 5).encode())
+        before, after, ack = [GateResult.decode(bytes(first.data))], [], None
+        while len(after) < 5:
+            msg = await asyncio.wait_for(reader.get_message(), 2.0)
+            if msg.arbitration_id == ack_id:
+                ack = GateConfigAck.decode(bytes(msg.data))
+            elif msg.arbitration_id == gate_id:
+                (before if ack is None else after).append(GateResult.decode(bytes(msg.data)))
+        assert ack is not None and ack.status == AckStatus.OK
+        counters = [r.pulse_counter for r in before + after]
+        assert counters == list(range(1, len(counters) + 1))
+        assert len(before) < 1000 and emu.counter == len(counters)
+    finally:
+        await asyncio.to_thread(notifier.stop)
+        await emu.close()
+        emu.bus.shutdown()
+        host.shutdown()
