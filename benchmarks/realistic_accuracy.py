@@ -16,6 +16,7 @@ import argparse
 
 import numpy as np
 
+from uscald.calibration import CalibrationFailedError
 from uscald.demo import DemoRequest, run_demo
 
 
@@ -26,9 +27,15 @@ def main() -> None:
     errs, sig, after, before, nobs, fo_err, fo_after = [], [], [], [], [], [], []
     print(f"{'seed':>4} {'max|err| deg':>12} {'max sigma':>10} {'before mm':>10} "
           f"{'after mm':>9} {'obs':>4} | {'first-order max|err|':>20} {'after mm':>9}")
+    failed: list[str] = []
     for seed in range(args.seeds):
-        ex = run_demo(DemoRequest(seed=seed, noise="realistic", method="exact",
-                                  model_errors="none"))
+        try:
+            ex = run_demo(DemoRequest(seed=seed, noise="realistic", method="exact",
+                                      model_errors="none"))
+        except CalibrationFailedError as exc:
+            failed.append(f"seed {seed}: {exc}")
+            print(f"{seed:4d} FAILED: {exc}", flush=True)
+            continue
         fo = run_demo(DemoRequest(seed=seed, noise="realistic", method="first-order"))
         e = np.array(ex["offset_error_deg"])
         errs.append(e)
@@ -40,11 +47,15 @@ def main() -> None:
         fo_after.append(fo["verification"]["after_max_mm"])
         print(f"{seed:4d} {np.abs(e).max():12.5f} {max(ex['offset_sigma_deg']):10.5f} "
               f"{before[-1]:10.2f} {after[-1]:9.4f} {nobs[-1]:4d} | "
-              f"{np.abs(fo_err[-1]).max():20.3f} {fo_after[-1]:9.3f}")
+              f"{np.abs(fo_err[-1]).max():20.3f} {fo_after[-1]:9.3f}", flush=True)
+    print(f"\nexact: {len(errs)} of {args.seeds} runs succeeded"
+          + "".join(f"\n  failed: {f}" for f in failed))
+    if not errs:
+        return
     E, S = np.array(errs), np.array(sig)
     within = np.mean(np.abs(E) <= 2 * S)
     print()
-    print(f"exact: max joint error over {args.seeds} seeds: {np.abs(E).max():.5f} deg "
+    print(f"exact: max joint error over {len(errs)} seeds: {np.abs(E).max():.5f} deg "
           "(requirement <= 0.01)")
     print("exact: max joint error per joint, deg: "
           + " ".join(f"J{j + 1} {v:.5f}" for j, v in enumerate(np.abs(E).max(0))))
