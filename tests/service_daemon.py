@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -24,9 +25,23 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A free port for a daemon to listen on, below the kernel's ephemeral range: the
+    daemon binds it only after its lifespan, in which the embedded cell's emulators bind
+    ports the kernel picks from that range (an ephemeral port found free here could be
+    handed to them in between, as a configured 8080 never is)."""
+    lo = 32768
+    with contextlib.suppress(OSError, ValueError):
+        lo = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(max(1024, lo - 12000), lo)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port below the ephemeral range")
 
 
 def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 20,
