@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import gc
 import logging
 import os
 import socket
@@ -171,8 +172,15 @@ class _Server(uvicorn.Server):
             self.app.state.loop_lag = monitor
             self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
         await warm_routes(self.app)
+        # What the imports and the app made (numpy, scipy, pydantic, FastAPI's routes) out
+        # of the cyclic collector's reach: a full collection walked it all, 60-110 ms on
+        # the loop about once a minute (py-spy: the loop thread inside a trivial call for
+        # 27 samples at 250 Hz). Collected once here, before the socket listens.
+        gc.collect()
+        gc.freeze()
         await super().startup(sockets)
         if self.started and not self.should_exit:
+            gc.freeze()  # and what the lifespan made (the device clients): no walk, a splice
             port = self.servers[0].sockets[0].getsockname()[1] if self.servers else None
             log.info("listening on %s:%s", self.config.host, port)
             notify(f"READY=1\nSTATUS=serving on {self.config.host}:{port}")
