@@ -239,19 +239,25 @@ class CellThread:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         cell = self.cell = self._build()
-        try:
-            ends = await cell.start()
-        except BaseException:
-            try:  # what did start, closed; the start's error is the one to tell
-                await cell.close()
-            except Exception as exc:
-                log.debug("closing a cell that failed to start: %s", exc)
-            raise
+        ends = await _start(cell)
         self._started.set_result(ends)
         try:
             await self._stop.wait()
         finally:
             await cell.close()
+
+
+async def _start(cell: EmulatedCell) -> Endpoints:
+    """The cell started; on a failed start, what did start closed (the start's error is
+    the one to tell)."""
+    try:
+        return await cell.start()
+    except BaseException:
+        try:
+            await cell.close()
+        except Exception as exc:
+            log.debug("closing a cell that failed to start: %s", exc)
+        raise
 
 
 # ------------------------------------------------------------------ in the child
@@ -272,14 +278,7 @@ async def _child_serve(build: Callable[[], EmulatedCell],
     loop.add_reader(conn.fileno(), stop.set)  # end-of-file: the daemon closed it, or died
     try:
         cell = build()
-        try:
-            ends = await cell.start()
-        except BaseException:
-            try:  # what did start, closed; the start's error is the one to tell
-                await cell.close()
-            except Exception as exc:
-                log.debug("closing a cell that failed to start: %s", exc)
-            raise
+        ends = await _start(cell)
     except Exception as exc:
         _send(conn, ("error", exc))
         return
