@@ -116,7 +116,8 @@ class CellDevices:
 # The extended fine round through the devices. With factory D-H errors in the truth, 45
 # poses leave the block-frame deviation at the verification points up to 0.12 mm (the
 # length scale and the parallel joints' d are pinned by the D-H lengths fixed at nominal,
-# and fewer poses keep fewer of them); 66 bring it to ~0.04 mm for ~50 s more robot time.
+# and fewer poses keep fewer of them); with 66 the largest over 20 seeds is 0.087 mm, for
+# 53 s more robot time (median; benchmarks/device_accuracy.py at each count).
 EXTENDED_FINE_POSES = 66
 
 
@@ -154,7 +155,7 @@ class RunOptions:
         deltas in the information) with EXTENDED_FINE_POSES poses: the echo-peak search
         finds normal incidence to ~0.002 deg, five times better than the twin's ideal
         search draws (0.01 deg, for which EXTENDED_FINE takes 90), and each pose costs
-        ~3.5 s of robot time (benchmarks/device_accuracy.py; docs/method.md, section 11)."""
+        robot time (benchmarks/device_accuracy.py; docs/method.md, section 11)."""
         ident = identification_options(cell)
         fine = (replace(EXTENDED_FINE, n_poses=EXTENDED_FINE_POSES) if ident.extended
                 else FINE)

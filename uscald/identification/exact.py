@@ -621,8 +621,7 @@ def predicted_height_sigma_mm(
     fit's whole covariance: the offsets with every other parameter it estimated (D-H
     deltas, the face's position, the levelling) and their correlations. `options` are
     those the result was computed with (identify_weighted's). The offsets' sigmas alone
-    leave the correlations out: with an extended fit they overstate the height's sigma
-    several times."""
+    leave the correlations out: with an extended fit they overstate the height's sigma."""
     opts = fitted_options(options, result)
     q = np.atleast_2d(np.asarray(readings_deg, dtype=float))
     # the reading's own water path does not enter the height (any value within range)

@@ -173,9 +173,9 @@ class _Server(uvicorn.Server):
             self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
         await warm_routes(self.app)
         # What the imports and the app made (numpy, scipy, pydantic, FastAPI's routes) out
-        # of the cyclic collector's reach: a full collection walked it all, 60-110 ms on
-        # the loop about once a minute (py-spy: the loop thread inside a trivial call for
-        # 27 samples at 250 Hz). Collected once here, before the socket listens.
+        # of the cyclic collector's reach: a full collection walked it all, 63-87 ms on
+        # the loop about once a minute (benchmarks/service_load.py; py-spy showed the loop
+        # thread held inside a trivial call). Collected once here, before the socket listens.
         gc.collect()
         gc.freeze()
         await super().startup(sockets)
