@@ -1,8 +1,9 @@
 """One calibration at a time, as an asyncio task, and the safe write-back.
 
-A run is `run_calibration` with RunOptions(dry_run=True): it measures, solves, validates
-and predicts the verification, and writes nothing. The correction is written only by
-`apply` (POST .../apply, or apply="auto" within the configured bounds): the run must
+A run is `run_calibration` with RunOptions.for_cell(cell, dry_run=True): it measures,
+solves, validates and predicts the verification, and writes nothing. The correction is
+written only by `apply` (POST .../apply, or apply="auto" within the configured bounds):
+the run must
 have succeeded (validated, predicted verification within the limit), the controller
 must still hold the correction the run measured on top of; then write, read back,
 compare, record; on any mismatch the previous version is restored and the apply fails.
