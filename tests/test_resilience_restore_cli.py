@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 
 import httpx
-import pytest
 from service_daemon import API, AUTH, TOKEN, Daemon, events, free_port, write_config
 
 
@@ -22,9 +21,6 @@ def _uscald(*args: str, url: str) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, timeout=120, env=env)
 
 
-@pytest.mark.xfail(reason="passes on the resilience branch alone; merged with the shop-floor "
-                   "work the restarted daemon's health stays 'ok' (issue 20 stays open for it)",
-                   strict=False)
 def test_a_controller_restarted_without_its_data_is_an_alarm_and_restore_fixes_it(
         tmp_path: Path) -> None:
     state = tmp_path / "state"
@@ -42,7 +38,10 @@ def test_a_controller_restarted_without_its_data_is_an_alarm_and_restore_fixes_i
         assert applied["version"] == 1 and any(v != 0 for v in applied["values_deg"])
     finally:
         assert d.stop() == 0
-    (state / "emulated-controller.json").unlink()  # the controller's saved data gone
+    # the controller's saved data gone: the primary and its backup (the VAL3 application
+    # loads the backup when the primary alone is missing, which is no alarm)
+    for saved in ("emulated-controller.json", "emulated-controller.json.bak"):
+        (state / saved).unlink()
 
     d = Daemon(config, port)
     try:
