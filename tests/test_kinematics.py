@@ -117,3 +117,15 @@ def test_limits_name_the_joint(robot: RobotModel) -> None:
     with pytest.raises(JointLimitError, match="J5 = nan"):
         robot.check_limits([0, 0, 0, 0, float("nan"), 0])
     robot.check_limits([0, 0, 0, 0, 0, 0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-np.pi, np.pi), min_size=3, max_size=3))
+def test_xyz_rotation_is_the_product_of_the_three_elementary_rotations(abc: list[float]) -> None:
+    """The written-out product (the emulator's fast path) against scipy's rotations."""
+    from scipy.spatial.transform import Rotation
+
+    from uscald.kinematics import xyz_rotation
+
+    want = Rotation.from_euler("XYZ", abc).as_matrix()  # intrinsic x, then new y, new z
+    assert np.allclose(xyz_rotation(np.array(abc)), want, atol=1e-13)

@@ -6,6 +6,7 @@ Pure math, no I/O. Lengths in mm, angles in radians (the config layer converts).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -92,6 +93,11 @@ class TransducerMount:
         )
 
 
+def _frozen(a: Array) -> Array:
+    a.setflags(write=False)  # a cached value: shared by every caller
+    return a
+
+
 def tilt_matrix(tilt_rad: Array) -> Array:
     """The block's small rotation from its nominal orientation: Rx(tx) Ry(ty) Rz(tz)
     about base axes (so that each angle has an exact, simple derivative)."""
@@ -159,18 +165,19 @@ class CalibrationBlock:
         object.__setattr__(self, "normals", N)
         object.__setattr__(self, "tilt_rad", np.asarray(self.tilt_rad, dtype=float))
 
-    @property
+    # cached (read-only): the block is frozen and the emulator asks at every pulse
+    @cached_property
     def rotation(self) -> Array:
-        return tilt_matrix(self.tilt_rad)
+        return _frozen(tilt_matrix(self.tilt_rad))
 
-    @property
+    @cached_property
     def face_normals(self) -> Array:
         """Actual outward normals (rows), tilt (and squareness errors) included."""
         out: Array = self.normals @ self.rotation.T
         if self.face_errors_rad is not None:
             out = np.array([unit(rotvec_to_matrix(e) @ n)
                             for e, n in zip(self.face_errors_rad, out, strict=True)])
-        return out
+        return _frozen(out)
 
     def form_height_mm(self, face: int, point_mm: Array) -> float:
         """How far face `face` stands out of its plane at a point of it (0: a flat
@@ -181,11 +188,10 @@ class CalibrationBlock:
         rel = np.asarray(point_mm, dtype=float) - self.corner_mm
         return self.form.height_mm(face, -float(t1 @ rel), -float(t2 @ rel))
 
-    @property
+    @cached_property
     def face_offsets_mm(self) -> Array:
         """c_k of the planes n_k . x = c_k."""
-        out: Array = self.face_normals @ self.corner_mm
-        return out
+        return _frozen(self.face_normals @ self.corner_mm)
 
     def tangents(self, face: int) -> tuple[Array, Array]:
         """Two unit vectors spanning face `face` (the other two normals)."""

@@ -304,10 +304,13 @@ def xyz_rotation(angles_rad: Array) -> Array:
     """Rx(a) Ry(b) Rz(c): successive rotations about x, then the new y, then the new z
     (VAL3's trsf convention, and the block tilt's)."""
     a, b, c = (float(v) for v in angles_rad)
-    out: Array = (rotvec_to_matrix(np.array([a, 0.0, 0.0]))
-                  @ rotvec_to_matrix(np.array([0.0, b, 0.0]))
-                  @ rotvec_to_matrix(np.array([0.0, 0.0, c])))
-    return out
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    # the three elementary rotations' product written out (the emulator calls this at
+    # every pulse: scipy's Rotation is general, and ~20x slower per small call)
+    return np.array([
+        [cb * cc, -cb * sc, sb],
+        [sa * sb * cc + ca * sc, -sa * sb * sc + ca * cc, -sa * cb],
+        [-ca * sb * cc + sa * sc, ca * sb * sc + sa * cc, ca * cb]])
 
 
 def unit(v: Array) -> Array:

@@ -184,8 +184,11 @@ def a_scan(
         amp = (probe.reference_amplitude_pct * gain * np.sqrt(energy_uj / probe.reference_energy_uj)
                * directivity(geometry.incidence_rad, probe, c))
         sig = np.sqrt(2 * np.log(2)) / (np.pi * probe.fractional_bandwidth * probe.frequency_hz)
-        tau = (t - tof_ns) * 1e-9
-        s = s + amp * np.exp(-0.5 * (tau / sig) ** 2) * np.cos(2 * np.pi * probe.frequency_hz * tau)
+        # over the samples within 40 sigma of the echo only (beyond, exp() is exactly 0)
+        reach_ns = 40.0 * sig * 1e9
+        w = slice(*np.searchsorted(t, (tof_ns - reach_ns, tof_ns + reach_ns)))
+        tau = (t[w] - tof_ns) * 1e-9
+        s[w] += amp * np.exp(-0.5 * (tau / sig) ** 2) * np.cos(2 * np.pi * probe.frequency_hz * tau)
     counts = np.clip(np.round(s / 100.0 * FULL_SCALE_COUNTS), -FULL_SCALE_COUNTS - 1,
                      FULL_SCALE_COUNTS)
     return counts, float(t[0])
