@@ -25,7 +25,11 @@ Beside the run's result, on the same observations: `off-only`, the offsets-only 
 `1st-ord`, the paper's first-order idea: one linear step of the measurement model about
 the nominal zero (identification.first_order.taylor_step_offsets); each its largest
 joint error. `after` is the deviation at the 20 verification poses against the block
-(the paper's figure), `abs` the same in the base frame.
+(the paper's figure), `abs` the same in the base frame. `deploy` is the same poses as the
+cell's Cartesian programs reach them: the controller's own nominal kinematics with the
+deployable offsets written (uscald.deployment), scored against the truth's
+(CellWorld.true_point), and `nom+id` with the identified offsets written instead (the
+figure before deployable offsets).
 
 The physics (`--physics`, uscald.sim.physics; realistic by default): `realistic` adds
 the arm's lost motion, gravity sag and warm-up, a CS8/CS9's motion time, the water's
@@ -111,6 +115,8 @@ def line(tag: str, out: dict[str, Any]) -> str:
               else f"{np.abs(oo['offset_error_deg']).max():8.4f}")
     return (f"{tag:>7} {e.max():9.5f} {s.max():8.5f} {int(np.sum(e <= 2 * s)):3d}/6 "
             f"{v['before_max_mm']:8.2f} {v['after_max_mm']:8.4f} {v['after_max_abs_mm']:7.4f} "
+            f"{v.get('deployed_after_max_mm', np.nan):7.4f} "
+            f"{v.get('identified_on_nominal_max_mm', np.nan):7.4f} "
             f"{mv['max_abs_height_error_mm']:8.4f} {out['n_observations']:4d} "
             f"{out['moves']:5d} {out['moves_per_observation']['median']:5.1f} "
             f"{out['moves_per_observation']['median_refine_only']:5.1f} "
@@ -120,9 +126,11 @@ def line(tag: str, out: dict[str, Any]) -> str:
 
 
 HEAD = (f"{'run':>7} {'max|err|':>9} {'max sig':>8} {'2sig':>5} {'before':>8} {'after':>8} "
-        f"{'abs':>7} {'height':>8} {'obs':>4} {'moves':>5} {'med':>5} {'medR':>5} "
+        f"{'abs':>7} {'deploy':>7} {'nom+id':>7} {'height':>8} {'obs':>4} {'moves':>5} "
+        f"{'med':>5} {'medR':>5} "
         f"{'inc max':>7} {'robot s':>7} {'wall s':>6} {'off-only':>8} {'1st-ord':>8}\n"
-        f"{'':>7} {'deg':>9} {'deg':>8} {'':>5} {'mm':>8} {'mm':>8} {'mm':>7} {'mm':>8} "
+        f"{'':>7} {'deg':>9} {'deg':>8} {'':>5} {'mm':>8} {'mm':>8} {'mm':>7} {'mm':>7} "
+        f"{'mm':>7} {'mm':>8} "
         f"{'':>4} {'':>5} {'/obs':>5} {'/obs':>5} {'deg':>7} {'':>7} {'':>6} {'deg':>8} "
         f"{'deg':>8}")
 
@@ -188,6 +196,16 @@ def summary(name: str, runs: list[dict[str, Any]], failures: list[str]) -> None:
     print(f"  variance factor test         passed in {len(runs)} of {len(runs)} runs that "
           f"identified (the chi-square test of every identification; factor median "
           f"{np.median(vf):.2f}, max {vf.max():.2f}; a failed run says why above)")
+    dep = np.array([r["verification"].get("deployed_after_max_mm", np.nan) for r in runs])
+    nom = np.array([r["verification"].get("identified_on_nominal_max_mm", np.nan)
+                    for r in runs])
+    scan = np.array([r["deployment"]["residual"]["max_mm"] if r.get("deployment") else np.nan
+                     for r in runs])
+    print(f"  deployed, 20 poses           {np.max(dep):.4f} mm max (median of runs "
+          f"{np.median(dep):.4f}) against the block: the controller's own kinematics with "
+          f"the deployable offsets written; the identified ones instead: max "
+          f"{np.max(nom):.4f} mm (median {np.median(nom):.4f}); over the scan volume the "
+          f"model predicts max {np.max(scan):.4f} mm")
     print(f"  max measured height error    {height.max():.4f} mm    (through the devices)")
     print(f"  errors within 2 sigma        {100 * within:.1f} % of {err.size} "
           "(requirement >= 95 %)")

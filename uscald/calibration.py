@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from uscald.config import CellConfig, TeachPose
+from uscald.deployment import Deployment, ScanVolumeError, deployable_offsets, sample_scan_poses
 from uscald.devices.controller import Correction, StaubliController
 from uscald.devices.digitizer import Digitizer
 from uscald.devices.pulser import PulserReceiver
@@ -270,6 +271,11 @@ class CalibrationRun:
     # The paper's first-order step on the same observations, beside the exact result
     # (identification.first_order.taylor_step_offsets); for comparison, never applied.
     first_order_offsets_deg: Array | None = None
+    # The deployable offsets over the cell's scan volume (uscald.deployment), and the
+    # offsets the correction takes (written, or proposed in a dry run): the deployable
+    # ones, or the identified ones where the cell config says `correction = "identified"`.
+    deployment: Deployment | None = None
+    correction_offsets_deg: Array | None = None
 
     @property
     def observations(self) -> list[Observation]:
@@ -300,6 +306,7 @@ class _Run:
         self.correction_before: Correction | None = None
         self.notes: list[str] = []
         self.remeasured = 0  # poses measured again after a transient fault (the budget's)
+        self.scan_deg: Array | None = None  # the scan volume's poses (preflight)
         joints = options.identification.estimate_compliance
         if joints and robot.gravity is not None:
             # the arm's stated stiffness: the nominal sag of the joints estimated, their
@@ -376,6 +383,13 @@ class _Run:
                     "singularity (J5 = +-90 deg), where the search cannot tilt the beam: "
                     "teach it again with the wrist bent further")
         await asyncio.to_thread(self.check_reach)
+        try:
+            # the cell's scan volume, before any motion: a volume out of reach is the
+            # config's fault, found before the arm moves
+            self.scan_deg = await asyncio.to_thread(
+                sample_scan_poses, self.robot, self.mount, self.cell.scan_volume_of())
+        except ScanVolumeError as exc:
+            raise CalibrationFailedError(Phase.PREFLIGHT, str(exc)) from None
         corr = await ctl.read_correction()
         self.search = EchoSearch(
             self.robot, self.mount, self.block, ctl, pul, dig,
@@ -552,12 +566,25 @@ class _Run:
         except IdentificationError as exc:
             raise CalibrationFailedError(Phase.SOLVE, str(exc)) from None
 
-    def validate(self, result: CalibrationResult, before: Correction) -> list[Check]:
+    def deploy(self, result: CalibrationResult) -> tuple[Deployment, Array]:
+        """The deployable offsets over the scan volume, and the offsets the correction
+        takes (the cell config's `correction`)."""
+        assert self.scan_deg is not None
+        vol = self.cell.scan_volume_of()
+        dep = deployable_offsets(self.robot, result, self.mount, self.scan_deg,
+                                 orientation_lever_mm=vol.orientation_lever_mm)
+        return dep, (dep.offsets_deg if self.cell.correction == "deployable"
+                     else np.asarray(result.offsets_deg, dtype=float))
+
+    def validate(self, result: CalibrationResult, before: Correction,
+                 offsets_deg: Array) -> list[Check]:
+        """The cell's checks; the correction's size is checked as it will be written
+        (the previous one plus `offsets_deg`)."""
         self.phase = Phase.VALIDATE
         self.progress("validating", 0.2)
         c = self.cell.checks
         res = result.residuals
-        new = np.array(before.values_deg) + result.offsets_deg
+        new = np.array(before.values_deg) + offsets_deg
         checks = [
             Check("residual RMS of the angles (deg)",
                   float(np.sqrt(np.mean(res[:, :2] ** 2))), c.max_residual_rms_deg),
@@ -591,14 +618,15 @@ class _Run:
                 + "; ".join(k.describe() for k in failed) + "; no correction was written")
         return checks
 
-    async def apply(self, result: CalibrationResult, before: Correction) -> Correction:
+    async def apply(self, offsets_deg: Array, before: Correction) -> Correction:
         self.phase = Phase.APPLY
         self.progress("writing the correction", 0.4)
-        new = np.array(before.values_deg) + result.offsets_deg
+        new = np.array(before.values_deg) + offsets_deg
         written = await self.dev.controller.write_correction(new)
         return written.written
 
-    async def verify(self, result: CalibrationResult, applied: bool) -> Verification:
+    async def verify(self, result: CalibrationResult, applied: bool,
+                     held_deg: Array | None = None) -> Verification:
         self.phase = Phase.VERIFY
         self.progress("verifying at 20 points 30 mm above the top face", 0.5)
         # The poses as a cell that sends joints computes them: the calibrated model's
@@ -610,8 +638,11 @@ class _Run:
                                        np.array(self.cell.verification_reference_deg))
         n = len(plan.targets_mm)
         # the joints commanded less their estimated sag under gravity (where the fit
-        # estimated compliance): the controller's correction holds the offsets only
+        # estimated compliance): the controller's correction holds the offsets only; and
+        # less what the correction written (`held_deg`, the deployable offsets) leaves of
+        # the identified ones: the calibrated model's joints, compensated
         sag = joint_sag_deg(self.robot, result, plan.joints_deg)
+        shift = sag if held_deg is None else sag + (np.asarray(result.offsets_deg) - held_deg)
         if not applied:
             # Predicted: 2 sigma of the tool point's height above the top face, from the
             # fit's whole covariance, at the readings the poses will have once the
@@ -632,7 +663,7 @@ class _Run:
         heights = np.empty(n)
         ratios = np.empty(n)
         ref = self.search.reference_amplitude_pct or self.cell.pulser.expected_echo_pct
-        for i, (q, target) in enumerate(zip(plan.joints_deg - sag, plan.targets_mm,
+        for i, (q, target) in enumerate(zip(plan.joints_deg - shift, plan.targets_mm,
                                             strict=True)):
             self.progress(f"verification point {i + 1} of {n}", 0.5 + 0.5 * i / n)
             expected = (float(nk @ target) - ck) / scale
@@ -685,10 +716,11 @@ async def run_calibration(
         result = await run.solve()
         first_order = await asyncio.to_thread(
             taylor_step_offsets, robot, run.mount, run.block, run.observations(), run.weights)
-        checks = run.validate(result, before)
+        deployment, to_write = await asyncio.to_thread(run.deploy, result)
+        checks = run.validate(result, before, to_write)
         if not opt.dry_run:
-            written = await run.apply(result, before)
-        verification = await run.verify(result, applied=not opt.dry_run)
+            written = await run.apply(to_write, before)
+        verification = await run.verify(result, applied=not opt.dry_run, held_deg=to_write)
         if not verification.passed and written is not None:
             back = await devices.controller.rollback_correction()
             raise CalibrationFailedError(
@@ -728,7 +760,8 @@ async def run_calibration(
         run.notes.append("requests sent again after a late answer (uscald.devices.retry): "
                          + ", ".join(f"{k} {n}" for k, n in sorted(sent.items()) if n))
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
-                          verification, temp, run.weights, run.missed, run.notes, first_order)
+                          verification, temp, run.weights, run.missed, run.notes, first_order,
+                          deployment, to_write)
 
 
 def _sent_again(devices: CellDevices) -> dict[str, int]:

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from uscald.beam import ProbeSpec
 from uscald.compliance import GravityModel, PointMass
+from uscald.deployment import ScanVolume
 from uscald.geometry import CalibrationBlock, TransducerMount, axis_vector
 from uscald.kinematics import (
     CONTROLLER_CORRECTION_LIMIT_DEG,
@@ -317,6 +318,37 @@ class IdentificationConfig(_Strict):
         return v
 
 
+class ScanVolumeConfig(_Strict):
+    """Where the cell's own programs move the tool ([scan_volume]): the deployable offsets
+    (uscald.deployment) are fitted over poses drawn here. A box in the base frame that
+    the tool point (the transducer's face centre) moves in, the beam within a cone about
+    a direction, the tool's roll about the beam within +-roll_deg of the reference
+    pose's, which also says the arm's configuration (model angles; default the cell's
+    verification_reference_deg)."""
+
+    box_min_mm: Vec3
+    box_max_mm: Vec3
+    beam_direction: Vec3 = [0.0, 0.0, -1.0]
+    cone_half_angle_deg: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] = 15.0
+    roll_deg: Annotated[float, Field(ge=0, le=180, allow_inf_nan=False)] = 30.0
+    samples: Annotated[int, Field(ge=50, le=5000)] = 200
+    # the orientation's weight in the fit: the spot a turned beam moves on the part at
+    # this water path (0: the tool point's position alone)
+    orientation_lever_mm: Annotated[float, Field(ge=0, le=1000, allow_inf_nan=False)] = 60.0
+    reference_deg: Vec6 | None = None
+    seed: Annotated[int, Field(ge=0)] = 0
+
+    @model_validator(mode="after")
+    def _box(self) -> ScanVolumeConfig:
+        for i, (lo, hi) in enumerate(zip(self.box_min_mm, self.box_max_mm, strict=True)):
+            if not lo < hi:
+                raise ValueError(f"box_min_mm[{i}] {lo} is not below box_max_mm[{i}] {hi}")
+        if math.hypot(*self.beam_direction) < 1e-9:
+            raise ValueError(f"beam_direction {self.beam_direction}: must be a non-zero "
+                             "direction")
+        return self
+
+
 class CellConfig(_Strict):
     name: str
     robot: str = DEFAULT_ROBOT
@@ -328,6 +360,38 @@ class CellConfig(_Strict):
     pulser: PulserConfig = PulserConfig()
     checks: RunChecks = RunChecks()
     identification: IdentificationConfig = IdentificationConfig()
+    # Where the cell's programs scan (absent: over the block's top face, between the
+    # transducer's water paths, the beam down onto it).
+    scan_volume: ScanVolumeConfig | None = None
+    # What a run writes to the controller (and the zero adjustment prints): "deployable",
+    # the offsets that make the controller's nominal kinematics best reach the scan
+    # volume under the calibrated model, or "identified", the joints' own zeros (the
+    # right ones for a cell that sends only compensated joint targets).
+    correction: Literal["deployable", "identified"] = "deployable"
+
+    def scan_volume_of(self) -> ScanVolume:
+        """The [scan_volume] as uscald.deployment takes it, or the default over the
+        block's top face."""
+        v = self.scan_volume
+        if v is None:
+            block = self.block.to_block()
+            top = int(np.argmax(block.face_normals[:, 2]))
+            n = block.face_normals[top]
+            t = self.transducer
+            ends = [block.face_point(top, 0.0, 0.0) + t.water_path_min_mm * n,
+                    block.face_point(top, block.size_mm, block.size_mm)
+                    + t.water_path_max_mm * n]
+            v = ScanVolumeConfig(box_min_mm=[float(x) for x in np.minimum(*ends)],
+                                 box_max_mm=[float(x) for x in np.maximum(*ends)],
+                                 beam_direction=[float(-x) + 0.0 for x in n])
+        ref = tuple(self.verification_reference_deg)
+        return ScanVolume(
+            (v.box_min_mm[0], v.box_min_mm[1], v.box_min_mm[2]),
+            (v.box_max_mm[0], v.box_max_mm[1], v.box_max_mm[2]),
+            (v.beam_direction[0], v.beam_direction[1], v.beam_direction[2]),
+            v.cone_half_angle_deg, v.roll_deg, v.samples,
+            ref if v.reference_deg is None else tuple(v.reference_deg),
+            v.orientation_lever_mm, v.seed)
 
 
 # ---------------------------------------------------------------- loading

@@ -122,6 +122,10 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
             checks=[{"name": k.name, "value": k.value, "limit": k.limit, "passed": k.passed}
                     for k in run.checks],
             first_order=_first_order(run, truth, robot),
+            # the offsets for the controller's own kinematics (written by default) beside
+            # the identified ones, and what each leaves over the scan volume
+            deployment=None if run.deployment is None else {
+                **run.deployment.as_dict(), "correction": cell.correction},
             measured_verification=None if ver is None else {
                 "measured": ver.measured,
                 "max_abs_height_error_mm": ver.max_abs_height_error_mm,
@@ -153,15 +157,26 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
     # the real arm: the world's (its lost motion, sag and warm-up) after a run through
     # the devices, the twin's kinematics for the paper's protocol
     true_point = dev.world.true_point if req.method == "exact" else twin.true_point
+    # the controller's own kinematics with the offsets the correction took: what the
+    # cell's Cartesian programs get
+    written = dev.run.correction_offsets_deg if req.method == "exact" else None
     figures = verify(robot, mount, ver_block, result, ver_ref, true_point,
-                     block_seen_with_tool(truth.block, truth.mount, mount))
+                     block_seen_with_tool(truth.block, truth.mount, mount),
+                     deployed_offsets_deg=written)
+    ver_out = figures.as_dict()
+    if written is not None:
+        # today's way beside it: the identified offsets written, the nominal kinematics
+        today = verify(robot, mount, ver_block, result, ver_ref, true_point,
+                       block_seen_with_tool(truth.block, truth.mount, mount),
+                       deployed_offsets_deg=result.offsets_deg).as_dict()
+        ver_out["identified_on_nominal_max_mm"] = today["deployed_after_max_mm"]
     err = result.offsets_deg - truth.true_offsets_deg(robot)
     out: dict[str, Any] = {
         "true_offsets_deg": _floats(truth.true_offsets_deg(robot)),
         "estimated_offsets_deg": _floats(result.offsets_deg),
         "offset_sigma_deg": _floats(result.offset_sigma_deg),
         "offset_error_deg": _floats(err),
-        "verification": figures.as_dict(),
+        "verification": ver_out,
         "method": req.method,
         "noise": req.noise,
         "physics": req.physics,

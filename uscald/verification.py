@@ -167,6 +167,10 @@ class VerificationFigures:
     after_block_mm: Array
     before_abs_mm: Array
     after_abs_mm: Array
+    # the controller's own kinematics with the deployable offsets (uscald.deployment):
+    # what the cell's programs get from its Cartesian moves (None: not scored)
+    deployed_block_mm: Array | None = None
+    deployed_abs_mm: Array | None = None
 
     @staticmethod
     def _max(d: Array) -> float:
@@ -181,6 +185,9 @@ class VerificationFigures:
             "after_mean_mm": [float(v) for v in self.after_block_mm.mean(axis=0)],
             "before_max_abs_mm": self._max(self.before_abs_mm),
             "after_max_abs_mm": self._max(self.after_abs_mm),
+            **({} if self.deployed_block_mm is None or self.deployed_abs_mm is None else {
+                "deployed_after_max_mm": self._max(self.deployed_block_mm),
+                "deployed_after_max_abs_mm": self._max(self.deployed_abs_mm)}),
             "frame": "block",
             "abs_note": "the base-frame deviation also carries what the block cannot show "
                         "(a base shift along z in the top face's height, the block's yaw "
@@ -191,7 +198,8 @@ class VerificationFigures:
 def verify(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
            result: CalibrationResult, reference_deg: Array,
            true_point: Callable[[Array, Array], Array], true_block: CalibrationBlock,
-           *, use_model: bool = True) -> VerificationFigures:
+           *, use_model: bool = True,
+           deployed_offsets_deg: Array | None = None) -> VerificationFigures:
     """The paper's 20 points before and after, against the block and in the base frame.
 
     `true_point(q_deg, point_flange_mm)` is where a flange point really goes at encoder
@@ -200,14 +208,22 @@ def verify(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
     block; after: the identified offsets, targets on the block as estimated, the joints
     from the calibrated model's inverse kinematics when `use_model` and the fit estimated
     D-H deltas (a cell that sends the controller joints it computed; one whose controller
-    computes them with its nominal model keeps the D-H part of the error)."""
+    computes them with its nominal model keeps the D-H part of the error).
+
+    With `deployed_offsets_deg`, also the controller's own way: the nominal model's
+    inverse kinematics, those offsets in the correction, no sag compensated (the
+    controller knows none): the deployed figures."""
     figs = []
     after_robot = calibrated_robot(robot, result) if use_model else robot
-    for arm, blk, offsets, res in ((robot, block, np.zeros(6), None),
-                                   (after_robot, estimated_block(block, result),
-                                    result.offsets_deg, result)):
+    est = estimated_block(block, result)
+    cases = [(robot, block, np.zeros(6), None),
+             (after_robot, est, result.offsets_deg, result)]
+    if deployed_offsets_deg is not None:
+        cases.append((robot, est, np.asarray(deployed_offsets_deg), None))
+    for arm, blk, offsets, res in cases:
         plan = verification_plan(arm, mount, blk, reference_deg)
         p = true_point(commanded(robot, plan, offsets, res), mount.face_mm)
         figs.append((in_block_frame(true_block, p) - in_block_frame(blk, plan.targets_mm),
                      p - plan.targets_mm))
-    return VerificationFigures(figs[0][0], figs[1][0], figs[0][1], figs[1][1])
+    dep = figs[2] if len(figs) > 2 else (None, None)
+    return VerificationFigures(figs[0][0], figs[1][0], figs[0][1], figs[1][1], dep[0], dep[1])

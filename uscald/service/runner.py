@@ -186,9 +186,18 @@ def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[
     res = r.residuals
     ver = run.verification
     before = run.correction_before
-    new = np.array(before.values_deg) + r.offsets_deg
+    written = r.offsets_deg if run.correction_offsets_deg is None else run.correction_offsets_deg
+    new = np.array(before.values_deg) + written
+    dep = run.deployment
     return {
+        # the joints' zeros as identified (true angle = corrected reading + offset)
         "offsets_deg": dict(zip(JOINT_NAMES, _floats(r.offsets_deg), strict=True)),
+        # what the correction takes on top of the one measured on (cell.correction: the
+        # deployable offsets by default, uscald.deployment)
+        "correction_offsets_deg": dict(zip(JOINT_NAMES, _floats(written), strict=True)),
+        "deployment": None if dep is None else {
+            **dep.as_dict(), "correction": cell.correction,
+            "scan_volume": _scan_volume(cell)},
         "offset_sigma_deg": dict(zip(JOINT_NAMES, _floats(r.offset_sigma_deg), strict=True)),
         "n_observations": r.n_observations,
         "missed_poses": run.missed,
@@ -230,6 +239,21 @@ def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[
         "warnings": list(r.warnings),
         "notes": list(run.notes),
     }
+
+
+def _scan_volume(cell: CellConfig) -> dict[str, Any]:
+    v = cell.scan_volume_of()
+    return {"box_min_mm": list(v.box_min_mm), "box_max_mm": list(v.box_max_mm),
+            "beam_direction": list(v.beam_direction),
+            "cone_half_angle_deg": v.cone_half_angle_deg, "roll_deg": v.roll_deg,
+            "samples": v.samples, "orientation_lever_mm": v.orientation_lever_mm}
+
+
+def correction_offsets(result: dict[str, Any]) -> np.ndarray:
+    """The offsets a stored run's correction takes on top of the one it measured on (a
+    run stored before deployable offsets existed: its identified offsets, as it proposed)."""
+    return np.array(list(result.get("correction_offsets_deg", result["offsets_deg"]).values()),
+                    dtype=float)
 
 
 def _proposed(robot: RobotModel, before: Correction, new_deg: Any) -> Correction:
@@ -461,7 +485,7 @@ class Runner:
             raise ConflictError(f"run {run_id} was already applied as version "
                            f"{row['applied']['version']}", state="applied")
         result = row["result"]
-        offsets = np.array(list(result["offsets_deg"].values()))
+        offsets = correction_offsets(result)  # as written: the deployable offsets
         if auto:
             a = self.settings.apply
             sig = np.array(list(result["offset_sigma_deg"].values()))
