@@ -102,9 +102,16 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
         assert f == sorted(f) and f[-1] == 1.0
         # Written, read back, verified on the block with the correction applied.
         assert emu.controller.version == 1
-        # the controller holds it in its own convention (a sign per joint)
+        # the controller holds the deployable offsets (its own nominal kinematics' best
+        # over the scan volume), in its own convention (a sign per joint); the identified
+        # ones stay in the result beside them
         ctl = emu.controller
-        assert np.allclose(ctl.conv.delta_to_model(ctl.correction), run.result.offsets_deg)
+        assert run.deployment is not None and run.correction_offsets_deg is not None
+        assert np.allclose(ctl.conv.delta_to_model(ctl.correction), run.deployment.offsets_deg)
+        assert np.array_equal(run.correction_offsets_deg, run.deployment.offsets_deg)
+        assert np.array_equal(run.deployment.identified_offsets_deg, run.result.offsets_deg)
+        assert (run.deployment.residual.rms_mm
+                < run.deployment.identified_residual.rms_mm)
         assert run.verification is not None and run.verification.measured
         assert run.verification.max_abs_height_error_mm < 0.05
         assert not emu.world.arm.moving

@@ -137,8 +137,8 @@ def test_calibrate_follow_runs_apply_status_rollback(daemon: Daemon) -> None:
     assert r.returncode == 0, r.stderr
     applied = json.loads(r.stdout)["applied"]
     assert applied["version"] == before["version"] + 1
-    want = [b + o for b, o in zip(before["values_deg"], run["result"]["offsets_deg"].values(),
-                                  strict=True)]
+    want = [b + o for b, o in zip(before["values_deg"],
+                                  run["result"]["correction_offsets_deg"].values(), strict=True)]
     assert applied["values_deg"] == pytest.approx(want, abs=1e-12)
     r = uscald("apply", run["id"], url=url)  # once only: 409
     assert r.returncode == EXIT_CONFLICT and "already applied" in one_line_error(r)

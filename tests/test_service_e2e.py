@@ -79,9 +79,14 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     applied = r.json()["applied"]
     after = c.get("/offsets").json()
     assert after["version"] == before["version"] + 1 == applied["version"]
-    want = [b + o for b, o in zip(before["values_deg"], res["offsets_deg"].values(),
+    # what goes to the controller: the deployable offsets (the controller's nominal
+    # kinematics' best over the scan volume), the identified ones beside them
+    assert list(res["correction_offsets_deg"].values()) == res["deployment"]["offsets_deg"]
+    assert res["deployment"]["identified_offsets_deg"] == list(res["offsets_deg"].values())
+    want = [b + o for b, o in zip(before["values_deg"], res["correction_offsets_deg"].values(),
                                   strict=True)]
     assert after["values_deg"] == pytest.approx(want, abs=1e-12)
+    assert res["proposed_correction_deg"] == pytest.approx(want, abs=1e-12)
     assert after["values_deg"] != before["values_deg"]
     assert c.post(f"/calibrations/{run_id}/apply", json={}).status_code == 409  # once only
 
@@ -388,8 +393,8 @@ def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) 
     assert end["applied"]["by"] == "auto" and end["applied"]["version"] == 1
     now = c.get("/offsets").json()
     assert now["version"] == 1
-    assert now["values_deg"] == pytest.approx(list(end["result"]["offsets_deg"].values()),
-                                              abs=1e-12)
+    assert now["values_deg"] == pytest.approx(
+        list(end["result"]["correction_offsets_deg"].values()), abs=1e-12)
     assert now["writes"][-1]["who"] == "auto"
     assert now["persisted_version"] == 1  # saved on the controller, not only held
     # the daemon (and the embedded controller with it) restarted: the correction it wrote

@@ -104,7 +104,7 @@ def test_metrics_follow_a_run_and_an_apply(tmp_path: Path, daemons: list[Daemon]
     assert r.status_code == 200, r.text
     s2 = scrape()
     assert value(s2, "uscald_offsets_version") == 1.0
-    for j, off in end["result"]["offsets_deg"].items():
+    for j, off in end["result"]["correction_offsets_deg"].items():  # as written
         assert value(s2, "uscald_offsets_correction_degrees", joint=j) == off
     # the watchdog's link check goes on
     deadline = time.monotonic() + 15.0

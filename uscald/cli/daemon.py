@@ -156,10 +156,13 @@ def _print_run(run: RunOut) -> None:
           f"observations: {run.observations}")
     res = run.result
     if res:
-        print(f"{'joint':>5} {'offset deg':>12} {'sigma deg':>10} {'correction deg':>15}")
+        # the identified zeros, and what the correction takes (the deployable offsets)
+        written = res.get("correction_offsets_deg") or res["offsets_deg"]
+        print(f"{'joint':>5} {'offset deg':>12} {'sigma deg':>10} {'written deg':>12} "
+              f"{'correction deg':>15}")
         for j, name in enumerate(JOINT_NAMES):
             print(f"{name:>5} {res['offsets_deg'][name]:12.5f} "
-                  f"{res['offset_sigma_deg'][name]:10.5f} "
+                  f"{res['offset_sigma_deg'][name]:10.5f} {written[name]:12.5f} "
                   f"{res['proposed_correction_deg'][j]:15.5f}")
         failed = [k["name"] for k in res["checks"] if not k["passed"]]
         print(f"checks: {len(res['checks']) - len(failed)}/{len(res['checks'])} passed"

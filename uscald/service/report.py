@@ -395,13 +395,31 @@ def _header(run: Mapping[str, Any]) -> str:
 def _offsets_section(result: Mapping[str, Any], applied: Mapping[str, Any] | None) -> str:
     before = result["correction_before"]
     new = result["proposed_correction_deg"]
+    # the offsets the correction takes (the deployable ones by default) beside the
+    # identified zeros; a run stored before they existed wrote the identified ones
+    written = result.get("correction_offsets_deg") or result["offsets_deg"]
     rows = []
     for j, name in enumerate(JOINTS):
         rows.append((esc(name), num(before["values_deg"][j], "+.5f"),
                      num(result["offsets_deg"][name], "+.5f"),
-                     num(result["offset_sigma_deg"][name], ".2e"), num(new[j], "+.5f")))
-    out = _table(("joint", f"correction before, v{before['version']} (deg)", "offset (deg)",
-                  "sigma (deg)", "new correction (deg)"), rows)
+                     num(result["offset_sigma_deg"][name], ".2e"),
+                     num(written[name], "+.5f"), num(new[j], "+.5f")))
+    out = _table(("joint", f"correction before, v{before['version']} (deg)",
+                  "identified offset (deg)", "sigma (deg)", "offset written (deg)",
+                  "new correction (deg)"), rows)
+    dep = result.get("deployment")
+    if dep:
+        r, ri = dep["residual"], dep["identified_residual"]
+        what = ("the deployable offsets" if dep["correction"] == "deployable"
+                else "the identified offsets (cell config: correction = \"identified\")")
+        out += ("<p>" + esc(
+            f"Written: {what}. Over the cell's scan volume ({dep['poses']} poses), the "
+            f"controller's own kinematics with the deployable offsets leave the tool point "
+            f"{r['max_mm']:.3f} mm max, {r['rms_mm']:.3f} mm RMS from where the calibrated "
+            f"model puts it ({r['orientation_max_deg']:.3f} deg max in orientation); with "
+            f"the identified offsets {ri['max_mm']:.3f} mm max, {ri['rms_mm']:.3f} mm RMS. "
+            "Joint targets compensated with the calibrated model (uscald compensate) reach "
+            "the model's own accuracy.") + "</p>")
     lines = list(result.get("zero_adjustment") or [])
     version = applied.get("version") if applied else None
     written = version is not None
