@@ -8,7 +8,8 @@ report) exit with: 0 done (for calibrate: the run succeeded); 10 the run failed;
 run was cancelled (Ctrl-C cancels it) or interrupted; 12 the daemon refused in this state
 (409: another run active, not succeeded, already applied); 13 no or a wrong token (401);
 14 any other refusal by the daemon (404 no such run, 422 a field at fault, 5xx); 15 no
-daemon answers at the address.
+daemon answers at the address; `compensate` 16: a target could not be compensated (each
+named).
 
 A command is a `Command` line in COMMANDS below (its name, help, arguments and body), its
 body in the module of what it talks to: `cell` (the robot model, the emulated cell, the
@@ -22,7 +23,7 @@ import sys
 from collections.abc import Sequence
 
 from uscald import __version__
-from uscald.cli import cell, daemon, files
+from uscald.cli import cell, daemon, files, products
 from uscald.cli.common import (
     EXIT_CONFLICT,
     EXIT_REFUSED,
@@ -75,6 +76,11 @@ COMMANDS: tuple[Command, ...] = (
             daemon.restore_arguments, daemon.restore, daemon=True),
     Command("report", daemon.REPORT_HELP, daemon.REPORT_DESCRIPTION, daemon.report_arguments,
             daemon.report, daemon=True),
+    # what a calibration gives the cell's programs (a daemon's run, or a saved one)
+    Command("compensate", products.COMPENSATE_HELP, products.COMPENSATE_DESCRIPTION,
+            products.compensate_arguments, products.compensate, daemon=True),
+    Command("export", products.EXPORT_HELP, products.EXPORT_DESCRIPTION,
+            products.export_arguments, products.export, daemon=True),
 )
 
 

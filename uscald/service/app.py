@@ -50,6 +50,7 @@ from uscald.service.models import (
     RunOut,
 )
 from uscald.service.page import render_page
+from uscald.service.products import add_product_routes
 from uscald.service.report import offsets_history_svg, render_report
 from uscald.service.runner import (
     ACTIVE,
@@ -481,6 +482,9 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return Response(history_cache["svg"], media_type="image/svg+xml",
                         headers={"Cache-Control": "no-store"})
 
+    # compensated targets and the exported model (uscald.service.products)
+    add_product_routes(api, Who, R, posting, described(
+        (409, "no calibration applied yet, or the run named not succeeded")))
     app.include_router(api)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)

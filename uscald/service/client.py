@@ -25,6 +25,8 @@ from uscald.service.models import (
     Accepted,
     ApplyRequest,
     CalibrationRequest,
+    CompensateOut,
+    CompensateRequest,
     CorrectionOut,
     Health,
     RestoreRequest,
@@ -231,6 +233,15 @@ class DaemonClient:
         body = RestoreRequest(why=why).model_dump(exclude_none=True)
         return self._model(CorrectionOut, self._request("POST", "/offsets/restore",
                                                         json=body))
+
+    def compensate(self, request: CompensateRequest) -> CompensateOut:
+        return self._model(CompensateOut, self._request(
+            "POST", "/compensate", json=request.model_dump(exclude_none=True)))
+
+    def export(self, run_id: str, fmt: str) -> str:
+        """The run's calibrated model as a file's text (urdf, dh-csv or toml)."""
+        return self._request("GET", f"/calibrations/{run_id}/export",
+                             params={"format": fmt}).text
 
     def report(self, run_id: str) -> bytes:
         """The run's self-contained HTML report."""

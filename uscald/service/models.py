@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _In(BaseModel):
@@ -122,3 +122,43 @@ class ErrorOut(BaseModel):
     field: str | None = None
     state: str | None = None
     errors: list[dict[str, Any]] | None = None
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Six = Annotated[list[Finite], Field(min_length=6, max_length=6)]
+
+
+class CompensateTarget(_In):
+    """One target: a pose of the tool in the base frame (x, y, z mm, rx, ry, rz deg,
+    VAL3's trsf) or the controller's joints as the program would command them."""
+
+    name: str = Field(min_length=1, max_length=100)
+    pose: Six | None = None
+    joints_deg: Six | None = None
+    seed_deg: Six | None = Field(None, description="the controller's joints next to which "
+                                 "a pose is solved (default: the cell's reference pose)")
+
+    @model_validator(mode="after")
+    def _one(self) -> CompensateTarget:
+        if (self.pose is None) == (self.joints_deg is None):
+            raise ValueError(f"target {self.name!r}: give either pose or joints_deg")
+        return self
+
+
+class CompensateRequest(_In):
+    run_id: str | None = Field(None, max_length=64, description="the run whose calibrated "
+                               "model compensates (default: the last one applied)")
+    tool: Six | None = Field(None, description="the tool in the flange frame (x, y, z mm, "
+                             "rx, ry, rz deg); default the flange")
+    targets: list[CompensateTarget] = Field(min_length=1, max_length=1000)
+
+
+class CompensateOut(BaseModel):
+    run_id: str
+    correction_version: int | None = Field(description="the correction the targets are "
+                                           "compensated for (the controller's, read now)")
+    zero_deg: list[float] = Field(description="what the controller's joints miss of the "
+                                  "calibrated model's with that correction (model angles)")
+    reached: int
+    failed: int
+    results: list[dict[str, Any]]
