@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -76,7 +75,7 @@ def test_joint_targets_reach_the_pose_the_program_meant(robot, cal, poses) -> No
                   - robot.flange(np.radians(q_model))).max() < 1e-8
 
 
-def test_a_calibration_without_deltas_held_as_identified_changes_nothing(robot, cell, poses) -> None:  # type: ignore[no-untyped-def]
+def test_no_deltas_held_as_identified_changes_nothing(robot, cell, poses) -> None:  # type: ignore[no-untyped-def]
     res = calibrated(8, 0.0, 0.0)
     cc = CalibratedCell(robot, res, np.zeros(6), res.offsets_deg)
     out = compensate(cc, [Target("p", pose=pose_values(poses[0]))], TOOL,
@@ -149,7 +148,8 @@ def test_uscald_compensate_offline_on_a_saved_run(robot, cal, poses, tmp_path, c
     assert "line 2, column z_mm: 'x' is not a number" in capsys.readouterr().err
 
 
-def test_the_daemon_compensates_for_the_correction_it_holds(robot, cal, poses, tmp_path, daemons, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_the_daemon_compensates_for_its_correction(robot, cal, poses, tmp_path, daemons,
+                                                   capsys) -> None:  # type: ignore[no-untyped-def]
     state = tmp_path / "state"
     cc = CalibratedCell(robot, cal.result, np.zeros(6), cal.held_deg - cal.measured_on_deg)
 
