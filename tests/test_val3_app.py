@@ -117,7 +117,8 @@ def _value(dtx: Path, name: str) -> float:
 
 
 def test_every_file_is_xml_and_every_program_is_listed() -> None:
-    folders = {APP, APP / "usCorr", APP / "usCrc", *(DRIVER / "usData").iterdir()}
+    folders = {APP, APP / "usCorr", APP / "usCrc", APP / "usPlay",
+               *(DRIVER / "usData").iterdir()}
     assert set(DRIVER.rglob("*.pjx")) == {f / f"{f.name}.pjx" for f in folders}
     for project in (f / f"{f.name}.pjx" for f in folders):
         doc = xml.dom.minidom.parse(str(project))
@@ -476,3 +477,31 @@ def test_start_clamps_the_pendant_values_and_never_powers_the_arm() -> None:
     assert "enablePower" not in ALL_CODE  # README: who powers the arm
     readme = (DRIVER / "README.md").read_text()
     assert "enablePower" in readme
+
+
+def test_the_player_moves_only_on_its_correction_version_and_every_target_in_range() -> None:
+    """usPlay:play (a compensated joint list, uscald compensate): the persisted correction
+    read and its version compared with the list's before anything moves, every target's
+    encoder target range-checked before the first movej, each through usCorr's toArm,
+    and the moves' end watched as the motion task does (a hold cancels, never resumes)."""
+    p = PROGRAMS["usPlay:play"]
+    m = p.lines
+    assert p.calls() == {"usCorr:check", "usCorr:toArm"}
+    check = m.index("call corr:check(l_nVer)")
+    version = m.index("if l_nVer != x_nForVer")
+    in_range = m.index("if !isInRange(l_jArm)")
+    move = m.index("movej(l_jArm, x_tTool, x_mDesc)")
+    assert check < version < in_range < move
+    assert m[in_range - 1] == m[move - 1] == "call corr:toArm(x_jList[l_i], l_jArm)"
+    assert m[in_range + 1 : in_range + 4] == [
+        'popUpMsg("usPlay: a target is outside the travel ranges: not moved")',
+        "x_nResult = -3", "return"]
+    assert m[version + 1 : version + 4] == [
+        'popUpMsg("usPlay: the list is for another correction version: compensate it again")',
+        "x_nResult = -2", "return"]
+    assert sum(line.startswith("movej(") for line in m) == 1
+    assert "waitEndMove()" not in m
+    w = m.index("while !(isEmpty() and isSettled())")
+    assert m[w + 1 : w + 4] == ["if !isPowered() or esStatus() != 0", "resetMotion()",
+                                "l_bHeld = true"]
+    assert m[-2:] == ["x_nResult = x_nCount", "end"]
