@@ -21,7 +21,10 @@ reading comes over the wire, and nothing here imports the emulated cell
 - **validate**: residual RMS, variance factor, condition number, each offset's sigma and
   the new correction's size against the cell's checks; any failure fails the run and
   nothing is written.
-- **apply**: the new correction (the previous one plus the offsets) written to the
+- **deploy**: the deployable offsets over the cell's scan volume (uscald.deployment):
+  the ones the controller's nominal kinematics reaches it best with, written by default
+  (the cell config's `correction`), the identified ones kept beside them.
+- **apply**: the new correction (the previous one plus the offsets written) written to the
   controller, verified by read-back (devices.controller); skipped in a dry run.
 - **verify**: the paper's 20 points on a plane 30 mm above the top face (section 5.2):
   with the correction applied, the arm goes to each point with the beam at the face and
