@@ -102,6 +102,7 @@ class Phase(StrEnum):
     VALIDATE = "validate"
     APPLY = "apply"
     VERIFY = "verify"
+    CHECK = "check"  # a zero check's poses (uscald.check)
 
 
 class CalibrationFailedError(UscaldError):
@@ -300,6 +301,7 @@ class _Run:
         self.correction_before: Correction | None = None
         self.notes: list[str] = []
         self.remeasured = 0  # poses measured again after a transient fault (the budget's)
+        self.profile_first = True  # measure the beam across the first peak (_check_beam)
         joints = options.identification.estimate_compliance
         if joints and robot.gravity is not None:
             # the arm's stated stiffness: the nominal sag of the joints estimated, their
@@ -446,7 +448,8 @@ class _Run:
             if why is not None:
                 raise NoEchoError(why)
             assert pred is not None
-            profile = not self.peaks  # the run's first peak: measure the beam across it
+            # the run's first peak: measure the beam across it
+            profile = self.profile_first and not self.peaks
             peak = await self._find_peak_again(face, pred, z.offsets_deg,
                                                q_deg if taught else None, profile)
             if profile:

@@ -19,7 +19,7 @@ import asyncio
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -33,7 +33,10 @@ from uscald.calibration import (
     open_devices,
     run_calibration,
 )
+from uscald.check import CheckRun, CheckSettings, run_check
 from uscald.config import CellConfig, load_cell, load_robot
+from uscald.identification.check import reference_model
+from uscald.identification.observations import JOINT_NAMES
 from uscald.kinematics import Array, RobotModel
 from uscald.search import EchoPeak
 from uscald.sim.cell import EmulatedCell
@@ -59,6 +62,9 @@ class DemoRequest:
     # the truth's D-H errors (uscald.sim.twin.MODEL_ERRORS; None: the emulators' default)
     model_errors: str | None = None
     physics: str = DEFAULT_PHYSICS  # uscald.sim.physics.PHYSICS_PROFILES
+    # after the calibration and its apply, the emulated arm's zero changes by this (deg
+    # per joint: a collision's), then a zero check runs (uscald.check); None: no check
+    then_check_deg: tuple[float, ...] | None = None
 
 
 # How close the emulated operator's jog gets to normal incidence and to the face's centre.
@@ -111,6 +117,7 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
                 "max": int(max(p.moves for p in run.peaks))},
             acquisitions=sum(1 for p in run.peaks if p.acquired),
             budget=run.budget.as_dict(),
+            **({} if dev.check is None else {"check": dev.check}),
             water_temperature_c=run.water_temperature_c,
             weights={"angle_sigma_deg": run.weights.angle_sigma_deg,
                      "distance_sigma_mm": run.weights.distance_sigma_mm},
@@ -189,6 +196,7 @@ class _DeviceRun:
     pulses: int
     robot_time: dict[str, float]  # the stopwatch's reading, split (_stopwatch)
     world: CellWorld  # the emulated cell's truth, to score the run against
+    check: dict[str, Any] | None = None  # the zero check after the run (--then-check)
 
     @property
     def robot_time_s(self) -> float:
@@ -210,14 +218,65 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
             run = await run_calibration(robot, cell, devices,
                                         RunOptions.for_cell(cell, seed=req.seed),
                                         progress=events)
+            watch = _stopwatch(emu, time.perf_counter() - wall0, emu.world.clock.now() - clock0)
+            truth, moves = emu.world.truth, emu.controller.moves
+            assert emu.digitizer is not None
+            pulses = emu.digitizer.pulses
+            check = None
+            if req.then_check_deg is not None:
+                change = np.zeros(6)
+                change[:len(req.then_check_deg)] = req.then_check_deg
+                shift_zero(emu.world, change)
+                checked, seconds = await check_emulated(
+                    emu, robot, cell, devices, run, CheckSettings(seed=req.seed))
+                check = check_figures(checked, seconds, change)
         finally:
             await close_devices(devices)
-        assert emu.digitizer is not None
-        return _DeviceRun(run, emu.world.truth, emu.controller.moves, emu.digitizer.pulses,
-                          _stopwatch(emu, time.perf_counter() - wall0,
-                                     emu.world.clock.now() - clock0), emu.world)
+        return _DeviceRun(run, truth, moves, pulses, watch, emu.world, check)
     finally:
         await emu.close()
+
+
+def shift_zero(world: CellWorld, change_deg: Array) -> None:
+    """A collision: the emulated arm's zero changes by `change_deg` (true angle = reading
+    + offset: the offsets a new calibration would find change by as much)."""
+    t = world.truth
+    world.truth = replace(t, offsets_deg=np.asarray(t.offsets_deg, dtype=float) + change_deg)
+
+
+def shift_block(world: CellWorld, shift_mm: Array) -> None:
+    """The block knocked: the emulated block's corner moves by `shift_mm` (base frame)."""
+    t = world.truth
+    world.truth = replace(t, block=replace(t.block, corner_mm=t.block.corner_mm + shift_mm))
+
+
+async def check_emulated(emu: EmulatedCell, robot: RobotModel, cell: CellConfig,
+                         devices: Any, run: CalibrationRun,
+                         settings: CheckSettings) -> tuple[CheckRun, float]:
+    """A zero check on the emulated cell against the calibration `run` (its own model
+    and covariance), with the robot time a stopwatch beside the cell reads (_stopwatch)."""
+    ref = reference_model(robot, cell.transducer.to_mount(), cell.block.to_block(),
+                          run.observations, run.weights, run.result,
+                          np.array(run.correction_before.values_deg), taught=len(cell.teach))
+    assert emu.digitizer is not None
+    wall0, clock0, compute0 = time.perf_counter(), emu.world.clock.now(), emu.digitizer.compute_s
+    checked = await run_check(ref, cell, devices, settings)
+    host = max(time.perf_counter() - wall0 - (emu.digitizer.compute_s - compute0), 0.0)
+    return checked, emu.world.clock.now() - clock0 + host
+
+
+def check_figures(checked: CheckRun, robot_time_s: float, change_deg: Array) -> dict[str, Any]:
+    """The check as the demo's JSON says it: the verdict, the estimated change and its
+    sigma per joint, the robot time, the poses; beside them the change made."""
+    r = checked.result
+    return {"verdict": r.verdict.value, "reason": r.reason,
+            "changes_deg": dict(zip(JOINT_NAMES, _floats(r.changes_deg), strict=True)),
+            "sigma_deg": dict(zip(JOINT_NAMES, _floats(r.sigma_deg), strict=True)),
+            "moved_joints": list(r.moved_joints),
+            "true_change_deg": dict(zip(JOINT_NAMES, _floats(change_deg), strict=True)),
+            "robot_time_s": robot_time_s, "poses": checked.planned,
+            "missed_poses": checked.missed, "statistic": r.statistic, "limit": r.limit,
+            "degrees_of_freedom": r.dof}
 
 
 def _stopwatch(emu: EmulatedCell, wall_s: float, device_s: float) -> dict[str, float]:

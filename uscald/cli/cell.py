@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from uscald.cli.common import (
+    MAX_OFFSET_DEG,
     Parser,
     UsageError,
     check_writable,
@@ -118,6 +119,28 @@ def demo_arguments(demo: Parser) -> None:
     demo.add_argument("--json", action="store_true", help="one JSON line on standard output")
     demo.add_argument("--save-observations", metavar="FILE", default=None,
                       help="write the measured observations to FILE (JSON) for `uscald solve`")
+    demo.add_argument("--then-check", type=joint_changes, default=None, metavar="J1=A,J2=B",
+                      help="after the calibration and its apply, change the emulated arm's "
+                      "zero by these (deg; a collision's; J1=0 for none) and run a zero check "
+                      "(docs/check.md): `check` in the JSON")
+
+
+def joint_changes(text: str) -> tuple[float, ...]:
+    """`J2=0.02,J5=-0.01`: a change per named joint (deg), the others 0."""
+    out = [0.0] * 6
+    for part in (p.strip() for p in text.split(",")):
+        name, sep, value = part.partition("=")
+        j = name.strip().upper()
+        if not sep or j not in JOINT_NAMES:
+            raise argparse.ArgumentTypeError(
+                f"{part!r}: expected JOINT=DEG with JOINT one of {', '.join(JOINT_NAMES)}")
+        v = joint_value(value.strip())
+        if abs(v) > MAX_OFFSET_DEG:
+            raise argparse.ArgumentTypeError(
+                f"{j} = {v:g} deg is beyond the controller's correction limit of "
+                f"+-{MAX_OFFSET_DEG:g} deg")
+        out[JOINT_NAMES.index(j)] = v
+    return tuple(out)
 
 
 def _wrap_deg(v: float) -> float:
@@ -133,7 +156,7 @@ def demo(args: argparse.Namespace) -> int:
             else check_writable(args.save_observations, "--save-observations"))
     req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell,
                       reteach=args.reteach, model_errors=args.model_errors,
-                      physics=args.physics)
+                      physics=args.physics, then_check_deg=args.then_check)
     # Progress on standard error: a bar where it is a terminal, a line per phase elsewhere.
     bar = progress_bar()
     phase = [""]
@@ -170,6 +193,10 @@ def demo(args: argparse.Namespace) -> int:
     v = out["verification"]
     print(f"verification, {v['points']} poses 30 mm above the block: max deviation "
           f"{v['before_max_mm']:.3f} mm before, {v['after_max_mm']:.4f} mm after")
+    if "check" in out:
+        c = out["check"]
+        print(f"zero check, {c['poses']} poses, {c['robot_time_s']:.1f} s of robot time: "
+              f"{c['verdict']}: {c['reason']}")
     for w in out["warnings"]:
         print(f"warning: {w}")
     for n in out.get("notes", []):

@@ -33,6 +33,7 @@ from uscald.calibration import (
 )
 from uscald.config import load_cell, load_robot
 from uscald.errors import UscaldError
+from uscald.service.checks import Checker
 from uscald.service.children import die_with_parent
 from uscald.service.guard import MAX_BODY_BYTES, Guard, allowed_methods
 from uscald.service.metrics import MeasureRequests, Metrics
@@ -40,6 +41,8 @@ from uscald.service.models import (
     Accepted,
     ApplyRequest,
     CalibrationRequest,
+    CheckOut,
+    CheckRequest,
     CorrectionOut,
     DeviceOut,
     DevicesOut,
@@ -50,7 +53,7 @@ from uscald.service.models import (
     RunOut,
 )
 from uscald.service.page import render_page
-from uscald.service.report import offsets_history_svg, render_report
+from uscald.service.report import offsets_history_svg, render_check_report, render_report
 from uscald.service.runner import (
     ACTIVE,
     DEVICES,
@@ -176,6 +179,9 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         devices: CellDevices | None = None
 
         async def close() -> None:
+            checker_ = getattr(app.state, "checker", None)
+            if checker_ is not None:
+                await checker_.stop()
             runner_ = getattr(app.state, "runner", None)
             if runner_ is not None:
                 await runner_.shutdown()
@@ -198,6 +204,10 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                      c.version, list(c.values_deg))
             runner.ended["interrupted"] += len(cut)
             app.state.runner = runner
+            checker = Checker(runner)
+            await checker.load()
+            app.state.checker = checker
+            checker.start_schedule()
         except (UscaldError, ServiceError, ValueError, OSError) as exc:
             app.state.startup_error = str(exc)
             log.error("cannot start: %s", exc)
@@ -217,6 +227,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.state.cell = cell
     app.state.robot = robot
     app.state.runner = None
+    app.state.checker = None
     app.state.startup_error = None
     app.state.loop_lag = None
 
@@ -246,7 +257,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                        | ({settings.server.host.lower()} if settings.server.host else set()),
                        router=app.router)
     app.add_middleware(_Audit, app_of=app)
-    metrics = Metrics(lambda: app.state.runner)
+    metrics = Metrics(lambda: app.state.runner, lambda: app.state.checker)
     app.state.metrics = metrics
     app.add_middleware(MeasureRequests, metrics=metrics)
     # one figure rendered at a time: a burst of report requests queues, it does not
@@ -278,6 +289,14 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return r
 
     R = Annotated[Runner, Depends(runner_of)]
+
+    async def checker_of() -> Checker:
+        c: Checker | None = app.state.checker
+        if c is None:
+            raise ServiceError("the daemon is starting: the devices are not connected yet")
+        return c
+
+    C = Annotated[Checker, Depends(checker_of)]
     # the errors as the handlers above send them (not FastAPI's default 422 body)
     def described(*pairs: tuple[int, str]) -> dict[int | str, dict[str, Any]]:
         return {s: {"model": ErrorOut, "description": d} for s, d in pairs}
@@ -481,6 +500,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         return Response(history_cache["svg"], media_type="image/svg+xml",
                         headers={"Cache-Control": "no-store"})
 
+    _check_routes(api, Who, C, posting, described)
     app.include_router(api)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
@@ -510,6 +530,49 @@ def create_app(settings: ServiceSettings) -> FastAPI:
 
 class _UnauthorizedError(Exception):
     pass
+
+
+def _check_routes(api: APIRouter, Who: Any, C: Any, posting: dict[int | str, Any],
+                  described: Callable[..., dict[int | str, Any]]) -> None:
+    """The zero check's routes (uscald.service.checks; docs/check.md)."""
+
+    @api.post("/checks", status_code=202, response_model=Accepted, responses={
+        **posting, **described((409, "a run or check is active, or no calibration has "
+                                     "succeeded yet"), (422, "a field at fault"))})
+    async def start_check(request: Request, response: Response, who: Who, checker: C,
+                          body: CheckRequest) -> Accepted:
+        request.state.audit = body.model_dump()
+        run = await checker.start(body.model_dump(), who)
+        loc = f"{API}/checks/{run.id}"
+        response.headers["Location"] = loc
+        return Accepted(id=run.id, state=run.state.value, location=loc)
+
+    @api.get("/checks", response_model=list[CheckOut])
+    async def list_checks(who: Who, checker: C,
+                          limit: Annotated[int, Query(ge=1, le=1000)] = 20) -> list[CheckOut]:
+        rows = await checker.runner.store.list_checks(limit)
+        return [CheckOut(**await checker.get(r["id"])) for r in rows]
+
+    @api.get("/checks/{check_id}", response_model=CheckOut)
+    async def get_check(check_id: str, who: Who, checker: C) -> CheckOut:
+        return CheckOut(**await checker.get(check_id))
+
+    @api.get("/checks/{check_id}/observations")
+    async def check_observations(check_id: str, who: Who, checker: C) -> list[dict[str, Any]]:
+        await checker.get(check_id)
+        rows: list[dict[str, Any]] = await checker.runner.store.check_observations(check_id)
+        return rows
+
+    @api.get("/checks/{check_id}/report", response_class=HTMLResponse,
+             responses={200: {"content": {"text/html": {}},
+                              "description": "the check's one-page HTML report"}})
+    async def check_report(check_id: str, who: Who, checker: C) -> Response:
+        row = await checker.get(check_id)
+        obs = await checker.runner.store.check_observations(check_id)
+        page = render_check_report(row, obs)  # tables only: no figure to render apart
+        return HTMLResponse(page, headers={
+            "Content-Security-Policy": REPORT_CSP,
+            "Content-Disposition": f'inline; filename="uscald-check-{check_id}.html"'})
 
 
 def _offline_docs(app: FastAPI) -> None:

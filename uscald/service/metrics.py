@@ -20,6 +20,12 @@ Names (docs/deploy.md lists them for the fleet's Prometheus):
     uscald_correction_alarm                             1 if the correction is not the history's
     uscald_device_retries_total{device,request}         late requests sent again
     uscald_device_retries_exhausted_total{device,request}  still late after every attempt
+    uscald_zero_check_verdict                           the last zero check's: 0 unchanged,
+                                                        1 moved, 2 inconclusive, 3 no verdict
+                                                        (failed, cancelled, interrupted)
+    uscald_zero_check_largest_change_degrees            its largest estimated change of a
+                                                        joint's zero (0 when none was fitted)
+    uscald_zero_check_last_end_timestamp_seconds        when it ended (Unix time)
     uscald_http_requests_total{method,route,status}
     uscald_http_request_duration_seconds{route}         to the response's start (an event
                                                         stream's duration is not its life)
@@ -50,6 +56,7 @@ from uscald import __version__
 if TYPE_CHECKING:
     from prometheus_client import Metric
 
+    from uscald.service.checks import Checker
     from uscald.service.runner import Runner
 
 ENDED_STATES = ("succeeded", "failed", "cancelled", "interrupted")
@@ -139,12 +146,40 @@ class _RunnerCollector(Collector):
             yield vals
 
 
+class _CheckCollector(Collector):
+    """The last zero check's figures (from the history: they survive a restart)."""
+
+    def __init__(self, checker_of: Callable[[], Checker | None]) -> None:
+        self.checker_of = checker_of
+
+    def collect(self) -> Iterator[Metric]:
+        from uscald.service.checks import verdict_code
+
+        c = self.checker_of()
+        last = None if c is None else c.last
+        if last is None:  # no check yet: no figure rather than a made-up one
+            return
+        yield GaugeMetricFamily("uscald_zero_check_verdict", "The last zero check's verdict: "
+                                "0 unchanged, 1 moved, 2 inconclusive, 3 no verdict (failed, "
+                                "cancelled, interrupted)", value=float(verdict_code(last)))
+        res = last.get("result") or {}
+        yield GaugeMetricFamily("uscald_zero_check_largest_change_degrees",
+                                "The last zero check's largest estimated change of a joint's "
+                                "zero (deg; 0 when none was fitted)",
+                                value=float(res.get("largest_change_deg", 0.0)))
+        if last.get("finished_at") is not None:
+            yield GaugeMetricFamily("uscald_zero_check_last_end_timestamp_seconds",
+                                    "When the last zero check ended (Unix time)",
+                                    value=float(last["finished_at"]))
+
+
 class Metrics:
     """The app's registry, the HTTP counters and the exposition."""
 
     content_type = CONTENT_TYPE_LATEST
 
-    def __init__(self, runner_of: Callable[[], Runner | None]) -> None:
+    def __init__(self, runner_of: Callable[[], Runner | None],
+                 checker_of: Callable[[], Checker | None] | None = None) -> None:
         self.registry = CollectorRegistry()
         ProcessCollector(registry=self.registry)
         PlatformCollector(registry=self.registry)
@@ -156,6 +191,8 @@ class Metrics:
                                  "Time to the response's start", ["route"],
                                  buckets=BUCKETS_S, registry=self.registry)
         self.registry.register(_RunnerCollector(runner_of))
+        if checker_of is not None:
+            self.registry.register(_CheckCollector(checker_of))
 
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

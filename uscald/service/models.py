@@ -122,3 +122,30 @@ class ErrorOut(BaseModel):
     field: str | None = None
     state: str | None = None
     errors: list[dict[str, Any]] | None = None
+
+
+class CheckRequest(_In):
+    poses: Annotated[int, Field(ge=6, le=9)] | None = Field(
+        None, description="poses of the zero check, the three taught ones included "
+        "(default: the daemon's [check] poses)")
+    why: str | None = Field(None, max_length=500, description="recorded in the audit log")
+
+
+class CheckOut(BaseModel):
+    """A zero check (docs/check.md): `verdict` unchanged, moved or inconclusive once it
+    succeeded; `result` its figures (changes_deg, sigma_deg, reason, robot_time_s, ...)."""
+
+    id: str
+    state: str
+    trigger: str
+    requested_by: str | None = None
+    reference_run: str | None = None
+    created_at: float
+    finished_at: float | None = None
+    phase: str | None = None
+    progress: float = 0.0
+    message: str | None = None
+    observations: int = 0
+    verdict: str | None = None
+    result: dict[str, Any] | None = None
+    failure: str | None = None

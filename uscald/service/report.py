@@ -570,3 +570,59 @@ def report_from_state(directory: Path, run_id: str) -> str:
     finally:
         store.close_read_only()
     return render_report(run, observations)
+
+
+def render_check_report(check: Mapping[str, Any],
+                        observations: Sequence[Mapping[str, Any]]) -> str:
+    """A zero check's one-page report (no figure, no script): the verdict and why, the
+    estimated change of each joint's zero with its sigma, the test, the observations.
+    `check` is Store.get_check's row (GET /api/v1/checks/{id}), `observations`
+    Store.check_observations'."""
+    cid = check["id"]
+    res = check.get("result") or {}
+    verdict = check.get("verdict") or check["state"]
+    cls = {"unchanged": "succeeded", "moved": "failed", "inconclusive": "cancelled"}.get(
+        verdict, check["state"])
+    parts = [f"<h1>uscald zero check {esc(cid)} "
+             f"<span class=\"state {esc(cls)}\">{esc(verdict)}</span></h1>",
+             _table(["", ""], [
+                 ["against calibration", esc(check.get("reference_run") or "-")],
+                 ["started by", esc(f"{check.get('requested_by') or '-'} "
+                                    f"({check.get('trigger')})")],
+                 ["created", esc(when(check.get("created_at")))],
+                 ["finished", esc(when(check.get("finished_at")))],
+                 ["robot time", num(res.get("robot_time_s"), ".1f", " s")],
+                 ["poses (missed)", f"{num(res.get('poses'), 'd')} "
+                                    f"({num(res.get('missed_poses'), 'd')})"],
+                 ["recommendation", esc(res.get("recommendation", "-"))],
+                 *([["calibration started", esc(res["calibration_started"])]]
+                   if "calibration_started" in res else []),
+             ])]
+    if check.get("failure"):
+        parts.append(f"<div class=\"failure\">{esc(check['failure'])}</div>")
+    if res:
+        parts.append(f"<p>{esc(res.get('reason', ''))}</p>")
+        parts.append("<h2>The test</h2>" + _table(["", ""], [
+            ["chi-square of the residuals", num(res.get("statistic"), ".2f")],
+            ["limit", num(res.get("limit"), ".2f")],
+            ["degrees of freedom", num(res.get("degrees_of_freedom"), "d")],
+            ["false-alarm rate", num(res.get("false_alarm_rate"), "g")],
+            *([["block shift fitted (mm)", esc(", ".join(f"{v:+.4f}"
+                                                        for v in res["block_shift_mm"]))]]
+              if "block_shift_mm" in res else []),
+        ]))
+        ch, sg = res.get("changes_deg", {}), res.get("sigma_deg", {})
+        moved = set(res.get("moved_joints", []))
+        parts.append("<h2>Estimated change of each joint's zero</h2>" + _table(
+            ["joint", "change (deg)", "sigma (deg)", ""],
+            [[esc(j), num(ch.get(j), "+.5f"), num(sg.get(j), ".5f"),
+              "<span class=\"fail\">moved</span>" if j in moved else ""] for j in JOINTS]))
+    parts.append("<h2>Observations</h2>" + _table(
+        ["#", "face", "joints (deg)", "water path (mm)", "amplitude (%)", "precision (deg)"],
+        [[num(o["index"], "d"), num(o["face"], "d"),
+          esc(" ".join(f"{v:.4f}" for v in o["joints_deg"])), num(o["water_path_mm"], ".3f"),
+          num(o["amplitude_pct"], ".1f"), num(o["precision_deg"], ".4f")]
+         for o in observations], "obs"))
+    return (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>uscald zero check {esc(cid)}</title><style>{_CSS}</style></head><body>"
+            + "".join(parts) + f"<p class=\"muted\">uscald {esc(__version__)}</p></body></html>")

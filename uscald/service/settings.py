@@ -163,6 +163,30 @@ class ApplySettings(_Strict):
     auto_max_sigma_deg: Annotated[float, Field(gt=0)] = 0.005
 
 
+class CheckSettings(_Strict):
+    """The zero check (uscald.check; docs/check.md): its poses and false-alarm rate, when
+    the daemon runs one by itself (at its start, every day at a local time "HH:MM"), and
+    what a `moved` verdict does: recommend a calibration, or start one (a run like any
+    other: its correction is applied only as [apply] and the API say)."""
+
+    poses: Annotated[int, Field(ge=6, le=9)] = 8
+    false_alarm_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.01
+    at_start: bool = False
+    daily_at: str | None = None
+    on_moved: Literal["recommend", "calibrate"] = "recommend"
+
+    @field_validator("daily_at")
+    @classmethod
+    def _clock(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        hh, sep, mm = v.partition(":")
+        if not (sep and hh.isdigit() and mm.isdigit() and len(mm) == 2
+                and 0 <= int(hh) <= 23 and 0 <= int(mm) <= 59):
+            raise ValueError(f"{v!r} is not a local time HH:MM (00:00 .. 23:59)")
+        return f"{int(hh):02d}:{mm}"
+
+
 class ServiceSettings(_Strict):
     server: ServerSettings = ServerSettings()
     state: StateSettings = StateSettings()
@@ -170,6 +194,7 @@ class ServiceSettings(_Strict):
     devices: DevicesSettings = DevicesSettings()
     calibration: CalibrationSettings = CalibrationSettings()
     apply: ApplySettings = ApplySettings()
+    check: CheckSettings = CheckSettings()
 
     @model_validator(mode="after")
     def _token_beyond_loopback(self) -> ServiceSettings:

@@ -1,6 +1,7 @@
 """The history in SQLite (WAL) in the state directory: runs, every observation as it is
-taken, results, every offset write, the corrections seen on the controller, and an audit
-log of the API calls that change anything.
+taken, results, the zero checks with their observations, every offset write, the
+corrections seen on the controller, and an audit log of the API calls that change
+anything.
 
 The corrections seen are keyed by the daemon's own id (`correction_log.id`), never by
 the controller's version: a controller restarted without its saved data counts its
@@ -26,10 +27,41 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 DB_NAME = "uscald.sqlite3"
 
 T = TypeVar("T")
+
+# The zero checks (uscald.check, schema 4): each check and its observations.
+_CHECK_TABLES = """
+CREATE TABLE checks (
+    id TEXT PRIMARY KEY,
+    seq INTEGER NOT NULL UNIQUE,
+    state TEXT NOT NULL,
+    requested_by TEXT,
+    trigger TEXT NOT NULL,
+    reference_run TEXT,
+    created_at REAL NOT NULL,
+    finished_at REAL,
+    verdict TEXT,
+    result TEXT,
+    failure TEXT
+);
+CREATE TABLE check_observations (
+    check_id TEXT NOT NULL REFERENCES checks(id),
+    idx INTEGER NOT NULL,
+    face INTEGER NOT NULL,
+    joints_deg TEXT NOT NULL,
+    water_path_mm REAL NOT NULL,
+    water_path_sigma_mm REAL NOT NULL,
+    amplitude_pct REAL NOT NULL,
+    precision_deg REAL NOT NULL,
+    moves INTEGER NOT NULL,
+    pulses INTEGER NOT NULL,
+    taken_at REAL NOT NULL,
+    PRIMARY KEY (check_id, idx)
+)
+"""
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -98,12 +130,13 @@ CREATE TABLE audit (
     status INTEGER NOT NULL,
     detail TEXT
 );
-"""
+""" + _CHECK_TABLES
 
 # From version N to N+1 (each its own transaction); a database newer than this daemon
 # is refused. 2: the echo search's amplitude samples and whether it had to acquire, for
 # the run's report. 3: the corrections seen keyed by the daemon's own id (the table
 # keyed by the controller's version could be overwritten), the old ones kept as good.
+# 4: the zero checks (uscald.check) and their observations.
 _MIGRATIONS: dict[int, tuple[str, ...]] = {
     1: ("ALTER TABLE observations ADD COLUMN acquired INTEGER",
         "ALTER TABLE observations ADD COLUMN offset_from_prediction_deg REAL",
@@ -115,6 +148,7 @@ _MIGRATIONS: dict[int, tuple[str, ...]] = {
         "SELECT version, NULL, values_deg, seen_at, 1, 'from schema 2' FROM corrections "
         "ORDER BY seen_at, version",
         "DROP TABLE corrections"),
+    3: tuple(t for t in _CHECK_TABLES.split(";") if t.strip()),
 }
 _LOG_COLUMNS = ("id", "version", "checksum", "values_deg", "seen_at", "good", "note")
 
@@ -127,6 +161,10 @@ _RUN_COLUMNS = ("id", "seq", "state", "phase", "progress", "message", "options",
                 "requested_by", "created_at", "started_at", "finished_at", "result",
                 "failure", "applied")
 _JSON_COLUMNS = ("options", "result", "applied")
+_CHECK_COLUMNS = ("id", "seq", "state", "requested_by", "trigger", "reference_run",
+                  "created_at", "finished_at", "verdict", "result", "failure")
+_CHECK_OBS_COLUMNS = ("idx", "face", "joints_deg", "water_path_mm", "water_path_sigma_mm",
+                      "amplitude_pct", "precision_deg", "moves", "pulses", "taken_at")
 
 
 class StoreError(RuntimeError):
@@ -200,6 +238,10 @@ class Store:
                     "UPDATE runs SET state='interrupted', finished_at=?, failure=? WHERE id=?",
                     [(time.time(), "the daemon stopped during the run (crash or kill); "
                       "its observations are kept", i) for i in cut])
+        with db:
+            db.execute("UPDATE checks SET state='interrupted', finished_at=?, failure=? WHERE "
+                       "state IN ('queued', 'running')",
+                       (time.time(), "the daemon stopped during the check (crash or kill)"))
         return cut
 
     @classmethod
@@ -418,6 +460,87 @@ class Store:
 
     async def offset_writes(self) -> list[dict[str, Any]]:
         return await self._do(self._offset_writes)
+
+    # ------------------------------------------------------------ zero checks
+    def _insert_check(self, check: dict[str, Any]) -> int:
+        with self.db:
+            self.db.execute("BEGIN")
+            seq = self.db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM checks").fetchone()[0]
+            self.db.execute(
+                "INSERT INTO checks (id, seq, state, requested_by, trigger, reference_run, "
+                "created_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (check["id"], seq, check["state"], check.get("requested_by"), check["trigger"],
+                 check.get("reference_run"), check["created_at"]))
+        return int(seq)
+
+    async def insert_check(self, check: dict[str, Any]) -> int:
+        return await self._do(self._insert_check, check)
+
+    def _update_check(self, check_id: str, fields: dict[str, Any]) -> None:
+        cols = [c for c in fields if c in _CHECK_COLUMNS and c not in ("id", "seq")]
+        vals = [json.dumps(fields[c]) if c == "result" and fields[c] is not None
+                else fields[c] for c in cols]
+        with self.db:
+            self.db.execute(f"UPDATE checks SET {', '.join(f'{c}=?' for c in cols)} "
+                            "WHERE id=?", (*vals, check_id))
+
+    async def update_check(self, check_id: str, **fields: Any) -> None:
+        await self._do(self._update_check, check_id, fields)
+
+    def _check_row(self, row: tuple[Any, ...]) -> dict[str, Any]:
+        d = dict(zip(_CHECK_COLUMNS, row, strict=True))
+        if d["result"] is not None:
+            d["result"] = json.loads(d["result"])
+        d["observations"] = self.db.execute(
+            "SELECT COUNT(*) FROM check_observations WHERE check_id=?", (d["id"],)).fetchone()[0]
+        return d
+
+    def _get_check(self, check_id: str) -> dict[str, Any] | None:
+        row = self.db.execute(f"SELECT {', '.join(_CHECK_COLUMNS)} FROM checks WHERE id=?",
+                              (check_id,)).fetchone()
+        return None if row is None else self._check_row(row)
+
+    async def get_check(self, check_id: str) -> dict[str, Any] | None:
+        return await self._do(self._get_check, check_id)
+
+    def _list_checks(self, limit: int) -> list[dict[str, Any]]:
+        rows = self.db.execute(f"SELECT {', '.join(_CHECK_COLUMNS)} FROM checks ORDER BY seq "
+                               "DESC LIMIT ?", (limit,)).fetchall()
+        return [self._check_row(r) for r in rows]
+
+    async def list_checks(self, limit: int = 100) -> list[dict[str, Any]]:
+        return await self._do(self._list_checks, limit)
+
+    def add_check_observation(self, check_id: str, obs: dict[str, Any]) -> None:
+        """Blocking: call on the store's thread (through `submit`)."""
+        with self.db:
+            self.db.execute(
+                f"INSERT INTO check_observations (check_id, {', '.join(_CHECK_OBS_COLUMNS)}) "
+                f"VALUES ({', '.join('?' * (1 + len(_CHECK_OBS_COLUMNS)))})",
+                (check_id, obs["index"], obs["face"], json.dumps(obs["joints_deg"]),
+                 *(obs[k] for k in _CHECK_OBS_COLUMNS[3:])))
+
+    def _check_observations(self, check_id: str) -> list[dict[str, Any]]:
+        rows = self.db.execute(f"SELECT {', '.join(_CHECK_OBS_COLUMNS)} FROM check_observations "
+                               "WHERE check_id=? ORDER BY idx", (check_id,))
+        out = []
+        for r in rows:
+            d = dict(zip(("index", *_CHECK_OBS_COLUMNS[1:]), r, strict=True))
+            d["joints_deg"] = json.loads(d["joints_deg"])
+            out.append(d)
+        return out
+
+    async def check_observations(self, check_id: str) -> list[dict[str, Any]]:
+        return await self._do(self._check_observations, check_id)
+
+    def _last_succeeded_run(self) -> dict[str, Any] | None:
+        row = self.db.execute(f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs WHERE "
+                              "state='succeeded' ORDER BY seq DESC LIMIT 1").fetchone()
+        return None if row is None else _row_to_run(row)
+
+    async def last_succeeded_run(self) -> dict[str, Any] | None:
+        """The last calibration that succeeded (a zero check's reference)."""
+        return await self._do(self._last_succeeded_run)
 
     # ------------------------------------------------------------ audit
     def _audit(self, who: str, method: str, path: str, status: int, detail: str | None) -> None:

@@ -1,0 +1,353 @@
+"""The zero check's statistics: has the arm's zero moved since its last calibration?
+
+Pure math. The last calibration is a fitted parameter vector x (the offsets, the faces,
+the squint, the sound speed, the levelling, any D-H deltas) with its covariance C, in
+the frame of the readings it was measured in (the correction the controller held then).
+A check measures a handful of normal-incidence observations with the correction the
+controller holds now; each reading is moved into the calibration's frame first (the
+correction's change is a change of every reading: true = reading + offset).
+
+Under "nothing moved" the whitened residuals r of the check's observations at x are
+zero-mean with covariance
+
+    V = I + J C J^T
+
+(the measurement noise, whitened by the calibration's estimated sigmas, plus the
+calibration's own uncertainty propagated through the check's Jacobian J), so that
+
+    T = r^T V^-1 r  ~  chi-square with 3 m degrees of freedom
+
+for m observations. The check fails at false-alarm rate alpha when T exceeds the chi-square
+quantile 1 - alpha. When it fails, two small generalised least-squares fits on top of the
+last model say what moved: the six joints' zero (their change d with its covariance
+(A^T V^-1 A)^-1, A the offsets' columns) or the block (a translation of the block frame:
+the three faces' offsets). The joints' estimate is the change of the offset a new
+calibration would find (true angle = reading + offset + change).
+
+A change of joint 1's zero and a turn of the block about the vertical are the same
+rotation for every observation of this kind (identification.exact's systematic
+sources): the check names J1 for either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.stats import chi2, norm
+
+from uscald.geometry import CalibrationBlock, TransducerMount
+from uscald.identification.exact import build_model, fitted_options
+from uscald.identification.model import (
+    IdentificationOptions,
+    MeasurementModel,
+    ParameterLayout,
+    with_dh_deltas,
+)
+from uscald.identification.observations import (
+    JOINT_NAMES,
+    CalibrationResult,
+    Observation,
+    ObservationSet,
+)
+from uscald.identification.sequential import ProvisionalZero
+from uscald.kinematics import Array, RobotModel
+
+
+class Verdict(StrEnum):
+    UNCHANGED = "unchanged"
+    MOVED = "moved"
+    INCONCLUSIVE = "inconclusive"
+
+
+# The Prometheus encoding of a verdict (uscald_zero_check_verdict; docs/check.md).
+VERDICT_CODE = {Verdict.UNCHANGED: 0, Verdict.MOVED: 1, Verdict.INCONCLUSIVE: 2}
+
+
+@dataclass(frozen=True)
+class ReferenceModel:
+    """The last calibration as the check predicts with: the fitted parameters `x`
+    (internal units: rad, mm, 1) of the layout `options` and `faces` describe, their
+    covariance, and the correction (model convention, deg) its readings were taken with."""
+
+    robot: RobotModel
+    mount: TransducerMount
+    block: CalibrationBlock
+    options: IdentificationOptions  # the fitted layout, with the run's estimated sigmas
+    faces: tuple[int, ...]
+    names: tuple[str, ...]
+    x: Array
+    covariance: Array
+    correction_deg: Array
+    taught: tuple[Observation, ...]  # the calibration's taught observations (its frame)
+
+    def layout(self) -> ParameterLayout:
+        return ParameterLayout(list(self.faces), self.options)
+
+    def model(self, observations: list[Observation]) -> MeasurementModel:
+        return MeasurementModel(self.robot, self.mount, self.block,
+                                ObservationSet.of(observations), self.layout())
+
+    def shift_deg(self, correction_now_deg: Array) -> Array:
+        """What the correction's change since the calibration added to every reading."""
+        out: Array = np.asarray(correction_now_deg, dtype=float) - self.correction_deg
+        return out
+
+    def offsets_now_deg(self, correction_now_deg: Array) -> Array:
+        """The last model's offsets against the readings with the correction held now
+        (zero where the calibration's correction was applied)."""
+        out: Array = np.degrees(self.x[:6]) - self.shift_deg(correction_now_deg)
+        return out
+
+
+def reference_model(
+    robot: RobotModel,
+    mount: TransducerMount,
+    block: CalibrationBlock,
+    observations: list[Observation],
+    weights: IdentificationOptions,
+    result: CalibrationResult,
+    correction_deg: Array,
+    taught: int = 3,
+) -> ReferenceModel:
+    """The reference of a check from a calibration: its observations (the first `taught`
+    of them the taught poses), the options with the sigmas it estimated
+    (identify_weighted's) and its result. The covariance is the fit's, s^2 (J^T J)^-1,
+    the noise's part only: what is known only within a tolerance (the out-of-plane squint,
+    the block's yaw) biases the check's predictions as it biases the calibration's
+    readings, and cancels."""
+    opts = fitted_options(weights, result)
+    model = build_model(robot, mount, block, observations, opts)
+    names = tuple(model.layout.names)
+    if list(names) != [p.name for p in result.parameters]:
+        raise ValueError("reference_model: the observations are not the result's")
+    x = np.array([p.value / model.layout.report_scale(p.name) for p in result.parameters])
+    _, J = model.evaluate(x)
+    assert J is not None
+    cov: Array = np.asarray(np.linalg.pinv(J.T @ J), dtype=np.float64) * float(
+        result.variance_factor)
+    return ReferenceModel(robot, mount, block, opts, tuple(model.layout.faces), names, x,
+                          cov, np.asarray(correction_deg, dtype=float),
+                          tuple(observations[:taught]))
+
+
+def prediction_zero(ref: ReferenceModel, correction_now_deg: Array, change_sigma_deg: float,
+                    observations: tuple[Observation, ...] = ()
+                    ) -> tuple[RobotModel, ProvisionalZero]:
+    """The arm (the nominal one with the calibration's D-H deltas) and the zero the check's
+    searches are aimed with, in the frame of the readings now: the last model, its
+    covariance widened by `change_sigma_deg` on each offset (what a collision may have
+    done), updated by the check's observations so far (a maximum a-posteriori estimate
+    with that prior), so that after a large change the later searches only refine."""
+    keep = [i for i, n in enumerate(ref.names) if not n.startswith(("dh_", "compliance_"))]
+    dh = {n: float(ref.x[i]) for i, n in enumerate(ref.names) if n.startswith("dh_")}
+    arm = with_dh_deltas(ref.robot, dh)
+    opts = replace(ref.options, dh_parameters=(), estimate_compliance=())
+    layout = ParameterLayout(list(ref.faces), opts)
+    assert list(layout.names) == [ref.names[i] for i in keep]
+    x0 = ref.x[keep].copy()
+    x0[:6] = np.radians(ref.offsets_now_deg(correction_now_deg))
+    P = ref.covariance[np.ix_(keep, keep)].copy()
+    P[:6, :6] += np.eye(6) * np.radians(change_sigma_deg) ** 2
+    if observations:
+        model = MeasurementModel(arm, ref.mount, ref.block, ObservationSet.of(list(observations)),
+                                 layout)
+        L = np.linalg.cholesky(np.linalg.inv(P))  # prior rows: L^T (x - x0)
+
+        def fun(x: Array) -> Array:
+            return np.concatenate([model.evaluate(x, want_jac=False)[0], L.T @ (x - x0)])
+
+        def jac(x: Array) -> Array:
+            J = model.evaluate(x)[1]
+            assert J is not None
+            return np.vstack([J, L.T])
+
+        sol = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12,
+                            max_nfev=50 * len(x0))
+        A = jac(sol.x)
+        x0, P = np.array(sol.x), np.asarray(np.linalg.inv(A.T @ A), dtype=np.float64)
+    return arm, ProvisionalZero(tuple(layout.names), x0, P, opts, len(observations))
+
+
+@dataclass(frozen=True)
+class JointFit:
+    """A small fit on top of the last model: the parameters' change, its sigma, and the
+    chi-square of what is left with its limit."""
+
+    change: Array  # deg for the joints, mm for the block's faces
+    sigma: Array
+    statistic: float
+    limit: float
+    dof: int
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.statistic <= self.limit)
+
+
+@dataclass
+class CheckResult:
+    verdict: Verdict
+    reason: str
+    statistic: float  # T = r^T V^-1 r
+    limit: float  # chi2.ppf(1 - alpha, dof)
+    dof: int
+    false_alarm_rate: float
+    n_observations: int
+    joints: JointFit | None = None  # the offsets' change (deg), when the test failed
+    block: JointFit | None = None  # the faces' offsets' change (mm), when the test failed
+    moved_joints: list[str] = field(default_factory=list)
+    residuals: Array = field(default_factory=lambda: np.zeros((0, 3)))  # deg, deg, mm
+
+    @property
+    def changes_deg(self) -> Array:
+        return np.zeros(6) if self.joints is None else self.joints.change
+
+    @property
+    def sigma_deg(self) -> Array:
+        return np.full(6, np.nan) if self.joints is None else self.joints.sigma
+
+    @property
+    def largest_change_deg(self) -> float:
+        """The largest estimated change of any joint's zero (0 when none was fitted)."""
+        return float(np.max(np.abs(self.changes_deg)))
+
+    def as_dict(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "verdict": self.verdict.value, "reason": self.reason,
+            "statistic": float(self.statistic), "limit": float(self.limit),
+            "degrees_of_freedom": self.dof, "false_alarm_rate": self.false_alarm_rate,
+            "n_observations": self.n_observations,
+            "changes_deg": dict(zip(JOINT_NAMES, _floats(self.changes_deg), strict=True)),
+            "sigma_deg": dict(zip(JOINT_NAMES, _floats(self.sigma_deg), strict=True)),
+            "moved_joints": list(self.moved_joints),
+            "largest_change_deg": self.largest_change_deg,
+            "residuals": [_floats(r) for r in self.residuals],
+        }
+        if self.block is not None:
+            out["block_shift_mm"] = _floats(self.block.change)
+            out["block_fit"] = {"statistic": self.block.statistic,
+                                "limit": self.block.limit, "passed": self.block.passed}
+        if self.joints is not None:
+            out["joint_fit"] = {"statistic": self.joints.statistic,
+                                "limit": self.joints.limit, "passed": self.joints.passed}
+        return out
+
+
+def _floats(a: Array) -> list[float]:
+    return [float(v) for v in np.asarray(a, dtype=float)]
+
+
+def chi2_limit(alpha: float, dof: int) -> float:
+    """The test's threshold: the chi-square quantile 1 - alpha for `dof` degrees of freedom."""
+    return float(chi2.ppf(1.0 - alpha, dof))
+
+
+def significance_k(alpha: float, n: int = 6) -> float:
+    """How many sigmas a joint's change must reach to count: the two-sided normal
+    quantile at alpha shared by the n joints (Bonferroni)."""
+    return float(norm.ppf(1.0 - alpha / (2.0 * n)))
+
+
+def _gls(model: MeasurementModel, x: Array, cols: list[int], Vinv: Array, scale: Array,
+         alpha: float, iterations: int = 8) -> JointFit:
+    """The parameters `cols` changed from x to fit the check's residuals, weighted by
+    V^-1 (Gauss-Newton: a collision's change of a degree is not small for the
+    kinematics); reported in the layout's units times `scale`."""
+    y = x.copy()
+    for _ in range(iterations):
+        r, J = model.evaluate(y)
+        assert J is not None
+        A = J[:, cols]
+        N = A.T @ Vinv @ A
+        step = -np.linalg.solve(N, A.T @ Vinv @ r)
+        y[cols] += step
+        if np.max(np.abs(step * scale)) < 1e-7:
+            break
+    r, J = model.evaluate(y)
+    assert J is not None
+    A = J[:, cols]
+    cov = np.linalg.inv(A.T @ Vinv @ A)
+    dof = len(r) - len(cols)
+    stat = float(r @ Vinv @ r)
+    return JointFit((y[cols] - x[cols]) * scale, np.sqrt(np.diag(cov)) * scale, stat,
+                    chi2_limit(alpha, dof), dof)
+
+
+def evaluate_check(
+    ref: ReferenceModel,
+    observations: list[Observation],
+    correction_now_deg: Array,
+    *,
+    false_alarm_rate: float = 0.01,
+    min_observations: int = 5,
+    planned: int | None = None,
+) -> CheckResult:
+    """The verdict on the check's observations (readings with the correction held now).
+
+    - fewer than `min_observations` echoes: inconclusive (too few to test);
+    - T <= chi2.ppf(1 - alpha, 3 m): unchanged;
+    - else: the joints' fit and the block's fit on top of the last model. The block
+      moved (inconclusive: the arm's zero cannot be judged against a block that moved)
+      when a shift of the block explains the residuals and explains them better than the
+      joints; moved when the joints' fit explains them and at least one joint's change
+      exceeds significance_k sigmas; otherwise inconclusive, saying which."""
+    alpha = false_alarm_rate
+    m = len(observations)
+    if m < min_observations:
+        what = f"of {planned} planned poses " if planned is not None else ""
+        return CheckResult(Verdict.INCONCLUSIVE,
+                           f"too few echoes: {m} {what}found one, at least {min_observations} "
+                           "are needed for the test", float("nan"), float("nan"), 3 * m,
+                           alpha, m)
+    shift = ref.shift_deg(correction_now_deg)
+    obs = [Observation(o.joints_deg - shift, o.face, o.water_path_mm) for o in observations]
+    model = ref.model(obs)
+    r, J = model.evaluate(ref.x)
+    assert J is not None
+    V = np.eye(len(r)) + J @ ref.covariance @ J.T
+    Vinv: Array = np.asarray(np.linalg.inv(V), dtype=np.float64)
+    stat = float(r @ Vinv @ r)
+    dof = len(r)
+    limit = chi2_limit(alpha, dof)
+    res = model.physical_residuals(ref.x)
+    if stat <= limit:
+        return CheckResult(Verdict.UNCHANGED,
+                           f"the {m} observations agree with the last calibration: chi-square "
+                           f"{stat:.1f} <= {limit:.1f} ({dof} degrees of freedom, false-alarm "
+                           f"rate {alpha:g})", stat, limit, dof, alpha, m, residuals=res)
+    deg = np.full(6, np.degrees(1.0))
+    joints = _gls(model, ref.x, list(range(6)), Vinv, deg, alpha)
+    faces = [model.layout.index[f"face_{k}_offset"] for k in ref.faces]
+    block = _gls(model, ref.x, faces, Vinv, np.ones(len(faces)), alpha)
+    k = significance_k(alpha)
+    z = np.abs(joints.change) / joints.sigma
+    moved = [JOINT_NAMES[j] for j in range(6) if z[j] > k]
+    failed = (f"chi-square {stat:.1f} > {limit:.1f} ({dof} degrees of freedom, false-alarm "
+              f"rate {alpha:g})")
+    out = CheckResult(Verdict.INCONCLUSIVE, "", stat, limit, dof, alpha, m, joints, block,
+                      moved, res)
+    if block.passed and block.statistic < joints.statistic:
+        shift_mm = np.linalg.norm(block.change)
+        out.reason = (f"the block moved rather than the arm: {failed}, explained by a "
+                      f"{shift_mm:.3f} mm shift of the block (chi-square {block.statistic:.1f}"
+                      f" <= {block.limit:.1f}) better than by the joints' zero "
+                      f"({joints.statistic:.1f}); check the block's fixture, then calibrate")
+        out.moved_joints = []
+    elif joints.passed and moved:
+        out.verdict = Verdict.MOVED
+        out.reason = (f"{failed}; the zero moved: " + ", ".join(
+            f"{JOINT_NAMES[j]} {joints.change[j]:+.4f} deg (sigma {joints.sigma[j]:.4f})"
+            for j in range(6) if JOINT_NAMES[j] in moved) + "; calibrate again")
+    elif joints.passed:
+        out.reason = (f"{failed}, but no joint's change is significant (each below "
+                      f"{k:.2f} sigma); check again, or calibrate")
+    else:
+        out.reason = (f"{failed}, and neither a change of the joints' zero (chi-square "
+                      f"{joints.statistic:.1f} > {joints.limit:.1f}) nor a shift of the block "
+                      f"({block.statistic:.1f} > {block.limit:.1f}) explains it; check the "
+                      "cell (water, transducer, block), then calibrate")
+        out.moved_joints = []
+    return out
