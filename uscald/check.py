@@ -161,18 +161,26 @@ class _CheckRun(_Run):
                                tuple(self.observations()))[1]
 
     def plan(self) -> list[tuple[Array, int, bool]]:
-        """(reading, face, taught) of every pose, the taught ones first."""
-        shift = self.ref.shift_deg(self.correction_now)
-        taught = [Observation(o.joints_deg + shift, o.face, o.water_path_mm)
-                  for o in self.ref.taught]
-        opts = replace(self.ref.options, dh_parameters=(), estimate_compliance=(),
-                       estimate_block_tilt=(), extended=False)
-        plan = plan_poses(self.robot, self.mount, self.block, taught,
-                          replace(CHECK_PLAN, n_poses=self.check.poses - len(taught),
-                                  seed=self.check.seed),
-                          opts, prior_offsets_deg=self.ref.offsets_now_deg(self.correction_now))
-        return ([(o.joints_deg, o.face, True) for o in taught]
-                + [(p.joints_deg, p.face, False) for p in plan.poses])
+        return plan_check(self.robot, self.ref, self.correction_now, self.check)
+
+
+def plan_check(arm: RobotModel, ref: ReferenceModel, correction_now_deg: Array,
+               settings: CheckSettings) -> list[tuple[Array, int, bool]]:
+    """(reading, face, taught) of every pose of a check, the calibration's taught poses
+    first (their readings moved by the correction's change since), then the planner's:
+    Ds-optimal on `arm` (the calibrated one) at the last model's zero, the offsets'
+    information with the faces, the squint and the sound speed as nuisance (what tells
+    the joints from the block), within the joint limits less the planner's margin."""
+    shift = ref.shift_deg(correction_now_deg)
+    taught = [Observation(o.joints_deg + shift, o.face, o.water_path_mm) for o in ref.taught]
+    opts = replace(ref.options, dh_parameters=(), estimate_compliance=(),
+                   estimate_block_tilt=(), extended=False)
+    plan = plan_poses(arm, ref.mount, ref.block, taught,
+                      replace(CHECK_PLAN, n_poses=settings.poses - len(taught),
+                              seed=settings.seed),
+                      opts, prior_offsets_deg=ref.offsets_now_deg(correction_now_deg))
+    return ([(o.joints_deg, o.face, True) for o in taught]
+            + [(p.joints_deg, p.face, False) for p in plan.poses])
 
 
 async def run_check(

@@ -8,7 +8,8 @@ report) exit with: 0 done (for calibrate: the run succeeded); 10 the run failed;
 run was cancelled (Ctrl-C cancels it) or interrupted; 12 the daemon refused in this state
 (409: another run active, not succeeded, already applied); 13 no or a wrong token (401);
 14 any other refusal by the daemon (404 no such run, 422 a field at fault, 5xx); 15 no
-daemon answers at the address.
+daemon answers at the address. `check` (a zero check, uscald.cli.check) exits 0 for
+unchanged, 16 moved, 17 inconclusive.
 
 A command is a `Command` line in COMMANDS below (its name, help, arguments and body), its
 body in the module of what it talks to: `cell` (the robot model, the emulated cell, the
@@ -23,6 +24,7 @@ from collections.abc import Sequence
 
 from uscald import __version__
 from uscald.cli import cell, daemon, files
+from uscald.cli import check as zero_check
 from uscald.cli.common import (
     EXIT_CONFLICT,
     EXIT_REFUSED,
@@ -73,6 +75,8 @@ COMMANDS: tuple[Command, ...] = (
             daemon.rollback_arguments, daemon.rollback, daemon=True),
     Command("restore", daemon.RESTORE_HELP, daemon.RESTORE_DESCRIPTION,
             daemon.restore_arguments, daemon.restore, daemon=True),
+    Command("check", zero_check.CHECK_HELP, zero_check.CHECK_DESCRIPTION,
+            zero_check.check_arguments, zero_check.check, daemon=True),
     Command("report", daemon.REPORT_HELP, daemon.REPORT_DESCRIPTION, daemon.report_arguments,
             daemon.report, daemon=True),
 )

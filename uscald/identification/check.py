@@ -62,6 +62,9 @@ class Verdict(StrEnum):
     INCONCLUSIVE = "inconclusive"
 
 
+# The share of the false-alarm rate a fit on top of the last model is judged at (whether
+# the joints' change, or the block's shift, explains what the first test found).
+FIT_ALPHA_SHARE = 0.1
 # The Prometheus encoding of a verdict (uscald_zero_check_verdict; docs/check.md).
 VERDICT_CODE = {Verdict.UNCHANGED: 0, Verdict.MOVED: 1, Verdict.INCONCLUSIVE: 2}
 
@@ -319,9 +322,12 @@ def evaluate_check(
                            f"{stat:.1f} <= {limit:.1f} ({dof} degrees of freedom, false-alarm "
                            f"rate {alpha:g})", stat, limit, dof, alpha, m, residuals=res)
     deg = np.full(6, np.degrees(1.0))
-    joints = _gls(model, ref.x, list(range(6)), Vinv, deg, alpha)
+    # each fit is refused only for a clear misfit: its chi-square at FIT_ALPHA_SHARE of
+    # the rate (the verdict's false alarm is the first test's, not theirs)
+    fit_alpha = alpha * FIT_ALPHA_SHARE
+    joints = _gls(model, ref.x, list(range(6)), Vinv, deg, fit_alpha)
     faces = [model.layout.index[f"face_{k}_offset"] for k in ref.faces]
-    block = _gls(model, ref.x, faces, Vinv, np.ones(len(faces)), alpha)
+    block = _gls(model, ref.x, faces, Vinv, np.ones(len(faces)), fit_alpha)
     k = significance_k(alpha)
     z = np.abs(joints.change) / joints.sigma
     moved = [JOINT_NAMES[j] for j in range(6) if z[j] > k]

@@ -25,6 +25,8 @@ from uscald.service.models import (
     Accepted,
     ApplyRequest,
     CalibrationRequest,
+    CheckOut,
+    CheckRequest,
     CorrectionOut,
     Health,
     RestoreRequest,
@@ -243,6 +245,14 @@ class DaemonClient:
                                   f"{API}/calibrations/ID/report): an older uscald?",
                                   exc.body) from None
             raise
+
+    def start_check(self, options: CheckRequest) -> Accepted:
+        """A zero check (POST /checks)."""
+        return self._model(Accepted, self._request(
+            "POST", "/checks", json=options.model_dump(exclude_none=True)))
+
+    def check(self, check_id: str) -> CheckOut:
+        return self._model(CheckOut, self._request("GET", f"/checks/{check_id}"))
 
     def events(self, run_id: str, read_timeout_s: float = 60.0
                ) -> Iterator[tuple[str, dict[str, Any]]]:

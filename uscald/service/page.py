@@ -7,9 +7,9 @@ enters once: the token is kept in the tab's sessionStorage (gone when the tab cl
 never in a cookie, so no other site can make the browser use it) and sent as
 `Authorization: Bearer` (the daemon always has one).
 
-Start, apply and roll back each ask first in a modal confirmation that says what will
-change: that the arm will move, or the correction's versions and each joint's value now
-and after.
+Start, the zero check, apply and roll back each ask first in a modal confirmation that
+says what will change: that the arm will move, or the correction's versions and each
+joint's value now and after.
 
 Live progress comes from the run's server-sent events, read with fetch() (EventSource
 cannot send the Authorization header); a report opens from a fetched blob for the same
@@ -44,6 +44,7 @@ td,th{border-bottom:1px solid #eee;padding:.25em .4em;text-align:left;vertical-a
 .badge{padding:.1em .6em;border-radius:.8em;background:#777;color:#fff;font-size:.9em}
 .ok,.succeeded{background:#2a7d2a}.degraded,.failed,.interrupted,.down{background:#b22}
 .starting,.queued,.running{background:#247}.cancelled{background:#a60}
+.unchanged{background:#2a7d2a}.moved{background:#b22}.inconclusive{background:#a60}
 progress{width:100%;height:1.2em}
 #message{color:#b22}
 button{cursor:pointer}
@@ -86,6 +87,16 @@ dialog::backdrop{background:rgba(0,0,0,.35)}
     <tr><th>now</th><td id="run-message">-</td></tr>
     <tr><th>observations</th><td id="run-observations">-</td></tr>
     <tr><th>failure</th><td id="run-failure">-</td></tr>
+  </tbody></table>
+</section>
+<section id="check-section"><h2>Zero check</h2>
+  <p><button id="check-start" type="button">Check the zero</button></p>
+  <table><tbody>
+    <tr><th>last check</th><td id="check-id">-</td></tr>
+    <tr><th>verdict</th><td><span id="check-verdict" class="badge">-</span></td></tr>
+    <tr><th>why</th><td id="check-reason">-</td></tr>
+    <tr><th>largest change</th><td id="check-change">-</td></tr>
+    <tr><th>ended</th><td id="check-ended">-</td></tr>
   </tbody></table>
 </section>
 <section id="runs-section"><h2>Last runs</h2>
@@ -433,8 +444,26 @@ $("rollback").addEventListener("click", async () => {
   } catch (e) { if (!(e instanceof NeedToken)) say(String(e)); }
 });
 
+// the last zero check (GET /checks?limit=1): its verdict, why, the largest change
+async function lastCheck() {
+  const r = await api("/checks?limit=1");
+  if (!r.ok) return;
+  const rows = await r.json();
+  if (!rows.length) { $("check-id").textContent = "none yet"; return; }
+  const c = rows[0];
+  const res = c.result || {};
+  $("check-id").textContent = c.id + " (" + c.trigger + ", against run " +
+    (c.reference_run || "-") + ")";
+  badge($("check-verdict"), c.verdict || c.state);
+  $("check-reason").textContent = res.reason || c.failure || c.message || "-";
+  $("check-change").textContent = res.largest_change_deg === undefined ? "-" :
+    res.largest_change_deg.toFixed(4) + " deg" +
+    (res.moved_joints && res.moved_joints.length ? " (" + res.moved_joints.join(", ") + ")" : "");
+  $("check-ended").textContent = utc(c.finished_at);
+}
+
 async function refresh() {
-  try { await Promise.all([devices(), runs(), offsets()]); say(""); }
+  try { await Promise.all([devices(), runs(), offsets(), lastCheck()]); say(""); }
   catch (e) { if (!(e instanceof NeedToken)) say(String(e.message || e)); }
 }
 
@@ -456,6 +485,26 @@ $("start").addEventListener("click", async () => {
     say("");
     showRun({id: a.id, state: a.state, progress: 0});
     follow(a.id);
+    refresh();
+  } catch (e) { if (!(e instanceof NeedToken)) say(String(e)); }
+});
+
+$("check-start").addEventListener("click", async () => {
+  try {
+    const ok = await confirmChange(
+      "Check the zero?",
+      "The arm will move: to the taught poses over the calibration block and a few more " +
+      "the daemon plans (within the joint limits, the workspace and the speed cap), about " +
+      "a minute. Keep the cell clear. Nothing is written to the controller: the check " +
+      "only says whether the zero moved since the last calibration.",
+      [], "Move the arm and check");
+    if (!ok) { say("not started"); return; }
+    const r = await api("/checks", {method: "POST",
+      headers: {"Content-Type": "application/json"},
+      body: JSON.stringify({why: "started from the status page"})});
+    if (r.status !== 202) { say(await message(r)); return; }
+    const a = await r.json();
+    say("zero check " + a.id + " started");
     refresh();
   } catch (e) { if (!(e instanceof NeedToken)) say(String(e)); }
 });

@@ -1,0 +1,69 @@
+"""The zero check through the daemon (one `uscald serve` on the embedded cell): refused
+before any calibration; after a calibration and its apply, triggered by REST, its verdict
+and observations in the history, the gauge in /metrics, the one-page report, and no
+correction written."""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+from pathlib import Path
+
+import httpx
+from service_daemon import API, AUTH, Daemon, events, free_port, write_config
+from test_service_metrics import samples, value
+
+
+def test_check_through_the_daemon_writes_nothing(tmp_path: Path, daemons: list[Daemon]) -> None:
+    port = free_port()
+    d = Daemon(write_config(tmp_path / "c.toml", tmp_path / "state", port,
+                            devices='mode = "embedded"\n[check]\nposes = 6\n'), port)
+    daemons.append(d)
+    d.wait_ready()
+    c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=60.0)
+    r = c.post("/checks", json={})
+    assert r.status_code == 409 and r.json()["state"] == "no_calibration", r.text
+    assert value(samples(httpx.get(d.base + "/metrics").text), "uscald_zero_check_verdict") is None
+
+    run_id = c.post("/calibrations", json={}).json()["id"]
+    end = events(d.base, run_id, timeout=600.0)[-1][1]
+    assert end["state"] == "succeeded", end["failure"]
+    assert c.post(f"/calibrations/{run_id}/apply", json={"why": "check test"}).status_code == 200
+    before = c.get("/offsets").json()
+
+    r = c.post("/checks", json={"why": "check test"})
+    assert r.status_code == 202, r.text
+    check_id = r.json()["id"]
+    assert r.headers["location"] == f"{API}/checks/{check_id}"
+    # the check holds the run slot: no calibration meanwhile
+    assert c.post("/calibrations", json={}).status_code == 409
+    deadline = time.monotonic() + 600.0
+    while (row := c.get(f"/checks/{check_id}").json())["state"] in ("queued", "running"):
+        assert time.monotonic() < deadline, row
+        time.sleep(1.0)
+    assert row["state"] == "succeeded", row["failure"]
+    assert row["verdict"] == "unchanged", row["result"]["reason"]
+    assert row["reference_run"] == run_id and row["trigger"] == "api"
+    res = row["result"]
+    assert res["poses"] == 6 and row["observations"] == 6 - res["missed_poses"] >= 5
+    assert res["statistic"] <= res["limit"] and res["robot_time_s"] > 0
+    assert [x["id"] for x in c.get("/checks").json()] == [check_id]
+    obs = c.get(f"/checks/{check_id}/observations").json()
+    assert len(obs) == row["observations"] and all(len(o["joints_deg"]) == 6 for o in obs)
+    page = c.get(f"/checks/{check_id}/report")
+    assert page.status_code == 200 and "unchanged" in page.text and check_id in page.text
+
+    s = samples(httpx.get(d.base + "/metrics").text)
+    assert value(s, "uscald_zero_check_verdict") == 0.0
+    assert value(s, "uscald_zero_check_largest_change_degrees") == 0.0
+    assert value(s, "uscald_zero_check_last_end_timestamp_seconds") == row["finished_at"]
+    after = c.get("/offsets").json()
+    assert (after["version"], after["values_deg"]) == (before["version"], before["values_deg"])
+    assert after["writes"] == before["writes"]
+    assert d.stop() == 0
+
+    db = sqlite3.connect(tmp_path / "state" / "uscald.sqlite3")
+    assert db.execute("SELECT id, verdict FROM checks").fetchall() == [(check_id, "unchanged")]
+    assert db.execute("SELECT COUNT(*) FROM check_observations WHERE check_id=?",
+                      (check_id,)).fetchone()[0] == row["observations"]
+    assert [k for (k,) in db.execute("SELECT kind FROM offset_writes")] == ["apply"]
