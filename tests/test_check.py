@@ -5,6 +5,7 @@ the devices and the daemon: tests/test_service_check.py."""
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 
 import numpy as np
@@ -59,10 +60,8 @@ def _check(robot, ref, twin: GeometricTwin, seed: int, change_deg: np.ndarray): 
         assert not robot.limit_violations(q)
     obs: list[Observation] = []
     for q, face, _ in poses:
-        try:
+        with contextlib.suppress(NoEchoError):  # skipped, as the procedure skips it
             obs.append(moved.observe(q, face))
-        except NoEchoError:
-            pass
     return evaluate_check(ref, obs, np.zeros(6), false_alarm_rate=0.01)
 
 
