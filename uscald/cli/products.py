@@ -18,7 +18,7 @@ from uscald.cli.common import Parser, UsageError, check_writable, joint_value, o
 from uscald.config import ConfigError
 
 # some targets could not be compensated (each named on standard error)
-EXIT_TARGETS_FAILED = 16
+EXIT_TARGETS_FAILED = 18
 
 COMPENSATE_HELP = "joint and Cartesian targets compensated with the calibrated model"
 COMPENSATE_DESCRIPTION = (
