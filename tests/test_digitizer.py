@@ -75,10 +75,11 @@ async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-d
     assert emu.config == cfg
     with pytest.raises(DigitizerError, match=r'"Averaging" value greater than or equal to 1'):
         await client.configure_gate(GateConfig(30_000.0, 150_000.0, 12.5, 0))
-    # the device checks too: a frame built without the DBC's range check is refused
+    # the device checks too: a frame built without the DBC's range check is refused (sent
+    # in the client's session, so that the client takes the answer for its own)
     m = database().get_message_by_name("GateConfig")
     raw = m.encode({"GateStart": 30_000.0, "GateWidth": 150_000.0, "Threshold": 12.5,
-                    "Averaging": 0}, strict=False)
+                    "Averaging": 0, "Session": client.session}, strict=False)
     other_host = can.Bus(interface="virtual", channel=client.settings.channel)
     other_host.send(can.Message(arbitration_id=m.frame_id, data=raw, is_extended_id=False))
     other_host.shutdown()

@@ -217,7 +217,7 @@ async def test_bus_off_on_send_fails_the_burst_naming_it_then_recovers(
     async with rig(robot, cell, 0) as r:
         r.host_bus.send_error = can.CanOperationError("Transmit failed: bus-off", 100)
         with pytest.raises(DigitizerBusError,
-                           match=r"digitizer on virtual:digf-host-\d+: cannot send Control "
+                           match=r"digitizer node 1 on virtual:digf-host-\d+: cannot send Control "
                                  r"\(ACQUIRE 8\): Transmit failed: bus-off"):
             await r.client.acquire(8)
         r.host_bus.send_error = None

@@ -39,7 +39,7 @@ def sim() -> Iterator[dict]:  # type: ignore[type-arg]
 
 def test_the_json_line_names_every_endpoint(sim: dict) -> None:  # type: ignore[type-arg]
     assert sim["digitizer"] == {"interface": "udp_multicast", "channel": "239.74.163.2",
-                                "port": PORT}
+                                "port": PORT, "node": 1}
     assert sim["pulser"]["url"].startswith("socket://127.0.0.1:")
     assert sim["controller"]["host"] == "127.0.0.1"
 

@@ -789,7 +789,7 @@ async def _leave_stopped(controller: StaubliController) -> None:
 class DeviceEndpoints:
     """Where the cell's three devices are: the controller's TCP ports, the pulser's
     pyserial URL, the digitizer's python-can interface and channel (and its extra bus
-    arguments, such as udp_multicast's port)."""
+    arguments, such as udp_multicast's port) and its node (DIGITIZER.md)."""
 
     host: str
     motion_port: int
@@ -798,6 +798,7 @@ class DeviceEndpoints:
     can_interface: str
     can_channel: str
     can_options: tuple[tuple[str, int | str], ...] = ()
+    can_node: int = 1
 
     @classmethod
     def of(cls, d: dict[str, Any]) -> DeviceEndpoints:
@@ -805,7 +806,7 @@ class DeviceEndpoints:
         c, p, g = d["controller"], d["pulser"], d["digitizer"]
         opts = (("port", int(g["port"])),) if "port" in g else ()
         return cls(c["host"], int(c["motion_port"]), int(c["state_port"]), p["url"],
-                   g["interface"], g["channel"], opts)
+                   g["interface"], g["channel"], opts, int(g.get("node", 1)))
 
 
 async def open_devices(robot: RobotModel, ends: DeviceEndpoints) -> CellDevices:
@@ -820,7 +821,8 @@ async def open_devices(robot: RobotModel, ends: DeviceEndpoints) -> CellDevices:
     ctl = StaubliController(robot, ControllerSettings(
         host=ends.host, motion_port=ends.motion_port, state_port=ends.state_port))
     pul = PulserReceiver(PulserSettings(ends.pulser_url))
-    dset = DigitizerSettings(interface=ends.can_interface, channel=ends.can_channel)
+    dset = DigitizerSettings(interface=ends.can_interface, channel=ends.can_channel,
+                             node=ends.can_node)
     opened: list[Callable[[], object]] = []
     try:
         await ctl.connect()

@@ -14,6 +14,7 @@ import numpy as np
 from uscald.cli.common import (
     Parser,
     UsageError,
+    can_node,
     check_writable,
     joint_value,
     offsets,
@@ -192,6 +193,10 @@ def sim_arguments(sim: Parser) -> None:
                      help="udp_multicast port of the digitizer's bus, one per emulated cell "
                      f"(0, the default: a free one, printed; config/emulated-external.toml "
                      f"expects {UDP_MULTICAST_PORT})")
+    sim.add_argument("--can-node", type=can_node, default=1,
+                     help="the digitizer's node, 1..8 (its CAN ids, drivers/pulser/DIGITIZER.md;"
+                     " the daemon's [devices.digitizer] node must match): cells sharing a "
+                     "--can-port need distinct nodes")
     sim.add_argument("--seed", type=seed, default=0, help="seed of the hidden truth")
     sim.add_argument("--offsets", type=offsets, default=None, metavar="A,B,C,D,E,F",
                      help="the arm's true joint offsets, deg (default: drawn from the seed)")
@@ -228,6 +233,7 @@ def sim(args: argparse.Namespace) -> int:
                            time_scale=1.0 if args.real_time else 0.0,
                            model=args.model_errors, physics=args.physics,
                            can_interface="udp_multicast", can_port=can_port,
+                           can_node=args.can_node,
                            controller_data=None if args.state_dir is None
                            else Path(args.state_dir) / "emulated-controller.json")
         try:

@@ -86,6 +86,17 @@ def seed(text: str) -> int:
     return v
 
 
+def can_node(text: str) -> int:
+    _no_underscore(text, "a node number")
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a node number") from None
+    if not 1 <= v <= 8:
+        raise argparse.ArgumentTypeError(f"{v} is not a digitizer node (1..8)")
+    return v
+
+
 def port(text: str) -> int:
     _no_underscore(text, "a port number")
     try:

@@ -9,13 +9,17 @@ never filled in, and nothing is carried from one burst to the next but where the
 device's counter stands. python-can raises nothing when frames simply stop, so a
 watchdog of our own ends a burst that goes quiet. Sends run on one worker thread, so a
 full transmit queue never blocks the loop. A-scans come over ISO-TP on can-isotp's
-NotifierBasedCanStack, the stack that shares the Notifier.
+NotifierBasedCanStack, the stack that shares the Notifier. Every frame is checked for
+its node (its id) and its session (drawn when the client starts, sent in every request
+and echoed by the device): another node's or another session's frames are counted and
+dropped, never used (DIGITIZER.md, Node and session).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 import struct
 import time
 from collections import deque
@@ -32,15 +36,19 @@ from uscald.devices.retry import LinkLatency, RetryCounters, RetryPolicy, retrie
 from uscald.errors import DeviceError
 from uscald.kinematics import Array
 from uscald.protocols.digitizer_can import (
-    ISOTP_RX_ID,
-    ISOTP_TX_ID,
+    ASCAN_HEADER,
+    NODES,
+    SESSIONS,
     AckStatus,
+    AscanHeader,
     Command,
     Control,
     GateConfig,
     GateConfigAck,
     GateResult,
     frame_id,
+    isotp_ids,
+    protocol_ids,
 )
 
 log = logging.getLogger("uscald.devices.digitizer")
@@ -67,6 +75,8 @@ class DigitizerSettings:
     interface: str = "virtual"
     channel: str = "uscald"
     bitrate: int = 1_000_000
+    node: int = 1  # the digitizer's node, as set on the device (DIGITIZER.md): its ids
+    session: int | None = None  # 1..255; None: drawn when the client starts
     watchdog_s: float = 0.25
     request_timeout_s: float = 0.5  # the floor of a request's wait (uscald.devices.retry)
     error_frames_tolerated: int = 8  # per burst
@@ -93,6 +103,8 @@ class BusCounters:
     error_frames: int = 0
     reader_restarts: int = 0
     stale_acks: int = 0  # a GateConfigAck of another configuration than the one awaited
+    other_node: int = 0  # frames with another digitizer node's ids: dropped
+    other_session: int = 0  # frames of this node in another session (another host): dropped
     last_frame_at: float = 0.0
     bus_errors: deque[str] = field(default_factory=lambda: deque(maxlen=16))
 
@@ -142,6 +154,14 @@ class Digitizer:
     def __init__(self, settings: DigitizerSettings | None = None,
                  bus: can.BusABC | None = None) -> None:
         self.settings = settings or DigitizerSettings()
+        s = self.settings
+        if s.node not in NODES:
+            raise DigitizerError(f"digitizer node {s.node!r}: must be {NODES.start}.."
+                                 f"{NODES.stop - 1} (the node set on the device)")
+        if s.session is not None and s.session not in SESSIONS:
+            raise DigitizerError(f"digitizer session {s.session!r}: must be "
+                                 f"{SESSIONS.start}..{SESSIONS.stop - 1}")
+        self.session = s.session or 0  # drawn at start() unless configured
         self._own_bus = bus is None
         self.bus = bus
         self.counters = BusCounters()
@@ -160,15 +180,23 @@ class Digitizer:
         # A burst was stopped midway and the device's answer marking the end of its frames
         # has not come yet (see _close_stopped_burst): the next call waits for it first.
         self._stopped_open = False
-        self._gate_id = frame_id("GateResult")
-        self._ack_id = frame_id("GateConfigAck")
+        # Another host's GateConfigAck OK on this node: the gate in force is its (the next
+        # burst fails until the gate is configured again); that host's session.
+        self._gate_taken: int | None = None
+        self._gate_id = frame_id("GateResult", s.node)
+        self._ack_id = frame_id("GateConfigAck", s.node)
+        self._ids = protocol_ids()
 
     @property
     def where(self) -> str:
-        return f"digitizer on {self.settings.interface}:{self.settings.channel}"
+        s = self.settings
+        return f"digitizer node {s.node} on {s.interface}:{s.channel}"
 
     async def start(self) -> None:
         s = self.settings
+        # a new value each start: the frames of a client before (late ones, a burst it
+        # left running) are not taken for this one's
+        self.session = s.session or secrets.randbelow(len(SESSIONS)) + SESSIONS.start
         if self.bus is None:
             try:
                 self.bus = can.Bus(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
@@ -246,11 +274,21 @@ class Digitizer:
                     and self._errors > self.settings.error_frames_tolerated):
                 self._fail(self._bus_error())  # not once failed: its STOP's answer is awaited
             return
+        aid = msg.arbitration_id
         try:
-            if msg.arbitration_id == self._gate_id:
-                self._gate_result(GateResult.decode(bytes(msg.data)))
-            elif msg.arbitration_id == self._ack_id:
+            if aid == self._gate_id:
+                r = GateResult.decode(bytes(msg.data))
+                if r.session != self.session:
+                    c.other_session += 1  # another host's burst, or a client's before
+                    return
+                self._gate_result(r)
+            elif aid == self._ack_id:
                 ack = GateConfigAck.decode(bytes(msg.data))
+                if ack.session != self.session:
+                    c.other_session += 1
+                    if ack.status == AckStatus.OK:
+                        self._gate_taken = ack.session
+                    return
                 self.last_ack = ack
                 if (self._ack is not None and ack.status == AckStatus.OK
                         and self._want is not None and ack.applied != self._want):
@@ -259,6 +297,12 @@ class Digitizer:
                     c.stale_acks += 1
                 elif self._ack is not None and not self._ack.done():
                     self._ack.set_result(ack)
+            elif aid in self._ids:
+                name, node = self._ids[aid]
+                if node != self.settings.node:
+                    c.other_node += 1
+                elif name != "IsoTpAscan":  # (that one is the ISO-TP stack's: read_ascan)
+                    c.other_session += 1  # a host frame of this node: another host's
         except (ValueError, KeyError, struct.error, cantools.database.DecodeError) as exc:
             c.bad_frames += 1
             log.warning("%s: bad frame 0x%x %s: %s", self.where, msg.arbitration_id,
@@ -302,9 +346,13 @@ class Digitizer:
             f"{self.where}: {self._errors} error frames since the last burst (tolerated "
             f"{self.settings.error_frames_tolerated}): bus not healthy")
 
+    def _control(self, command: Command, count: int = 0) -> bytes:
+        return Control(command, count, self.session).encode()
+
     async def _send(self, name: str, data: bytes, what: str = "") -> None:
         assert self.bus is not None and self._sender is not None
-        msg = can.Message(arbitration_id=frame_id(name), data=data, is_extended_id=False)
+        msg = can.Message(arbitration_id=frame_id(name, self.settings.node), data=data,
+                          is_extended_id=False)
         loop = asyncio.get_running_loop()
         try:
             await loop.run_in_executor(self._sender, self.bus.send, msg,
@@ -318,7 +366,7 @@ class Digitizer:
         """Send the gate set-up and check that the digitizer applied exactly that."""
         await self._ready()
         try:
-            raw = cfg.encode()
+            raw = cfg.encode(self.session)
         except cantools.database.EncodeError as exc:
             raise DigitizerError(f"{self.where}: gate configuration {cfg}: {exc}") from None
         want = GateConfig.decode(raw)  # the values as the DBC's scaling carries them
@@ -332,6 +380,7 @@ class Digitizer:
             raise DigitizerError(f"{self.where}: gate configuration {cfg} refused: "
                                  f"{ack.status.name}")
         self._stopped_open = False  # not BUSY: a burst stopped before is over, frames too
+        self._gate_taken = None  # the gate in force is this one, in this session
         if ack.applied != want:
             raise DigitizerError(f"{self.where}: gate applied as {ack.applied}, sent {want}")
         return ack.applied
@@ -374,6 +423,11 @@ class Digitizer:
         if self._window is not None:  # one window at a time: frames could not be told apart
             raise DigitizerError(f"{self.where}: acquire({count}) while a burst of "
                                  f"{self._window.count} is running")
+        if self._gate_taken is not None:
+            raise DigitizerError(
+                f"{self.where}: another host (session {self._gate_taken}) set the gate on "
+                f"this node: the gate in force is not this run's; configure the gate again "
+                f"(and give each digitizer on a bus its own node)")
         if self._errors > self.settings.error_frames_tolerated:
             exc = self._bus_error()
             self._errors = 0
@@ -392,7 +446,7 @@ class Digitizer:
         # midway, then closed by the device's answer: _next is set by that)
         ended = "failed"
         try:
-            await self._send("Control", Control(Command.ACQUIRE, count).encode(),
+            await self._send("Control", self._control(Command.ACQUIRE, count),
                              f"ACQUIRE {count}")
             w.last_at = time.monotonic()
             wait = self.settings.watchdog_s
@@ -466,12 +520,12 @@ class Digitizer:
         starts at its first frame. Otherwise the A-scan is asked for: its pulse counter is
         the stopped burst's last pulse, so the next burst's window is known exactly."""
         for _ in range(self.STOP_ATTEMPTS):
-            await self._send("Control", Control(Command.STOP).encode(), "STOP")
+            await self._send("Control", self._control(Command.STOP), "STOP")
             if self.last_ack is None:
                 counter, _, _ = await self.read_ascan(self.settings.ascan_timeout_s)
                 self._next = (counter + 1) & 0xFFFF
             else:
-                ack = await self._gate_request(self.last_ack.applied.encode(),
+                ack = await self._gate_request(self.last_ack.applied.encode(self.session),
                                                want=self.last_ack.applied)
                 if ack.status == AckStatus.BUSY:
                     continue
@@ -487,30 +541,44 @@ class Digitizer:
         """STOP, in case the device is still firing; a failure to send it is logged only,
         the burst's own error is the one to report."""
         try:
-            await self._send("Control", Control(Command.STOP).encode(), "STOP")
+            await self._send("Control", self._control(Command.STOP), "STOP")
         except DigitizerError as exc:
             log.warning("%s", exc)
 
     async def read_ascan(self, timeout_s: float = 2.0) -> tuple[int, float, Array]:
-        """The last A-scan: (pulse counter, time of its first sample in ns, samples)."""
+        """The last A-scan: (pulse counter, time of its first sample in ns, samples). An
+        A-scan of another session (another host's) is counted and not taken."""
         await self._ready()
         assert self.bus is not None and self._notifier is not None
+        host_id, device_id = isotp_ids(self.settings.node)
         # The ISO-TP stack listens only while an A-scan is read: its threads see every
         # frame on the bus, which would cost the gate-result reader a tenth of a core.
         stack = isotp.NotifierBasedCanStack(
             self.bus, self._notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=ISOTP_TX_ID,
-                                  rxid=ISOTP_RX_ID),
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=host_id,
+                                  rxid=device_id),
             params={"blocking_send": False, "tx_data_min_length": 8},
         )
         stack.start()
+        deadline = time.monotonic() + timeout_s
         try:
-            await self._send("Control", Control(Command.SEND_ASCAN).encode(), "SEND_ASCAN")
-            payload = await asyncio.to_thread(stack.recv, True, timeout_s)
+            await self._send("Control", self._control(Command.SEND_ASCAN), "SEND_ASCAN")
+            while True:
+                left = deadline - time.monotonic()
+                payload = (await asyncio.to_thread(stack.recv, True, left) if left > 0
+                           else None)
+                if payload is None:
+                    raise DigitizerTimeoutError(f"{self.where}: no A-scan within {timeout_s} s")
+                try:
+                    head = AscanHeader.decode(payload)
+                except struct.error:
+                    self.counters.bad_frames += 1
+                    continue
+                if head.session == self.session:
+                    break
+                self.counters.other_session += 1
         finally:
             await asyncio.to_thread(stack.stop)
-        if payload is None:
-            raise DigitizerTimeoutError(f"{self.where}: no A-scan within {timeout_s} s")
-        counter, n, t0 = struct.unpack_from("<IHf", payload)
-        samples = np.frombuffer(payload, dtype="<i2", count=n, offset=10).astype(float)
-        return counter, float(t0), samples
+        samples = np.frombuffer(payload, dtype="<i2", count=head.samples,
+                                offset=ASCAN_HEADER.size).astype(float)
+        return head.pulse_counter, head.first_sample_ns, samples

@@ -7,6 +7,7 @@ unequal to them, a trap for every `== "ECHO"`.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import IntEnum
@@ -17,8 +18,13 @@ import cantools
 from uscald.config import driver_file
 
 SAMPLE_RATE_HZ = 100e6
-ISOTP_TX_ID = 0x701  # host -> digitizer (flow control)
-ISOTP_RX_ID = 0x781  # digitizer -> host (A-scans)
+ISOTP_TX_ID = 0x701  # host -> digitizer (flow control), node 1
+ISOTP_RX_ID = 0x781  # digitizer -> host (A-scans), node 1
+# Node n's ids: the DBC's (node 1's) + NODE_STRIDE x (n - 1) (DIGITIZER.md, Node and session)
+NODES = range(1, 9)
+NODE_STRIDE = 0x10
+SESSIONS = range(1, 256)  # 8 bits; 0 is no session
+ASCAN_HEADER = struct.Struct("<IHfBx")  # counter, samples, t0 (ns), session, reserved
 
 
 class GateStatus(IntEnum):
@@ -60,8 +66,40 @@ def _decode(name: str, data: bytes) -> Mapping[str, float]:
     return d  # type: ignore[return-value]  # numbers only, with decode_choices=False
 
 
-def frame_id(name: str) -> int:
-    return int(message(name).frame_id)
+def check_node(node: int) -> int:
+    if node not in NODES:
+        raise ValueError(f"digitizer node {node!r}: must be {NODES.start}..{NODES.stop - 1}")
+    return node
+
+
+def check_session(session: int) -> int:
+    if session not in SESSIONS:
+        raise ValueError(f"digitizer session {session!r}: must be "
+                         f"{SESSIONS.start}..{SESSIONS.stop - 1}")
+    return session
+
+
+def frame_id(name: str, node: int = 1) -> int:
+    """The id of frame `name` at digitizer node `node`."""
+    return int(message(name).frame_id) + NODE_STRIDE * (check_node(node) - 1)
+
+
+def isotp_ids(node: int = 1) -> tuple[int, int]:
+    """(host's flow control, digitizer's A-scan) ISO-TP ids at `node`."""
+    k = NODE_STRIDE * (check_node(node) - 1)
+    return ISOTP_TX_ID + k, ISOTP_RX_ID + k
+
+
+@cache
+def protocol_ids() -> dict[int, tuple[str, int]]:
+    """Every id the protocol uses, at every node: id -> (frame name, node)."""
+    out: dict[int, tuple[str, int]] = {}
+    for n in NODES:
+        for name in ("GateResult", "GateConfig", "GateConfigAck", "Control"):
+            out[frame_id(name, n)] = (name, n)
+        tx, rx = isotp_ids(n)
+        out[tx], out[rx] = ("IsoTpFlowControl", n), ("IsoTpAscan", n)
+    return out
 
 
 @dataclass(frozen=True)
@@ -70,19 +108,20 @@ class GateResult:
     amplitude_pct: float
     time_of_flight_ns: float
     status: GateStatus
+    session: int = 0  # of the ACQUIRE that started the burst
 
     def encode(self) -> bytes:
         m = message("GateResult")
         return bytes(m.encode({"PulseCounter": self.pulse_counter,
                                "Amplitude": self.amplitude_pct,
                                "TimeOfFlight": self.time_of_flight_ns,
-                               "GateStatus": int(self.status)}))
+                               "GateStatus": int(self.status), "Session": self.session}))
 
     @classmethod
     def decode(cls, data: bytes) -> GateResult:
         d = _decode("GateResult", data)
         return cls(int(d["PulseCounter"]), float(d["Amplitude"]), float(d["TimeOfFlight"]),
-                   GateStatus(int(d["GateStatus"])))
+                   GateStatus(int(d["GateStatus"])), int(d["Session"]))
 
 
 @dataclass(frozen=True)
@@ -92,22 +131,31 @@ class GateConfig:
     threshold_pct: float
     averaging: int
 
-    def encode(self) -> bytes:
+    def encode(self, session: int = 0) -> bytes:
+        """The frame of this configuration, sent in `session` (the values alone are the
+        configuration: the session travels beside them)."""
         m = message("GateConfig")
         return bytes(m.encode({"GateStart": self.start_ns, "GateWidth": self.width_ns,
-                               "Threshold": self.threshold_pct, "Averaging": self.averaging}))
+                               "Threshold": self.threshold_pct, "Averaging": self.averaging,
+                               "Session": session}))
 
     @classmethod
     def decode(cls, data: bytes) -> GateConfig:
+        return cls.decode_frame(data)[0]
+
+    @classmethod
+    def decode_frame(cls, data: bytes) -> tuple[GateConfig, int]:
+        """The configuration and the session it was sent in."""
         d = _decode("GateConfig", data)
-        return cls(float(d["GateStart"]), float(d["GateWidth"]), float(d["Threshold"]),
-                   int(d["Averaging"]))
+        return (cls(float(d["GateStart"]), float(d["GateWidth"]), float(d["Threshold"]),
+                    int(d["Averaging"])), int(d["Session"]))
 
 
 @dataclass(frozen=True)
 class GateConfigAck:
     status: AckStatus
     applied: GateConfig
+    session: int = 0  # of the GateConfig answered
 
     def encode(self) -> bytes:
         m = message("GateConfigAck")
@@ -115,26 +163,48 @@ class GateConfigAck:
         return bytes(m.encode({"AckStatus": int(self.status), "AppliedGateStart": a.start_ns,
                                "AppliedGateWidth": a.width_ns,
                                "AppliedThreshold": a.threshold_pct,
-                               "AppliedAveraging": a.averaging}))
+                               "AppliedAveraging": a.averaging, "Session": self.session}))
 
     @classmethod
     def decode(cls, data: bytes) -> GateConfigAck:
         d = _decode("GateConfigAck", data)
         return cls(AckStatus(int(d["AckStatus"])),
                    GateConfig(float(d["AppliedGateStart"]), float(d["AppliedGateWidth"]),
-                              float(d["AppliedThreshold"]), int(d["AppliedAveraging"])))
+                              float(d["AppliedThreshold"]), int(d["AppliedAveraging"])),
+                   int(d["Session"]))
 
 
 @dataclass(frozen=True)
 class Control:
     command: Command
     count: int = 0
+    session: int = 0
 
     def encode(self) -> bytes:
         m = message("Control")
-        return bytes(m.encode({"Command": int(self.command), "Count": self.count}))
+        return bytes(m.encode({"Command": int(self.command), "Count": self.count,
+                               "Session": self.session}))
 
     @classmethod
     def decode(cls, data: bytes) -> Control:
         d = _decode("Control", data)
-        return cls(Command(int(d["Command"])), int(d["Count"]))
+        return cls(Command(int(d["Command"])), int(d["Count"]), int(d["Session"]))
+
+
+@dataclass(frozen=True)
+class AscanHeader:
+    """The A-scan message's header (DIGITIZER.md, A-scan over ISO-TP)."""
+
+    pulse_counter: int
+    samples: int
+    first_sample_ns: float
+    session: int
+
+    def encode(self) -> bytes:
+        return ASCAN_HEADER.pack(self.pulse_counter, self.samples, self.first_sample_ns,
+                                 self.session)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray) -> AscanHeader:
+        c, n, t0, s = ASCAN_HEADER.unpack_from(payload)
+        return cls(int(c), int(n), float(t0), int(s))

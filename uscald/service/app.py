@@ -142,7 +142,7 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
         # off the daemon's loop and its interpreter lock; the bus is the host's choice
         emu = EmbeddedCell(functools.partial(
             EmulatedCell, robot, cell, e.seed, noise=e.noise, model=e.model_errors,
-            physics=e.physics,
+            physics=e.physics, can_node=d.digitizer.node,
             offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
             # as the VAL3 application keeps its data on the controller's
             # disk: a persisted correction survives the daemon's restart
@@ -154,7 +154,7 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
     dig = d.digitizer
     opts = (("port", dig.port),) if dig.port is not None else ()
     return DeviceEndpoints(d.controller.host, d.controller.motion_port, d.controller.state_port,
-                           d.pulser.url, dig.interface, dig.channel, opts), None
+                           d.pulser.url, dig.interface, dig.channel, opts, dig.node), None
 
 
 def create_app(settings: ServiceSettings) -> FastAPI:

@@ -123,6 +123,15 @@ class _RunnerCollector(Collector):
                     gave_up.add_metric([dev, req], float(n))
         yield retries
         yield gave_up
+        dropped = CounterMetricFamily(
+            "uscald_digitizer_foreign_frames", "Digitizer frames dropped as not this "
+            "client's: another node's ids, or this node's in another session "
+            "(drivers/pulser/DIGITIZER.md)", labels=["reason"])
+        bus = getattr(r.devices.digitizer, "counters", None)  # (a test's stand-in has none)
+        if bus is not None:
+            dropped.add_metric(["other_node"], float(bus.other_node))
+            dropped.add_metric(["other_session"], float(bus.other_session))
+        yield dropped
         yield GaugeMetricFamily("uscald_correction_alarm", "1 if the controller's "
                                 "correction went backwards or differs from the history",
                                 value=0.0 if r.watch.alarm is None else 1.0)

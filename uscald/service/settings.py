@@ -135,6 +135,9 @@ class DigitizerEndpoint(_Strict):
     interface: str = "socketcan"
     channel: str = "can0"
     port: Port | None = None  # udp_multicast only: the bus's port
+    # the node set on the digitizer (drivers/pulser/DIGITIZER.md): its frames' ids; the
+    # embedded cell's digitizer is set to it too
+    node: Annotated[int, Field(ge=1, le=8)] = 1
 
 
 class DevicesSettings(_Strict):

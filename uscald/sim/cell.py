@@ -30,9 +30,11 @@ class Endpoints:
     can_interface: str
     can_channel: str
     can_port: int | None = None  # udp_multicast only
+    can_node: int = 1  # the digitizer's node (DIGITIZER.md): the client must be told it
 
     def as_dict(self) -> dict[str, Any]:
-        dig: dict[str, Any] = {"interface": self.can_interface, "channel": self.can_channel}
+        dig: dict[str, Any] = {"interface": self.can_interface, "channel": self.can_channel,
+                               "node": self.can_node}
         if self.can_port is not None:
             dig["port"] = self.can_port
         return {
@@ -57,12 +59,13 @@ def free_udp_port() -> int:
 class EmulatedCell:
     """The three emulators around one world. The digitizer's bus is python-can's
     `virtual` (this process only) or `udp_multicast` (any process on this machine:
-    `can_port` keeps cells apart)."""
+    `can_port` keeps cells apart; cells on one port need distinct `can_node`s)."""
 
     def __init__(self, robot: RobotModel, cell: CellConfig, seed: int, *,
                  offsets_deg: Array | None = None, noise: str = "realistic",
                  time_scale: float = 0.0, can_interface: str = "virtual",
                  can_channel: str | None = None, can_port: int = UDP_MULTICAST_PORT,
+                 can_node: int = 1,
                  controller_data: Path | None = None, model: str | None = None,
                  within_tolerances: bool = True, physics: str = DEFAULT_PHYSICS,
                  beam: str | None = None) -> None:
@@ -80,6 +83,7 @@ class EmulatedCell:
         self.can_channel = can_channel or (
             f"uscald-sim-{seed}" if can_interface == "virtual" else UDP_MULTICAST_GROUP)
         self.can_port = can_port
+        self.can_node = can_node
         # The cell's probe: the physics profile's beam (uscald.sim.echo.BEAMS; `beam`
         # overrides it) and, where the profile says so, a real probe that departs from
         # its certificate (drawn from a generator of its own); no noise: no electronic
@@ -106,10 +110,12 @@ class EmulatedCell:
             extra: dict[str, Any] = (
                 {"port": self.can_port} if self.can_interface == "udp_multicast" else {})
             self.bus = can.Bus(interface=self.can_interface, channel=self.can_channel, **extra)
-            self.digitizer = DigitizerEmulator(self.world, self.bus, self.probe)
+            self.digitizer = DigitizerEmulator(self.world, self.bus, self.probe,
+                                               node=self.can_node)
             await self.digitizer.start()
         return Endpoints("127.0.0.1", m, s, url, self.can_interface, self.can_channel,
-                         self.can_port if self.can_interface == "udp_multicast" else None)
+                         self.can_port if self.can_interface == "udp_multicast" else None,
+                         self.can_node)
 
     async def close(self) -> None:
         if self.digitizer is not None:

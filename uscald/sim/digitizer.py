@@ -2,7 +2,10 @@
 
 Follows drivers/pulser/digitizer.dbc: GateConfig is answered by GateConfigAck, Control
 ACQUIRE fires Count pulses (one GateResult each, counters consecutive, at the
-pulser's PRF on the world's clock) and SEND_ASCAN sends the last A-scan over ISO-TP.
+pulser's PRF on the world's clock) and SEND_ASCAN sends the last A-scan over ISO-TP;
+at its node's ids, every frame it sends carrying the session of the request behind it,
+and a frame of another session than the one in force not acted on during a burst
+(DIGITIZER.md, Node and session).
 Each pulse is computed from the world (uscald.sim.echo): the real beam against the real
 block at the arm's real pose, the pulser's gain and energy, the water's sound speed.
 """
@@ -12,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import struct
 import time
 
 import can
@@ -21,9 +23,8 @@ import isotp
 import numpy as np
 
 from uscald.protocols.digitizer_can import (
-    ISOTP_RX_ID,
-    ISOTP_TX_ID,
     AckStatus,
+    AscanHeader,
     Command,
     Control,
     GateConfig,
@@ -31,6 +32,7 @@ from uscald.protocols.digitizer_can import (
     GateResult,
     GateStatus,
     frame_id,
+    isotp_ids,
 )
 from uscald.sim.echo import SAMPLE_RATE_HZ, ProbeModel, a_scan, echo_geometry, gate
 from uscald.sim.world import CellWorld
@@ -40,8 +42,10 @@ ASCAN_SAMPLES = 2000
 
 
 class DigitizerEmulator:
-    def __init__(self, world: CellWorld, bus: can.BusABC, probe: ProbeModel | None = None) -> None:
+    def __init__(self, world: CellWorld, bus: can.BusABC, probe: ProbeModel | None = None,
+                 node: int = 1) -> None:
         self.world = world
+        self.node = node
         self.bus = bus
         self.probe = probe or ProbeModel()
         self.config = GateConfig(start_ns=20_000.0, width_ns=190_000.0, threshold_pct=10.0,
@@ -50,21 +54,25 @@ class DigitizerEmulator:
         self.pulses = 0
         self.compute_s = 0.0  # wall time spent synthesising pulses
         self.bad_frames = 0
+        self.session = 0  # the session in force (none at power-up)
+        self.foreign_frames = 0  # frames of another session not acted on (a burst ran)
         self.last_scan: tuple[np.ndarray, float] | None = None
         self._burst: asyncio.Task[None] | None = None
         self._reader = can.AsyncBufferedReader()
         self._notifier: can.Notifier | None = None
         self._task: asyncio.Task[None] | None = None
         self._isotp: isotp.NotifierBasedCanStack | None = None
-        self._ids = {frame_id("GateConfig"): self._on_config, frame_id("Control"): self._on_control}
+        self._ids = {frame_id("GateConfig", node): self._on_config,
+                     frame_id("Control", node): self._on_control}
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         self._notifier = can.Notifier(self.bus, [self._reader], timeout=0.1, loop=loop)
+        host_id, own_id = isotp_ids(self.node)
         self._isotp = isotp.NotifierBasedCanStack(
             self.bus, self._notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=ISOTP_RX_ID,
-                                  rxid=ISOTP_TX_ID),
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=own_id,
+                                  rxid=host_id),
             params={"blocking_send": False, "tx_data_min_length": 8},
         )
         self._isotp.start()
@@ -96,19 +104,31 @@ class DigitizerEmulator:
                             bytes(msg.data).hex(), exc)
 
     def _send(self, name: str, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=frame_id(name), data=data, is_extended_id=False))
+        self.bus.send(can.Message(arbitration_id=frame_id(name, self.node), data=data,
+                                  is_extended_id=False))
+
+    @property
+    def busy(self) -> bool:
+        return self._burst is not None and not self._burst.done()
 
     async def _on_config(self, data: bytes) -> None:
-        cfg = GateConfig.decode(data)
+        cfg, session = GateConfig.decode_frame(data)
         ok = (cfg.width_ns >= 10 and 1 <= cfg.averaging <= 64 and 0 <= cfg.threshold_pct <= 100)
-        busy = self._burst is not None and not self._burst.done()
-        status = AckStatus.BUSY if busy else (AckStatus.OK if ok else AckStatus.BAD_VALUE)
+        if self.busy and session != self.session:
+            self.foreign_frames += 1
+        status = AckStatus.BUSY if self.busy else (AckStatus.OK if ok else AckStatus.BAD_VALUE)
         if status == AckStatus.OK:
-            self.config = cfg
-        self._send("GateConfigAck", GateConfigAck(status, self.config).encode())
+            self.config, self.session = cfg, session
+        self._send("GateConfigAck", GateConfigAck(status, self.config, session).encode())
 
     async def _on_control(self, data: bytes) -> None:
         ctl = Control.decode(data)
+        if ctl.command != Command.STOP:  # any host may end a burst
+            if self.busy and ctl.session != self.session:
+                self.foreign_frames += 1  # another host's, while a burst runs: ignored
+                return
+            if not self.busy:
+                self.session = ctl.session
         if ctl.command == Command.STOP:
             if self._burst is not None:
                 # STOP ends the burst now: the task, cancelled at its next await, sends
@@ -116,8 +136,8 @@ class DigitizerEmulator:
                 self._burst.cancel()
                 self._burst = None
         elif ctl.command == Command.ACQUIRE:
-            if self._burst is None or self._burst.done():
-                self._burst = asyncio.create_task(self._fire(ctl.count))
+            if not self.busy:
+                self._burst = asyncio.create_task(self._fire(ctl.count, ctl.session))
         elif ctl.command == Command.SEND_ASCAN and self.last_scan is not None:
             counts, t0 = self.last_scan
             # At most ASCAN_SAMPLES around the peak: an ISO-TP frame holds 4095 bytes.
@@ -125,8 +145,8 @@ class DigitizerEmulator:
             lo = max(0, min(i - ASCAN_SAMPLES // 2, len(counts) - ASCAN_SAMPLES))
             counts = counts[lo : lo + ASCAN_SAMPLES]
             t0 = t0 + lo * 1e9 / SAMPLE_RATE_HZ
-            payload = struct.pack("<IHf", self.counter, len(counts), t0) + counts.astype(
-                "<i2").tobytes()
+            payload = AscanHeader(self.counter, len(counts), t0, ctl.session).encode() + \
+                counts.astype("<i2").tobytes()
             assert self._isotp is not None
             # the transfer holds the next pulse back (ISO-TP over the bus: the physics'
             # time per kB; 0 in the ideal cell)
@@ -134,16 +154,16 @@ class DigitizerEmulator:
                 len(payload) / 1024 * self.world.physics.timing.ascan_transfer_s_per_kb)
             self._isotp.send(payload)
 
-    def pulse(self) -> GateResult:
+    def pulse(self, session: int = 0) -> GateResult:
         """One pulse: the echo of the world as it is now, gated (`compute_s` counts what
         the emulator's own synthesis costs, which no real digitizer adds to a run)."""
         t0 = time.perf_counter()
         try:
-            return self._pulse()
+            return self._pulse(session)
         finally:
             self.compute_s += time.perf_counter() - t0
 
-    def _pulse(self) -> GateResult:
+    def _pulse(self, session: int) -> GateResult:
         w = self.world
         geo = echo_geometry(w.truth_robot, w.truth.mount, w.truth.block, w.true_joints_rad(),
                             self.probe.beyond_edge_mm)
@@ -161,12 +181,12 @@ class DigitizerEmulator:
         status = (GateStatus.SATURATED if sat else GateStatus.ECHO) if found else GateStatus.NO_ECHO
         self.counter = (self.counter + 1) & 0xFFFF
         self.pulses += 1
-        return GateResult(self.counter, min(amp, 102.375), tof, status)
+        return GateResult(self.counter, min(amp, 102.375), tof, status, session)
 
-    async def _fire(self, count: int) -> None:
+    async def _fire(self, count: int, session: int) -> None:
         prf = float(self.world.pulser["PR"])
         for i in range(count):
-            self._send("GateResult", self.pulse().encode())
+            self._send("GateResult", self.pulse(session).encode())
             await self.world.clock.sleep(1.0 / prf)
             if i % 32 == 31:
                 await asyncio.sleep(0)
