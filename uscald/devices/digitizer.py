@@ -301,8 +301,14 @@ class Digitizer:
                 name, node = self._ids[aid]
                 if node != self.settings.node:
                     c.other_node += 1
-                elif name != "IsoTpAscan":  # (that one is the ISO-TP stack's: read_ascan)
-                    c.other_session += 1  # a host frame of this node: another host's
+                elif name in ("GateConfig", "Control"):  # a host's frame on this node: its
+                    # own that the bus loops back (udp_multicast does), or another host's
+                    data = bytes(msg.data)
+                    session = (GateConfig.decode_frame(data)[1] if name == "GateConfig"
+                               else Control.decode(data).session)
+                    if session != self.session:
+                        c.other_session += 1
+                # (this node's ISO-TP frames are the ISO-TP stack's: read_ascan)
         except (ValueError, KeyError, struct.error, cantools.database.DecodeError) as exc:
             c.bad_frames += 1
             log.warning("%s: bad frame 0x%x %s: %s", self.where, msg.arbitration_id,
