@@ -38,13 +38,17 @@ import numpy as np
 from uscald.devices.digitizer import Digitizer, DigitizerSettings
 from uscald.protocols.digitizer_can import Command, Control, GateResult, GateStatus, frame_id
 
+SESSION = 1  # the client's (the frames of another session it drops: DIGITIZER.md)
+
 
 def sender(channel: str, rate: float, seconds: float, out: dict[str, float]) -> None:
     bus = can.Bus(interface="virtual", channel=channel)
     gid = frame_id("GateResult")
-    frames = [GateResult(i & 0xFFFF, 55.0, 81_000.0 + i % 100, GateStatus.ECHO).encode()
-              for i in range(65536)]
     n_total = int(rate * seconds)
+    # only the frames sent (encoding all 65536 took longer than the watchdog on a loaded
+    # machine)
+    frames = [GateResult(i & 0xFFFF, 55.0, 81_000.0 + i % 100, GateStatus.ECHO,
+                         SESSION).encode() for i in range(min(n_total + 1, 65536))]
     t_cpu0 = time.thread_time()
     t0 = time.perf_counter()
     for i in range(n_total):
@@ -123,7 +127,7 @@ NAMES = {"client": "listener on the loop (the client)", "async": "AsyncBufferedR
 async def one_run(rate: float, seconds: float, run: int, kind: str) -> dict[str, float]:
     channel = f"bench-{run}-{kind}"
     # the sender first encodes 65536 frames: a watchdog long enough to cover that
-    client = KINDS[kind](DigitizerSettings(channel=channel, watchdog_s=5.0))
+    client = KINDS[kind](DigitizerSettings(channel=channel, watchdog_s=5.0, session=SESSION))
     await client.start()
     out: dict[str, float] = {}
     n_total = int(rate * seconds)
@@ -157,7 +161,7 @@ def responder(bus: can.BusABC, stop: threading.Event) -> None:
         for _ in range(ctl.count):
             counter = (counter + 1) & 0xFFFF
             bus.send(can.Message(arbitration_id=gid, is_extended_id=False, data=GateResult(
-                counter, 55.0, 81_000.0, GateStatus.ECHO).encode()))
+                counter, 55.0, 81_000.0, GateStatus.ECHO, ctl.session).encode()))
 
 
 async def burst_run(n: int, count: int, kind: str) -> dict[str, float]:
