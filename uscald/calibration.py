@@ -52,7 +52,13 @@ from uscald.config import CellConfig, TeachPose
 from uscald.devices.controller import Correction, StaubliController
 from uscald.devices.digitizer import Digitizer
 from uscald.devices.pulser import PulserReceiver
-from uscald.devices.retry import REMEASURE_BUDGET, transient
+from uscald.devices.retry import (
+    RECONNECT_BUDGET_S,
+    RECONNECTS_PER_RUN,
+    REMEASURE_BUDGET,
+    link_lost,
+    transient,
+)
 from uscald.errors import DeviceError, NoEchoError, UscaldError
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.exact import identify, predicted_height_sigma_mm
@@ -74,6 +80,7 @@ from uscald.identification.weighting import identify_weighted
 from uscald.kinematics import Array, JointLimitError, RobotModel
 from uscald.planning import EXTENDED_FINE, SINGULAR_COS_J5, PlanSettings, plan_poses
 from uscald.procedure import COARSE, FINE
+from uscald.protocols.simple_message import RobotStatus
 from uscald.search import (
     BEAM_WIDTH_WARNING,
     PROFILE_SPAN,
@@ -188,6 +195,9 @@ class RunOptions:
     fine: PlanSettings = FINE
     identification: IdentificationOptions = field(default_factory=IdentificationOptions)
     verification_pulses: int = 16
+    # a device link lost during a search: how long the run waits for it to answer again
+    # (per outage) before it fails, naming it (uscald.devices.retry)
+    reconnect_budget_s: float = RECONNECT_BUDGET_S
 
     @classmethod
     def for_cell(cls, cell: CellConfig, *, fine_poses: int | None = None,
@@ -300,6 +310,7 @@ class _Run:
         self.correction_before: Correction | None = None
         self.notes: list[str] = []
         self.remeasured = 0  # poses measured again after a transient fault (the budget's)
+        self.reconnects = 0  # device links lost during a search and back in time
         joints = options.identification.estimate_compliance
         if joints and robot.gravity is not None:
             # the arm's stated stiffness: the nominal sag of the joints estimated, their
@@ -339,18 +350,7 @@ class _Run:
         self.progress("checking the devices")
         ctl, pul, dig = self.dev.controller, self.dev.pulser, self.dev.digitizer
         await ctl.version()
-        st = await ctl.get_status()
-        problems = []
-        if st.drives_powered != 1:
-            problems.append("the arm's drives are not powered")
-        if st.e_stopped == 1:
-            problems.append("an emergency stop is active")
-        if st.in_error == 1:
-            problems.append(f"the controller reports error {st.error_code}")
-        if st.mode != 2:
-            problems.append("the controller is not in remote (auto) mode")
-        if st.motion_possible != 1 and not problems:
-            problems.append("the controller says no motion is possible")
+        problems = _status_problems(await ctl.get_status())
         if problems:
             raise CalibrationFailedError(Phase.PREFLIGHT, f"{ctl.where}: " + "; ".join(problems))
         temp = float(await pul.query("WT"))
@@ -464,23 +464,99 @@ class _Run:
                                first_look: Array | None, profile: bool = False) -> EchoPeak:
         """The search at this pose; one failed for a transient reason is run again at
         the same pose (the arm stopped first), up to REMEASURE_BUDGET per run, each in
-        the run's notes (its record and report)."""
+        the run's notes (its record and report). One whose device link was lost waits
+        for the devices to answer again (the arm stopped meanwhile: the controller stops
+        it when its client goes, PROTOCOL.md) within the reconnect budget, then is run
+        again at this pose, each reconnect in the notes too; a link not back in time
+        fails the run, naming it."""
         assert self.search is not None
         while True:
             try:
                 return await self.search.find_peak(face, pred, zero_deg, first_look=first_look,
                                                    profile=profile)
             except DeviceError as exc:
-                if not transient(exc) or self.remeasured >= REMEASURE_BUDGET:
-                    raise
-                await self.dev.controller.stop()  # a stop that fails: not transient
+                failure = exc
+            if link_lost(failure) is None:
+                if not transient(failure) or self.remeasured >= REMEASURE_BUDGET:
+                    raise failure
                 self.remeasured += 1
                 note = (f"{self.phase.value}: observation {len(self.peaks)} "
                         f"(face {self.block.face_name(face)}) measured again after a "
                         f"transient fault ({self.remeasured} of {REMEASURE_BUDGET} per run): "
-                        f"{exc}")
+                        f"{failure}")
                 self.notes.append(note)
                 log.warning("%s", note)
+                try:
+                    await self.dev.controller.stop()  # a stop that fails: not transient
+                    continue
+                except DeviceError as exc:  # ... unless its link was lost: waited for
+                    if link_lost(exc) is None:
+                        raise
+                    failure = exc
+            device = link_lost(failure)
+            assert device is not None
+            await self._reconnect(device, failure, face)
+
+    async def _reconnect(self, device: str, exc: DeviceError, face: int) -> None:
+        """Wait for the devices to answer again after `device`'s link was lost: the
+        controller reconnected, the arm stopped and its state as the preflight wants it,
+        the pulser and the digitizer answering (the gate in force sent again), within
+        `reconnect_budget_s`; a note says how long it took. Raises CalibrationFailedError
+        naming the device if not back in time, or once RECONNECTS_PER_RUN are used."""
+        assert self.search is not None
+        budget = self.opt.reconnect_budget_s
+        where = f"observation {len(self.peaks)} (face {self.block.face_name(face)})"
+        if self.reconnects >= RECONNECTS_PER_RUN:
+            raise CalibrationFailedError(
+                self.phase, f"{device} link lost at {where} for the "
+                f"{self.reconnects + 1}th time in this run (at most {RECONNECTS_PER_RUN} "
+                f"reconnects per run): {exc}")
+        log.warning("%s: %s link lost at %s: %s; waiting up to %g s for it", self.phase.value,
+                    device, where, exc, budget)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        deadline = t0 + budget
+        last: BaseException = exc
+        while True:
+            left = deadline - loop.time()
+            if left <= 0:
+                raise CalibrationFailedError(
+                    self.phase, f"{device} link lost at {where} and not back within "
+                    f"{budget:g} s (the reconnect budget): {last}")
+            try:
+                await asyncio.wait_for(self._devices_answer(), left)
+                break
+            except (DeviceError, OSError, TimeoutError) as again:
+                last = again if str(again) else last  # (wait_for's own timeout says nothing)
+                await asyncio.sleep(min(0.2, max(deadline - loop.time(), 0.0)))
+        self.reconnects += 1
+        note = (f"{self.phase.value}: {where}: {device} link lost ({exc}); back after "
+                f"{loop.time() - t0:.1f} s (reconnect {self.reconnects} of at most "
+                f"{RECONNECTS_PER_RUN} per run), the arm stopped meanwhile; the pose "
+                "measured again")
+        self.notes.append(note)
+        log.warning("%s", note)
+
+    async def _devices_answer(self) -> None:
+        """Every device answers again: the controller (reconnected by its next call) stops
+        the arm and reports a state it may move in, the pulser gives the water
+        temperature, the digitizer takes the gate in force (a new reader if its last one
+        stopped). A state the preflight refuses fails the run: not a link to wait for."""
+        assert self.search is not None
+        ctl = self.dev.controller
+        await ctl.stop()
+        for _ in range(50):  # settled first: a stopping arm says no motion is possible
+            st = await ctl.get_status()
+            if st.in_motion != 1:
+                break
+            await asyncio.sleep(0.02)
+        problems = _status_problems(st)
+        if problems:
+            raise CalibrationFailedError(self.phase, f"{ctl.where}: after reconnecting: "
+                                         + "; ".join(problems))
+        await self.dev.pulser.query("WT")
+        if self.search.gate is not None:
+            await self.dev.digitizer.configure_gate(self.search.gate)
 
     def _check_beam(self, peak: EchoPeak) -> None:
         """The beam measured across the first peak against the configured probe's: more
@@ -729,6 +805,22 @@ async def run_calibration(
                          + ", ".join(f"{k} {n}" for k, n in sorted(sent.items()) if n))
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
                           verification, temp, run.weights, run.missed, run.notes, first_order)
+
+
+def _status_problems(st: RobotStatus) -> list[str]:
+    """What in the controller's STATUS stops a run (the preflight's checks)."""
+    problems = []
+    if st.drives_powered != 1:
+        problems.append("the arm's drives are not powered")
+    if st.e_stopped == 1:
+        problems.append("an emergency stop is active")
+    if st.in_error == 1:
+        problems.append(f"the controller reports error {st.error_code}")
+    if st.mode != 2:
+        problems.append("the controller is not in remote (auto) mode")
+    if st.motion_possible != 1 and not problems:
+        problems.append("the controller says no motion is possible")
+    return problems
 
 
 def _sent_again(devices: CellDevices) -> dict[str, int]:

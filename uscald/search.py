@@ -261,6 +261,11 @@ class EchoSearch:
         self._gain_now = gain_db
         self._here: Array | None = None
 
+    @property
+    def gate(self) -> GateConfig | None:
+        """The gate in force, as the digitizer acknowledged it (None before the first)."""
+        return self._gate
+
     def beam_width_deg(self, water_path_mm: float) -> float:
         """The echo's -6 dB full tilt width expected at a water path (the reference
         width without a probe)."""

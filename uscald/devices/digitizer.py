@@ -70,6 +70,12 @@ class DigitizerBusError(DigitizerError):
     """Error frames, a failed send, or the receive thread stopped."""
 
 
+class DigitizerLinkError(DigitizerBusError):
+    """The link itself: a send failed (bus-off, the interface down) or the receive thread
+    stopped. The next call starts a new reader; a run waits for the link to come back
+    (uscald.devices.retry.link_lost)."""
+
+
 @dataclass(frozen=True)
 class DigitizerSettings:
     interface: str = "virtual"
@@ -246,7 +252,7 @@ class Digitizer:
         exc = fut.result()
         self.counters.bus_errors.append(f"{type(exc).__name__}: {exc}")
         log.error("%s: receive thread stopped: %s", self.where, exc)
-        self._fail(DigitizerBusError(
+        self._fail(DigitizerLinkError(
             f"{self.where}: receive thread stopped: {type(exc).__name__}: {exc}"))
 
     def _fail(self, exc: DigitizerError) -> None:
@@ -365,7 +371,7 @@ class Digitizer:
                                        self.settings.send_timeout_s)
         except can.CanError as exc:
             label = f"{name} ({what})" if what else name
-            raise DigitizerBusError(f"{self.where}: cannot send {label}: {exc}") from None
+            raise DigitizerLinkError(f"{self.where}: cannot send {label}: {exc}") from None
 
     # ---------------------------------------------------------- requests
     async def configure_gate(self, cfg: GateConfig) -> GateConfig:

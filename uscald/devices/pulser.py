@@ -42,6 +42,11 @@ class PulserTimeoutError(PulserError, TimeoutError):
     pass
 
 
+class PulserLinkError(PulserError):
+    """The link is down or was lost (a cable, a socket:// gone): the next call reopens the
+    port; a run waits for it to come back (uscald.devices.retry.link_lost)."""
+
+
 class PulserVerifyError(PulserError):
     """A setting read back differs from what was written."""
 
@@ -99,7 +104,9 @@ class PulserReceiver:
                 self.settings.url, baudrate=self.settings.baudrate,
                 timeout=self.settings.timeout_s, write_timeout=self.settings.timeout_s,
             )
-        except (serial.SerialException, ValueError) as exc:
+        except serial.SerialException as exc:
+            raise PulserLinkError(f"{self.where}: cannot open: {exc}") from None
+        except ValueError as exc:  # the URL itself
             raise PulserError(f"{self.where}: cannot open: {exc}") from None
 
     def _close_blocking(self) -> None:
@@ -128,7 +135,7 @@ class PulserReceiver:
             raw: bytes = port.read_until(b"\r", size=4 * MAX_LINE)
         except (serial.SerialException, OSError) as exc:
             self._close_blocking()  # reopened by the next call
-            raise PulserError(f"{self.where}: {line!r}: link lost: {exc}") from None
+            raise PulserLinkError(f"{self.where}: {line!r}: link lost: {exc}") from None
         if not raw.endswith(b"\r"):
             raise PulserTimeoutError(
                 f"{self.where}: no reply to {line!r} within {self.settings.timeout_s} s"

@@ -108,6 +108,31 @@ async def retried(what: str, call: Callable[[float], Awaitable[T]], *, where: st
         return answer
 
 
+# A link lost and back within a run (uscald.calibration): the run waits for the device
+# to answer again, up to RECONNECT_BUDGET_S per outage (RunOptions.reconnect_budget_s),
+# then measures the pose it was at again; at most RECONNECTS_PER_RUN times per run (a
+# link that keeps going is not a transient).
+RECONNECT_BUDGET_S = 10.0
+RECONNECTS_PER_RUN = 5
+
+
+def link_lost(exc: BaseException) -> str | None:
+    """The device whose link `exc` says is down or lost ("controller", "pulser",
+    "digitizer"), None if it says something else. Not a correction request's: that is
+    decided by reading back (devices.controller), never by waiting."""
+    from uscald.devices.digitizer import DigitizerLinkError
+    from uscald.devices.pulser import PulserLinkError
+    from uscald.errors import CorrectionNotAppliedError, RobotConnectionError
+
+    if isinstance(exc, RobotConnectionError) and not isinstance(exc, CorrectionNotAppliedError):
+        return "controller"
+    if isinstance(exc, PulserLinkError):
+        return "pulser"
+    if isinstance(exc, DigitizerLinkError):
+        return "digitizer"
+    return None
+
+
 # A pose measured again, not a run lost (uscald.calibration): the failures of a search
 # or a shot that a second try at the same pose can clear. Not a link lost, a refusal,
 # a limit, no echo: those fail the run (or skip the pose) as before.

@@ -269,7 +269,8 @@ class Runner:
     def run_options(self, dry_run: bool) -> RunOptions:
         c = self.settings.calibration
         return RunOptions.for_cell(self.cell, dry_run=True, seed=c.seed,
-                                   fine_poses=c.fine_poses)
+                                   fine_poses=c.fine_poses,
+                                   reconnect_budget_s=c.reconnect_budget_s)
 
     async def start(self, options: dict[str, Any], who: str) -> ActiveRun:
         """Reserve the one run slot (before any await: no two requests can both get it),

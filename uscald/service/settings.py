@@ -157,6 +157,9 @@ class DevicesSettings(_Strict):
 class CalibrationSettings(_Strict):
     seed: Annotated[int, Field(ge=0)] = 0  # of the pose plans
     fine_poses: Annotated[int, Field(ge=3, le=200)] | None = None  # default: procedure.FINE
+    # a device link lost during a search: how long the run waits for it (per outage)
+    # before it fails, naming it (uscald.devices.retry.RECONNECT_BUDGET_S)
+    reconnect_budget_s: Annotated[float, Field(gt=0, le=300)] = 10.0
 
 
 class ApplySettings(_Strict):
