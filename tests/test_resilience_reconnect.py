@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from conftest import eventually
 from fakes.tcp_proxy import FaultyTcpProxy
 
 from uscald.calibration import (
@@ -78,8 +79,7 @@ async def proxied(robot: RobotModel, cell: CellConfig, seed: int
 
 async def _outage(cut: Cut, down_s: float) -> None:
     """Once the cut happened, the link stays down `down_s`, then comes back."""
-    while not cut.happened:
-        await asyncio.sleep(0.005)
+    await eventually(lambda: cut.happened, "the cut")
     await asyncio.sleep(down_s)
     cut.back()
 

@@ -13,13 +13,13 @@ import itertools
 import json
 import subprocess
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 import can
 import isotp
 import numpy as np
 import pytest
+from conftest import eventually
 
 from uscald.calibration import (
     DeviceEndpoints,
@@ -61,15 +61,6 @@ def _world(robot: RobotModel, cell: CellConfig, seed: int) -> CellWorld:
     w.arm.encoders_deg = GeometricTwin(w.robot, w.truth, w.noise, 0).teach(
         np.array(t.joints_deg), t.face)
     return w
-
-
-async def _until(cond: Callable[[], bool], what: str) -> None:
-    """Wait (up to 5 s) for frames already sent to have been handled."""
-    for _ in range(500):
-        if cond():
-            return
-        await asyncio.sleep(0.01)
-    raise AssertionError(f"not within 5 s: {what}")
 
 
 # ---------------------------------------------------------------- the emulator
@@ -220,7 +211,7 @@ async def test_frames_of_another_node_or_session_are_counted_and_dropped(
             assert {r.session for r in burst.results} == {client.session}
             assert not any(r.amplitude_pct == fake.amplitude_pct for r in burst.results)
         c = client.counters
-        await _until(lambda: (c.other_node, c.other_session) == (want["other_node"],
+        await eventually(lambda: (c.other_node, c.other_session) == (want["other_node"],
                                                                  want["other_session"]),
                      f"counted {c.other_node}/{c.other_session}, sent {want}")
         assert client.last_ack is not None and client.last_ack.session == client.session
@@ -235,7 +226,7 @@ async def test_frames_of_another_node_or_session_are_counted_and_dropped(
         # a configuration that is not this client's
         rogue.send(can.Message(arbitration_id=frame_id("GateConfigAck"), is_extended_id=False,
                                data=GateConfigAck(AckStatus.OK, QUIET_GATE, other).encode()))
-        await _until(lambda: c.other_session == want["other_session"] + 1, "the foreign ack")
+        await eventually(lambda: c.other_session == want["other_session"] + 1, "the foreign ack")
         with pytest.raises(DigitizerError, match=rf"another host \(session {other}\) set the "
                            "gate"):
             await client.acquire(4)
@@ -268,7 +259,7 @@ async def test_host_frames_of_this_node_count_only_in_another_session() -> None:
         send("Control", Control(Command.STOP, 0, 39).encode())
         send("Control", Control(Command.STOP, 0, 40).encode(), node=3)
         c = client.counters
-        await _until(lambda: c.frames == 5, "five frames")
+        await eventually(lambda: c.frames == 5, "five frames")
         assert (c.other_session, c.other_node, c.bad_frames) == (2, 1, 0)
     finally:
         await client.close()
