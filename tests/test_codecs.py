@@ -66,26 +66,42 @@ def test_pulser_off_step_is_refused_not_rounded() -> None:
 
 
 @given(st.integers(0, 65535), st.integers(0, 4095), st.integers(0, 2**24 - 1),
-       st.sampled_from(list(GateStatus)))
-def test_gate_result_round_trip(counter: int, amp: int, tof: int, status: GateStatus) -> None:
-    g = GateResult(counter, amp * 0.025, tof * 0.0390625, status)
+       st.sampled_from(list(GateStatus)), st.integers(0, 255))
+def test_gate_result_round_trip(counter: int, amp: int, tof: int, status: GateStatus,
+                                session: int) -> None:
+    g = GateResult(counter, amp * 0.025, tof * 0.0390625, status, session)
     assert GateResult.decode(g.encode()) == g
+    assert g.encode()[7] == session  # the session's byte (DIGITIZER.md)
 
 
 @given(st.integers(0, 65535), st.integers(1, 65535), st.integers(0, 200), st.integers(1, 64),
-       st.sampled_from(list(AckStatus)))
+       st.sampled_from(list(AckStatus)), st.integers(0, 255))
 def test_gate_config_and_ack_round_trip(start: int, width: int, thr: int, avg: int,
-                                        ack: AckStatus) -> None:
+                                        ack: AckStatus, session: int) -> None:
     cfg = GateConfig(start * 10.0, width * 10.0, thr * 0.5, avg)
-    assert GateConfig.decode(cfg.encode()) == cfg
-    a = GateConfigAck(ack, cfg)
+    assert GateConfig.decode_frame(cfg.encode(session)) == (cfg, session)
+    a = GateConfigAck(ack, cfg, session)
     assert GateConfigAck.decode(a.encode()) == a
 
 
-@given(st.sampled_from(list(Command)), st.integers(0, 65535))
-def test_control_round_trip(cmd: Command, count: int) -> None:
-    c = Control(cmd, count)
+@given(st.sampled_from(list(Command)), st.integers(0, 65535), st.integers(0, 255))
+def test_control_round_trip(cmd: Command, count: int, session: int) -> None:
+    c = Control(cmd, count, session)
     assert Control.decode(c.encode()) == c
+
+
+def test_node_ids_never_meet() -> None:
+    """Node n's ids are node 1's + 0x10 x (n - 1): eight nodes, no id used twice, and
+    within a node a GateResult wins arbitration over the answers."""
+    from uscald.protocols.digitizer_can import NODES, frame_id, isotp_ids, protocol_ids
+
+    ids = protocol_ids()
+    assert len(ids) == 6 * len(NODES)
+    for n in NODES:
+        assert frame_id("GateResult", n) < min(frame_id("GateConfigAck", n), isotp_ids(n)[1])
+    assert (frame_id("GateResult", 2), isotp_ids(8)) == (0x191, (0x771, 0x7F1))
+    with pytest.raises(ValueError, match="node 9"):
+        frame_id("GateResult", 9)
 
 
 @given(st.binary(max_size=8))
