@@ -290,10 +290,13 @@ class Runner:
         self.last_ended_at: dict[str, float] = {}
 
     # ------------------------------------------------------------ runs
-    def run_options(self, dry_run: bool) -> RunOptions:
+    def run_options(self) -> RunOptions:
+        """The procedure's options: always a dry run in the daemon, whose apply (manual or
+        auto, after the run's record is kept) is the service's own step."""
         c = self.settings.calibration
         return RunOptions.for_cell(self.cell, dry_run=True, seed=c.seed,
-                                   fine_poses=c.fine_poses)
+                                   fine_poses=c.fine_poses,
+                                   reconnect_budget_s=c.reconnect_budget_s)
 
     async def start(self, options: dict[str, Any], who: str) -> ActiveRun:
         """Reserve the one run slot (before any await: no two requests can both get it),
@@ -375,7 +378,7 @@ class Runner:
                 pass  # a link check that began before the run ends first
             try:
                 result = await run_calibration(
-                    self.robot, self.cell, self.devices, self.run_options(True),
+                    self.robot, self.cell, self.devices, self.run_options(),
                     sink=self._sink(run), progress=self._progress(run))
             except asyncio.CancelledError:
                 run.state = RunState.CANCELLED

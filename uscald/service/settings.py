@@ -135,6 +135,9 @@ class DigitizerEndpoint(_Strict):
     interface: str = "socketcan"
     channel: str = "can0"
     port: Port | None = None  # udp_multicast only: the bus's port
+    # the node set on the digitizer (drivers/pulser/DIGITIZER.md): its frames' ids; the
+    # embedded cell's digitizer is set to it too
+    node: Annotated[int, Field(ge=1, le=8)] = 1
 
 
 class DevicesSettings(_Strict):
@@ -154,6 +157,9 @@ class DevicesSettings(_Strict):
 class CalibrationSettings(_Strict):
     seed: Annotated[int, Field(ge=0)] = 0  # of the pose plans
     fine_poses: Annotated[int, Field(ge=3, le=200)] | None = None  # default: procedure.FINE
+    # a device link lost during a search: how long the run waits for it (per outage)
+    # before it fails, naming it (uscald.devices.retry.RECONNECT_BUDGET_S)
+    reconnect_budget_s: Annotated[float, Field(gt=0, le=300)] = 10.0
 
 
 class ApplySettings(_Strict):
