@@ -89,3 +89,18 @@ def daemons() -> Iterator[list[Daemon]]:
     yield started
     for d in started:
         d.stop()
+
+
+# The files whose tests each take tens of seconds (daemons, whole runs): collected first,
+# so that pytest-xdist's workers start on them and the light tests fill the end instead of
+# one long test running alone on one core.
+_HEAVY_FIRST = ("test_service_", "test_resilience_", "test_calibration", "test_check",
+                "test_compensation", "test_cli")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    def heavy(item: pytest.Item) -> int:
+        name = item.path.name
+        return 0 if any(name.startswith(p) for p in _HEAVY_FIRST) else 1
+
+    items.sort(key=heavy)  # stable: each file's own order kept

@@ -72,6 +72,7 @@ def test_bad_inputs_are_one_line(tmp_path: Path) -> None:
     assert_clean_error(run("fk", "0", "0", "x", "0", "0", "0"), "'x' is not a number")
     assert_clean_error(run("demo", "--offsets", "1,2,3,4,5"),
                        "needs 6 comma-separated values (J1..J6, deg), got 5")
+    assert_clean_error(run("demo", "--fine-poses", "2"), "2 poses: the fine round takes 3 to 200")
 
 
 def test_demo_json_noise_free() -> None:
@@ -95,8 +96,9 @@ def test_demo_json_noise_free() -> None:
 
 
 def test_demo_is_reproducible_from_seed() -> None:
-    a = json.loads(run("demo", "--json", "--seed", "5").stdout)
-    b = json.loads(run("demo", "--json", "--seed", "5").stdout)
+    # a short fine round: the same draws either way, half the suite's time
+    a = json.loads(run("demo", "--json", "--seed", "5", "--fine-poses", "6").stdout)
+    b = json.loads(run("demo", "--json", "--seed", "5", "--fine-poses", "6").stdout)
     # what varies: the wall clock's, and the host's share of the robot time (the wait
     # while it computed: docs/search.md, "Robot time")
     assert a.pop("wall_time_s") > 0 and b.pop("wall_time_s") > 0
@@ -116,7 +118,7 @@ def test_demo_is_reproducible_from_seed() -> None:
 
 def test_solve_round_trip_and_refusals(tmp_path: Path) -> None:
     f = tmp_path / "obs.json"
-    p = run("demo", "--json", "--seed", "2", "--save-observations", str(f))
+    p = run("demo", "--json", "--seed", "2", "--fine-poses", "6", "--save-observations", str(f))
     demo = json.loads(p.stdout)
     s = run("solve", str(f), "--json")
     assert s.returncode == 0, s.stderr

@@ -54,7 +54,8 @@ def test_after_kill_9_of_the_daemon_no_child_of_it_is_left(tmp_path: Path, seed:
     rng = random.Random(seed)
     tag = uuid.uuid4().hex
     port = free_port()
-    d = Daemon(write_config(tmp_path / "serve.toml", tmp_path / "state", port, fine_poses=20),
+    # a short run: the kill moments, not the run, are under test
+    d = Daemon(write_config(tmp_path / "serve.toml", tmp_path / "state", port, fine_poses=6),
                port, env={_TAG: tag})
     try:
         if seed % 3 == 0:

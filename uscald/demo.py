@@ -65,6 +65,7 @@ class DemoRequest:
     # after the calibration and its apply, the emulated arm's zero changes by this (deg
     # per joint: a collision's), then a zero check runs (uscald.check); None: no check
     then_check_deg: tuple[float, ...] | None = None
+    fine_poses: int | None = None  # the fine round's poses (None: the cell's plan)
 
 
 # How close the emulated operator's jog gets to normal incidence and to the face's centre.
@@ -231,7 +232,8 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
         devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
         try:
             run = await run_calibration(robot, cell, devices,
-                                        RunOptions.for_cell(cell, seed=req.seed),
+                                        RunOptions.for_cell(cell, seed=req.seed,
+                                                            fine_poses=req.fine_poses),
                                         progress=events)
             watch = _stopwatch(emu, time.perf_counter() - wall0, emu.world.clock.now() - clock0)
             truth, moves = emu.world.truth, emu.controller.moves

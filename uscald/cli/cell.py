@@ -117,6 +117,9 @@ def demo_arguments(demo: Parser) -> None:
     demo.add_argument("--reteach", action="store_true",
                       help="the operator re-taught the poses by jogging the real arm after the "
                       "zero was lost (default: the cell config's poses, taught before)")
+    demo.add_argument("--fine-poses", type=fine_poses, default=None, metavar="N",
+                      help="poses of the fine round (3-200; default: the cell's identification "
+                      "plan): fewer for a quick look, at the accuracy's expense")
     demo.add_argument("--json", action="store_true", help="one JSON line on standard output")
     demo.add_argument("--save-observations", metavar="FILE", default=None,
                       help="write the measured observations to FILE (JSON) for `uscald solve`")
@@ -124,6 +127,17 @@ def demo_arguments(demo: Parser) -> None:
                       help="after the calibration and its apply, change the emulated arm's "
                       "zero by these (deg; a collision's; J1=0 for none) and run a zero check "
                       "(docs/check.md): `check` in the JSON")
+
+
+def fine_poses(text: str) -> int:
+    """A fine round's pose count, as the daemon's [calibration] fine_poses takes it."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number of poses") from None
+    if not 3 <= n <= 200:
+        raise argparse.ArgumentTypeError(f"{n} poses: the fine round takes 3 to 200")
+    return n
 
 
 def joint_changes(text: str) -> tuple[float, ...]:
@@ -157,7 +171,8 @@ def demo(args: argparse.Namespace) -> int:
             else check_writable(args.save_observations, "--save-observations"))
     req = DemoRequest(args.offsets, args.seed, args.noise, args.method, args.cell,
                       reteach=args.reteach, model_errors=args.model_errors,
-                      physics=args.physics, then_check_deg=args.then_check)
+                      physics=args.physics, then_check_deg=args.then_check,
+                      fine_poses=args.fine_poses)
     # Progress on standard error: a bar where it is a terminal, a line per phase elsewhere.
     bar = progress_bar()
     phase = [""]
