@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uscald.kinematics import JointLimitError, RobotModel
+from uscald.kinematics import JointLimitError, RobotModel, matrix_to_rotvec, rotvec_to_matrix
 
 # Table 1 of the paper, written out here on purpose: an independent transcription to
 # check the TOML model against.
@@ -117,3 +117,21 @@ def test_limits_name_the_joint(robot: RobotModel) -> None:
     with pytest.raises(JointLimitError, match="J5 = nan"):
         robot.check_limits([0, 0, 0, 0, float("nan"), 0])
     robot.check_limits([0, 0, 0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("angle_rad", [0.0, 1e-9, 1e-4, 1e-3, 2e-3, 0.3, 2.0, 3.1, 3.14159])
+def test_rotations_agree_with_scipy_at_every_angle(angle_rad: float) -> None:
+    # numpy's own maps (the daemon does without scipy): scipy's Rotation as the reference,
+    # the series near zero and the quaternion branches near pi included
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(int(angle_rad * 1e6))
+    axes = rng.normal(size=(200, 3))
+    rv = angle_rad * axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    R = Rotation.from_rotvec(rv).as_matrix()
+    assert np.abs(rotvec_to_matrix(rv) - R).max() < 1e-15 * max(1.0, 4 * angle_rad)
+    assert np.abs(matrix_to_rotvec(R) - rv).max() < 1e-14
+    assert np.abs(matrix_to_rotvec(R) - Rotation.from_matrix(R).as_rotvec()).max() < 1e-14
+    # batches keep their shape
+    assert rotvec_to_matrix(rv.reshape(4, 50, 3)).shape == (4, 50, 3, 3)
+    assert matrix_to_rotvec(R.reshape(4, 50, 3, 3)).shape == (4, 50, 3)

@@ -22,7 +22,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 if TYPE_CHECKING:
     from uscald.compliance import GravityModel
@@ -255,7 +254,7 @@ class RobotModel:
             e = np.empty((qq.shape[0], 6))
             e[:, :3] = Tf[:, :3, 3] - F[:, :3, 3]
             Rerr = Tf[:, :3, :3] @ np.swapaxes(F[:, :3, :3], -1, -2)
-            e[:, 3:] = Rotation.from_matrix(Rerr).as_rotvec()
+            e[:, 3:] = matrix_to_rotvec(Rerr)
             return e
 
         # Levenberg-Marquardt per sample: the damping grows where a step fails (near a
@@ -293,11 +292,63 @@ class RobotModel:
         return qf.reshape(*batch, 6), done.reshape(batch)
 
 
+# Below this angle (rad) the rotations' sin(t)/t terms are taken from their series: the
+# quotients lose their precision near zero. (numpy, not scipy's Rotation: the daemon
+# imports this module, and scipy would take 40 MB of its memory for these two maps.)
+_SMALL_ANGLE_RAD = 1e-3
+
+
 def rotvec_to_matrix(rotvec: Array) -> Array:
-    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians."""
+    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians
+    (Rodrigues: I + sin t / t K + 2 sin^2(t/2) / t^2 K^2, K the cross-product matrix)."""
     rv = np.asarray(rotvec, dtype=float)
-    m: Array = Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(*rv.shape[:-1], 3, 3)
+    t = np.linalg.norm(rv, axis=-1)
+    t2 = t * t
+    safe = np.where(t < _SMALL_ANGLE_RAD, 1.0, t)
+    small = t < _SMALL_ANGLE_RAD
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0,
+                 2.0 * np.sin(0.5 * safe) ** 2 / (safe * safe))
+    x, y, z = rv[..., 0], rv[..., 1], rv[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                  np.stack([-y, x, zero], -1)], -2)
+    m: Array = np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
     return m
+
+
+def matrix_to_rotvec(matrix: Array) -> Array:
+    """Rotation vectors (..., 3) in radians, of angle in [0, pi], from rotation matrices
+    (..., 3, 3): through the unit quaternion, taken from the largest of the diagonal and
+    the trace (Markley's choice: no cancellation at any angle), normalised: a product of
+    many rotations, a little off orthonormal, still gives a rotation's."""
+    M = np.asarray(matrix, dtype=float)
+    m = M.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    choice = np.argmax(np.column_stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr]), axis=1)
+    q = np.empty((len(m), 4))  # x, y, z, w
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = choice == i
+        q[s, i] = 1.0 - tr[s] + 2.0 * m[s, i, i]
+        q[s, j] = m[s, j, i] + m[s, i, j]
+        q[s, k] = m[s, k, i] + m[s, i, k]
+        q[s, 3] = m[s, k, j] - m[s, j, k]
+    s = choice == 3
+    q[s, 0] = m[s, 2, 1] - m[s, 1, 2]
+    q[s, 1] = m[s, 0, 2] - m[s, 2, 0]
+    q[s, 2] = m[s, 1, 0] - m[s, 0, 1]
+    q[s, 3] = 1.0 + tr[s]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0  # the angle in [0, pi]
+    v = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(v, q[:, 3])
+    small = angle <= _SMALL_ANGLE_RAD
+    a2 = angle * angle
+    scale = np.where(small, 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0,
+                     angle / np.sin(0.5 * np.where(small, 1.0, angle)))
+    out: Array = (scale[:, None] * q[:, :3]).reshape(*M.shape[:-2], 3)
+    return out
 
 
 def xyz_rotation(angles_rad: Array) -> Array:
