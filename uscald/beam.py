@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.special import j0
 
 # -6 dB points: 2 J1(x) / x = 1/2 and (2 J1(x) / x)^2 = 1/2.
 X_6DB_ONE_WAY = 2.215160
@@ -142,6 +141,9 @@ def _focused_response(probe: ProbeSpec, water_path_mm: float, sound_speed_m_s: f
                       sin_2tilt: np.ndarray) -> np.ndarray:
     """|received| of a focused disk against a face at L tilted by theta (rows: sin 2 theta),
     by quadrature of the Fresnel integrals of the module docstring."""
+    # scipy where a focused probe is configured only: the daemon imports this module
+    from scipy.special import j0
+
     a = probe.radius_m
     z = 2.0 * water_path_mm * 1e-3
     k = 2.0 * math.pi * probe.frequency_hz / sound_speed_m_s

@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import correlate, hilbert
 
 from uscald.kinematics import Array
 
@@ -87,6 +86,8 @@ def envelope_fit(samples: Array, t0_s: float, dt_s: float) -> tuple[float, float
     squares to the log-envelope over its top half, its sigma from the fit's residuals.
     The envelope spans tens of samples, so three samples around its largest one would
     see mostly noise."""
+    from scipy.signal import hilbert  # (where used: see tof_from_ascan)
+
     env = np.abs(hilbert(np.asarray(samples, dtype=float)))
     i = int(np.argmax(env))
     lo, hi = i, i
@@ -129,6 +130,10 @@ def tof_from_ascan(
 ) -> TimeOfFlight:
     """The echo's time of flight: cross-correlation against the reference with a cosine
     fit where there is a good reference, else the envelope peak."""
+    # scipy.signal only where an A-scan is timed (search.tof_method "ascan"): the daemon
+    # imports this module, and scipy.signal would take ~75 MB of its memory otherwise
+    from scipy.signal import correlate
+
     x = np.asarray(samples, dtype=float)
     sigma = noise_sigma(x)
     if reference is not None and abs(reference.dt_s - dt_s) < 1e-15:

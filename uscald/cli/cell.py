@@ -209,7 +209,8 @@ def sim(args: argparse.Namespace) -> int:
     import signal
 
     from uscald.config import load_cell
-    from uscald.sim.cell import EmulatedCell, free_udp_port
+    from uscald.sim import free_udp_port
+    from uscald.sim.cell import EmulatedCell
 
     cell = load_cell(args.cell)
     robot = load_robot(cell.robot)

@@ -26,10 +26,9 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.optimize import OptimizeResult, least_squares
-from scipy.stats import chi2
 
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import (
@@ -57,6 +56,9 @@ from uscald.identification.observations import (
     UnobservableError,
 )
 from uscald.kinematics import Array, RobotModel
+
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
 
 CORRELATION_REPORTED = 0.9
 # A measured water path may exceed the transducer's nominal range by the sound-speed
@@ -189,6 +191,10 @@ class _Fit:
 
 
 def _fit(model: MeasurementModel, x0: Array) -> _Fit:
+    # scipy where a fit runs: the daemon imports this module but runs its fits in its
+    # worker process (uscald.offload), and keeps scipy's ~75 MB out of its memory
+    from scipy.optimize import least_squares
+
     def fun(x: Array) -> Array:
         return model.evaluate(x, want_jac=False)[0]
 
@@ -232,6 +238,8 @@ class _Tests:
 
 
 def _tests(fit: _Fit, alpha: float) -> _Tests:
+    from scipy.stats import chi2  # (where used: see _fit)
+
     dof = fit.dof
     m = fit.J.shape[0] // 3
     # The residuals' cofactor is I - H, H = U U^T (J = U S V^T); each observation's three

@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import IdentificationOptions, MeasurementModel, ParameterLayout
@@ -88,6 +87,10 @@ def provisional_zero(
     if not observations:
         cov0: Array = np.diag(sig**2)
         return ProvisionalZero(names, centre, cov0, options, 0)
+    # scipy where the fit runs (the daemon's worker process: uscald.offload), not where
+    # this module's predictions and types are imported
+    from scipy.optimize import least_squares
+
     model = MeasurementModel(robot, mount, block, ObservationSet.of(observations), layout)
     n = len(layout)
 

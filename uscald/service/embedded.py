@@ -33,12 +33,15 @@ import secrets
 import signal
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from uscald.service.children import die_with_parent
-from uscald.sim.cell import EmulatedCell, Endpoints, free_udp_port
+from uscald.sim import Endpoints, free_udp_port
+
+if TYPE_CHECKING:
+    from uscald.sim.cell import EmulatedCell
 
 log = logging.getLogger("uscald.service.embedded")
 
@@ -47,9 +50,18 @@ _STOP_TIMEOUT_S = 10.0
 _START_TIMEOUT_S = 60.0  # the child imports numpy, scipy and the emulators first
 
 
+def emulated_cell(*args: Any, **kwargs: Any) -> EmulatedCell:
+    """EmulatedCell(*args, **kwargs), its module imported where the cell is built: in
+    the child, so that the daemon keeps the emulators and scipy (~75 MB) out of its
+    memory (a functools.partial of EmulatedCell itself would import them to pickle it)."""
+    from uscald.sim.cell import EmulatedCell
+
+    return EmulatedCell(*args, **kwargs)
+
+
 class EmbeddedCell:
     """The embedded mode's emulated cell: `build` makes it given the bus (a picklable
-    functools.partial of EmulatedCell without `can_*` arguments). `start()` hands back
+    functools.partial of `emulated_cell` without `can_*` arguments). `start()` hands back
     its endpoints or raises what the cell raised (with nothing left running); `close()`
     closes it and waits for its process or thread to end. `hosted_in` says which."""
 
@@ -90,7 +102,7 @@ class EmbeddedCell:
 
 class CellProcess:
     """The first choice: a child process (spawned). `build` makes the EmulatedCell in
-    the child, so it must pickle (a functools.partial of EmulatedCell and its
+    the child, so it must pickle (a functools.partial of `emulated_cell` and its
     arguments). The waits run in worker threads."""
 
     def __init__(self, build: Callable[[], EmulatedCell]) -> None:

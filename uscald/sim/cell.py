@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import socket
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -12,46 +10,13 @@ import numpy as np
 
 from uscald.config import CellConfig
 from uscald.kinematics import Array, RobotModel
-from uscald.sim import UDP_MULTICAST_GROUP, UDP_MULTICAST_PORT
+from uscald.sim import UDP_MULTICAST_GROUP, UDP_MULTICAST_PORT, Endpoints
 from uscald.sim.controller import ControllerEmulator
 from uscald.sim.digitizer import DigitizerEmulator
 from uscald.sim.echo import ProbeModel, ProbeTolerance, draw_probe
 from uscald.sim.physics import DEFAULT_PHYSICS
 from uscald.sim.pulser import PulserEmulator
 from uscald.sim.world import CellWorld
-
-
-@dataclass
-class Endpoints:
-    host: str
-    motion_port: int
-    state_port: int
-    pulser_url: str
-    can_interface: str
-    can_channel: str
-    can_port: int | None = None  # udp_multicast only
-
-    def as_dict(self) -> dict[str, Any]:
-        dig: dict[str, Any] = {"interface": self.can_interface, "channel": self.can_channel}
-        if self.can_port is not None:
-            dig["port"] = self.can_port
-        return {
-            "controller": {"host": self.host, "motion_port": self.motion_port,
-                           "state_port": self.state_port},
-            "pulser": {"url": self.pulser_url},
-            "digitizer": dig,
-        }
-
-
-
-
-def free_udp_port() -> int:
-    """A UDP port nothing on this machine has bound right now: an emulated cell's
-    udp_multicast bus apart from any other cell's (the embedded cell's, `uscald sim`'s
-    unless told one): two cells on one group and port take each other's frames."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("0.0.0.0", 0))
-        return int(s.getsockname()[1])
 
 
 class EmulatedCell:
