@@ -28,7 +28,7 @@ import numpy as np
 from uscald.calibration import DeviceEndpoints, close_devices, open_devices
 from uscald.config import load_cell, load_robot
 from uscald.identification.sequential import predict_normal_incidence, provisional_zero
-from uscald.search import EchoSearch, SearchSettings
+from uscald.search import EchoSearch, SearchSettings, tilt_targets
 from uscald.sim.cell import EmulatedCell
 from uscald.sim.echo import echo_geometry
 
@@ -59,9 +59,8 @@ async def one_case(seed: int, face: int, start_deg: float, span: float,
                                          np.array(cell.teach[face].joints_deg), face)
         assert exact is not None
         a = np.random.default_rng([seed, face]).uniform(0, 2 * math.pi)
-        q, _ = search.tilt_targets(exact, z.offsets_deg,
-                                    np.array([[start_deg * math.cos(a),
-                                               start_deg * math.sin(a)]]))
+        q, _ = tilt_targets(robot, block, exact, z.offsets_deg,
+                            np.array([[start_deg * math.cos(a), start_deg * math.sin(a)]]))
         start = replace(search.prediction_at(q[0], z.offsets_deg, exact),
                         water_path_mm=exact.water_path_mm)
         b0 = replace(search.budget)
@@ -75,7 +74,7 @@ async def one_case(seed: int, face: int, start_deg: float, span: float,
         await search.move(start.joints_deg, travel=True)
         n = round(span / step)
         grid = [(i * step, j * step) for i in range(-n, n + 1) for j in range(-n, n + 1)]
-        qs, oks = search.tilt_targets(start, z.offsets_deg, np.array(grid))
+        qs, oks = tilt_targets(robot, block, start, z.offsets_deg, np.array(grid))
         best = (-1.0, start.joints_deg)
         for qi, oki in zip(qs, oks, strict=True):
             if not oki:

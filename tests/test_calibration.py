@@ -10,7 +10,9 @@ the controller's correction is untouched.
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
+import os
 import subprocess
 import sys
 from collections.abc import AsyncIterator, Callable
@@ -37,6 +39,7 @@ from uscald.calibration import (
 from uscald.config import CellConfig, load_cell
 from uscald.geometry import CalibrationBlock
 from uscald.kinematics import RobotModel
+from uscald.service.children import Worker
 from uscald.sim.cell import EmulatedCell
 
 
@@ -112,17 +115,47 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
         assert run.budget.moves == emu.controller.moves
 
 
+class _InTheWorker:
+    """An Offload (uscald.offload) through the daemon's Worker process, counting what
+    it is handed: everything must pickle, there and back."""
+
+    def __init__(self) -> None:
+        self.worker = Worker("uscald-test")
+        self.calls: collections.Counter[str] = collections.Counter()
+
+    async def __call__(self, fn: Any, *args: Any) -> Any:
+        self.calls[getattr(fn, "func", fn).__qualname__] += 1
+        return await self.worker.run(fn, *args)
+
+
+# What a dry run hands to its offload every time (the cone's targets and the standoffs
+# only where the echo is not at the prediction).
+HEAVY = {"check_reach", "teach_order", "predicted", "provisional_zero", "plan_poses",
+         "identify", "identify_weighted", "taylor_step_offsets", "tilt_targets",
+         "verification_plan", "predicted_height_sigma_mm"}
+
+
 async def test_a_dry_run_writes_nothing_and_predicts_the_verification(robot, cell) -> None:  # type: ignore[no-untyped-def]
-    async with emulated(robot, cell, 12) as (emu, devices):
-        run = await run_calibration(robot, cell, devices,
-                                    RunOptions.for_cell(cell, seed=12, dry_run=True))
-        assert run.correction_written is None
-        assert_left_safe(emu)
-        assert run.verification is not None and not run.verification.measured
-        # 2 sigma of the height from the offsets' sigmas alone (their correlations with
-        # the D-H deltas left out: conservative), within the cell's limit
-        assert run.verification.passed
-        assert run.verification.max_abs_height_error_mm < cell.checks.max_verification_height_mm
+    # (its CPU-heavy calls in a process of their own, as in the daemon)
+    offload = _InTheWorker()
+    try:
+        async with emulated(robot, cell, 12) as (emu, devices):
+            run = await run_calibration(robot, cell, devices,
+                                        RunOptions.for_cell(cell, seed=12, dry_run=True),
+                                        offload=offload)
+            assert run.correction_written is None
+            assert_left_safe(emu)
+        assert await offload.worker.run(os.getpid) != os.getpid()
+    finally:
+        offload.worker.close()
+    assert set(offload.calls) >= HEAVY, HEAVY - set(offload.calls)
+    # one prediction per pose measured or skipped
+    assert offload.calls["predicted"] == len(run.peaks) + run.missed
+    assert run.verification is not None and not run.verification.measured
+    # 2 sigma of the height from the offsets' sigmas alone (their correlations with
+    # the D-H deltas left out: conservative), within the cell's limit
+    assert run.verification.passed
+    assert run.verification.max_abs_height_error_mm < cell.checks.max_verification_height_mm
 
 
 def _failing(robot: RobotModel, cell: CellConfig, seed: int, phase: Phase, words: str,

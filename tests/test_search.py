@@ -14,7 +14,13 @@ from uscald.calibration import DeviceEndpoints, close_devices, open_devices
 from uscald.config import CellConfig
 from uscald.identification.sequential import Prior, predict_normal_incidence, provisional_zero
 from uscald.kinematics import RobotModel
-from uscald.search import EchoSearch, SearchSettings, conditional_water_path, hex_rings
+from uscald.search import (
+    EchoSearch,
+    SearchSettings,
+    conditional_water_path,
+    hex_rings,
+    tilt_targets,
+)
 from uscald.sim.cell import EmulatedCell
 from uscald.sim.echo import echo_geometry
 
@@ -126,8 +132,8 @@ async def test_a_side_lobe_start_ends_in_the_main_lobe(robot, cell, seed: int) -
                                         np.array(cell.teach[2].joints_deg), 2)
         assert pred is not None
         a = 2 * math.pi * seed / 4
-        q, ok = search.tilt_targets(pred, exact.offsets_deg,
-                                    np.array([[1.1 * math.cos(a), 1.1 * math.sin(a)]]))
+        q, ok = tilt_targets(robot, search.block, pred, exact.offsets_deg,
+                             np.array([[1.1 * math.cos(a), 1.1 * math.sin(a)]]))
         assert ok[0]
         side = replace(pred, joints_deg=q[0])
         emu.world.arm.encoders_deg = q[0]
@@ -147,9 +153,6 @@ def test_where_the_echo_is_says_how_far_the_face_is(robot, cell) -> None:  # typ
 
     mount, block = cell.transducer.to_mount(), cell.block.to_block()
     z = provisional_zero(robot, mount, block, [], prior=Prior(offset_deg=5 / math.sqrt(3)))
-    search = EchoSearch(robot, mount, block, None, None, None,  # type: ignore[arg-type]
-                        settings=SearchSettings(), water_temperature_c=20.0, gain_db=20.0,
-                        prf_hz=1000.0)
     rng = np.random.default_rng(5)
     for t in cell.teach:
         pred = predict_normal_incidence(robot, mount, block, z, np.array(t.joints_deg), t.face)
@@ -162,7 +165,7 @@ def test_where_the_echo_is_says_how_far_the_face_is(robot, cell) -> None:  # typ
             off = np.radians(rng.uniform(-5.0, 5.0, 6))
 
             def true_beam(w: np.ndarray, pred=pred, off=off):  # type: ignore[no-untyped-def]
-                q, _ = search.tilt_targets(pred, z.offsets_deg, np.array([w]))
+                q, _ = tilt_targets(robot, block, pred, z.offsets_deg, np.array([w]))
                 F = robot.flange(np.radians(q[0]) + off)
                 return F[:3, :3] @ mount.beam, F[:3, 3] + F[:3, :3] @ mount.face_mm
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 from collections.abc import Callable
@@ -65,6 +66,7 @@ from uscald.identification.observations import (
     Observation,
 )
 from uscald.identification.sequential import (
+    Prediction,
     Prior,
     ProvisionalZero,
     predict_normal_incidence,
@@ -72,6 +74,7 @@ from uscald.identification.sequential import (
 )
 from uscald.identification.weighting import identify_weighted
 from uscald.kinematics import Array, JointLimitError, RobotModel
+from uscald.offload import Offload, in_thread
 from uscald.planning import EXTENDED_FINE, SINGULAR_COS_J5, PlanSettings, plan_poses
 from uscald.procedure import COARSE, FINE
 from uscald.search import (
@@ -111,6 +114,9 @@ class CalibrationFailedError(UscaldError):
         super().__init__(f"{phase.value}: {message}")
         self.phase = phase
         self.reason = message
+
+    def __reduce__(self) -> tuple[Any, ...]:  # raised in a worker process (uscald.offload)
+        return (type(self), (self.phase, self.reason))
 
 
 @dataclass(frozen=True)
@@ -276,14 +282,74 @@ class CalibrationRun:
         return [p.observation() for p in self.peaks]
 
 
+# ---------------------------------------------------------- offloaded (uscald.offload:
+# plain functions of plain data, run in the daemon's worker process)
+def check_reach(robot: RobotModel, cell: CellConfig, mount: TransducerMount,
+                block: CalibrationBlock, steering: IdentificationOptions, prior: Prior) -> None:
+    """Before any motion: from each taught pose, the configured face must be where the
+    beam can find it, allowing for the worst zero error (3 sigma of the prediction)."""
+    z = provisional_zero(robot, mount, block, [], steering, prior)
+    m = mount
+    for t in cell.teach:
+        name = block.face_name(t.face)
+        p = predict_normal_incidence(robot, mount, block, z, np.array(t.joints_deg), t.face)
+        if p is None:
+            raise CalibrationFailedError(
+                Phase.PREFLIGHT, f"face {name} is out of reach: the wrist cannot aim the "
+                "beam at it from its taught pose; check the block's position in the cell "
+                "config and the taught poses")
+        k = 3.0 * p.water_path_sigma_mm
+        hit = p.face_point_mm + p.water_path_mm * p.beam
+        off_face = not block.on_face(t.face, hit, margin_mm=-k)
+        if off_face or not (m.water_path_min_mm - k <= p.water_path_mm
+                            <= m.water_path_max_mm + k):
+            where = ("the beam would miss the face" if off_face else
+                     f"the face is {p.water_path_mm:.0f} mm away along the beam")
+            raise CalibrationFailedError(
+                Phase.PREFLIGHT,
+                f"face {name} is out of reach from its taught pose: {where}, beyond what "
+                f"the worst zero error ({cell.checks.max_zero_error_deg:g} deg) and "
+                f"the transducer's range [{m.water_path_min_mm:g}, "
+                f"{m.water_path_max_mm:g}] mm allow; check the block's position in the "
+                "cell config and the taught poses")
+
+
+def teach_order(robot: RobotModel, teach: list[TeachPose], mount: TransducerMount,
+                block: CalibrationBlock, steering: IdentificationOptions,
+                prior: Prior) -> list[TeachPose]:
+    """The taught poses, the one the zero's uncertainty moves least first: its search
+    has the smallest cone, and what it finds narrows the others'."""
+    z = provisional_zero(robot, mount, block, [], steering, prior)
+
+    def spread(t: TeachPose) -> float:
+        p = predict_normal_incidence(robot, mount, block, z, np.array(t.joints_deg), t.face)
+        return math.inf if p is None else p.direction_sigma_deg
+
+    return sorted(teach, key=spread)
+
+
+def predicted(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
+              observations: list[Observation], steering: IdentificationOptions, prior: Prior,
+              q_deg: Array, face: int) -> tuple[ProvisionalZero, Prediction | None]:
+    """The provisional zero from the observations so far, and where it predicts normal
+    incidence on `face` near `q_deg` (None: the wrist cannot aim the beam there): one
+    offloaded call, one round trip to the daemon's worker."""
+    z = provisional_zero(robot, mount, block, observations, steering, prior)
+    return z, predict_normal_incidence(robot, mount, block, z, q_deg, face)
+
+
 Sink = Callable[[MeasuredObservation], None]
 ProgressSink = Callable[[ProgressEvent], None]
 
 
 class _Run:
     def __init__(self, robot: RobotModel, cell: CellConfig, devices: CellDevices,
-                 options: RunOptions, sink: Sink | None, progress: ProgressSink | None) -> None:
+                 options: RunOptions, sink: Sink | None, progress: ProgressSink | None,
+                 offload: Offload) -> None:
         self.robot = robot
+        # every CPU-heavy call (fits, plans, the search's inverse kinematics) goes
+        # through it: off the event loop, in the daemon off its interpreter too
+        self.offload = offload
         self.cell = cell
         self.dev = devices
         self.opt = options
@@ -375,50 +441,22 @@ class _Run:
                     f"{math.degrees(math.asin(SINGULAR_COS_J5)):.1f} deg of the wrist "
                     "singularity (J5 = +-90 deg), where the search cannot tilt the beam: "
                     "teach it again with the wrist bent further")
-        await asyncio.to_thread(self.check_reach)
+        await self.offload(check_reach, self.robot, self.cell, self.mount, self.block,
+                           self.opt.steering, self.prior)
         corr = await ctl.read_correction()
         self.search = EchoSearch(
             self.robot, self.mount, self.block, ctl, pul, dig,
             settings=replace(self.opt.search,
                              expected_echo_pct=self.cell.pulser.expected_echo_pct),
             water_temperature_c=temp, gain_db=self.cell.pulser.gain_db,
-            prf_hz=float(self.cell.pulser.prf_hz), probe=self.cell.transducer.probe.to_spec())
+            prf_hz=float(self.cell.pulser.prf_hz), probe=self.cell.transducer.probe.to_spec(),
+            offload=self.offload)
         await self.search.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
         return temp, corr
 
-    def check_reach(self) -> None:
-        """Before any motion: from each taught pose, the configured face must be where the
-        beam can find it, allowing for the worst zero error (3 sigma of the prediction)."""
-        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.steering,
-                             self.prior)
-        m = self.mount
-        for t in self.cell.teach:
-            name = self.block.face_name(t.face)
-            p = predict_normal_incidence(self.robot, self.mount, self.block, z,
-                                         np.array(t.joints_deg), t.face)
-            if p is None:
-                raise CalibrationFailedError(
-                    Phase.PREFLIGHT, f"face {name} is out of reach: the wrist cannot aim the "
-                    "beam at it from its taught pose; check the block's position in the cell "
-                    "config and the taught poses")
-            k = 3.0 * p.water_path_sigma_mm
-            hit = p.face_point_mm + p.water_path_mm * p.beam
-            off_face = not self.block.on_face(t.face, hit, margin_mm=-k)
-            if off_face or not (m.water_path_min_mm - k <= p.water_path_mm
-                                <= m.water_path_max_mm + k):
-                where = ("the beam would miss the face" if off_face else
-                         f"the face is {p.water_path_mm:.0f} mm away along the beam")
-                raise CalibrationFailedError(
-                    Phase.PREFLIGHT,
-                    f"face {name} is out of reach from its taught pose: {where}, beyond what "
-                    f"the worst zero error ({self.cell.checks.max_zero_error_deg:g} deg) and "
-                    f"the transducer's range [{m.water_path_min_mm:g}, "
-                    f"{m.water_path_max_mm:g}] mm allow; check the block's position in the "
-                    "cell config and the taught poses")
-
-    def zero(self) -> ProvisionalZero:
-        return provisional_zero(self.robot, self.mount, self.block, self.observations(),
-                                self.opt.steering, self.prior)
+    async def zero(self) -> ProvisionalZero:
+        return await self.offload(provisional_zero, self.robot, self.mount, self.block,
+                                  self.observations(), self.opt.steering, self.prior)
 
     async def measure(self, q_deg: Array, face: int, *, required: bool,
                       taught: bool = False) -> EchoPeak | None:
@@ -427,9 +465,9 @@ class _Run:
         assert self.search is not None
         # The fits run off the event loop: the device links (heartbeat, state stream)
         # and a service's requests keep being served meanwhile.
-        z = await asyncio.to_thread(self.zero)
-        pred = await asyncio.to_thread(predict_normal_incidence, self.robot, self.mount,
-                                       self.block, z, q_deg, face)
+        z, pred = await self.offload(predicted, self.robot, self.mount, self.block,
+                                     self.observations(), self.opt.steering, self.prior,
+                                     q_deg, face)
         name = self.block.face_name(face)
         why = None
         if pred is None:
@@ -504,22 +542,11 @@ class _Run:
         if self.notes and self.notes[-1].startswith("beam profile"):
             log.warning("%s", self.notes[-1])
 
-    def teach_order(self) -> list[TeachPose]:
-        """The taught poses, the one the zero's uncertainty moves least first: its search
-        has the smallest cone, and what it finds narrows the others'."""
-        z = provisional_zero(self.robot, self.mount, self.block, [], self.opt.steering,
-                             self.prior)
-
-        def spread(t: TeachPose) -> float:
-            p = predict_normal_incidence(self.robot, self.mount, self.block, z,
-                                         np.array(t.joints_deg), t.face)
-            return math.inf if p is None else p.direction_sigma_deg
-
-        return sorted(self.cell.teach, key=spread)
-
     async def teach(self) -> list[Observation]:
         taught: list[Observation] = []
-        for i, t in enumerate(await asyncio.to_thread(self.teach_order)):
+        for i, t in enumerate(await self.offload(teach_order, self.robot, self.cell.teach,
+                                                 self.mount, self.block, self.opt.steering,
+                                                 self.prior)):
             self.phase = Phase.PREFLIGHT if i == 0 else Phase.TEACH
             self.progress(f"finding the echo of face {self.block.face_name(t.face)} "
                           f"({i + 1} of {len(self.cell.teach)} taught poses)")
@@ -532,9 +559,9 @@ class _Run:
     async def round(self, phase: Phase, settings: PlanSettings, taught: list[Observation],
                     measured: tuple[Observation, ...], prior_deg: Array) -> None:
         self.phase = phase
-        plan = await asyncio.to_thread(
-            plan_poses, self.robot, self.mount, self.block, taught, settings,
-            self.opt.steering, measured=measured, prior_offsets_deg=prior_deg)
+        plan = await self.offload(
+            functools.partial(plan_poses, measured=measured, prior_offsets_deg=prior_deg),
+            self.robot, self.mount, self.block, taught, settings, self.opt.steering)
         for i, pose in enumerate(plan.poses):
             self.progress(f"pose {i + 1} of {len(plan.poses)}")  # the phase is its own field
             await self.measure(pose.joints_deg, pose.face, required=False)
@@ -545,7 +572,7 @@ class _Run:
         try:
             # The sigmas of the angles and the water paths estimated with the offsets:
             # the search's precision and the arm's repeatability, not assumed ones.
-            result, self.weights = await asyncio.to_thread(
+            result, self.weights = await self.offload(
                 identify_weighted, self.robot, self.mount, self.block,
                 self.observations(), self.opt.identification)
             return result
@@ -606,8 +633,8 @@ class _Run:
         # the block as it was estimated (its faces and levelling).
         arm = calibrated_robot(self.robot, result)
         est = estimated_block(self.block, result)
-        plan = await asyncio.to_thread(verification_plan, arm, self.mount, est,
-                                       np.array(self.cell.verification_reference_deg))
+        plan = await self.offload(verification_plan, arm, self.mount, est,
+                                  np.array(self.cell.verification_reference_deg))
         n = len(plan.targets_mm)
         # the joints commanded less their estimated sag under gravity (where the fit
         # estimated compliance): the controller's correction holds the offsets only
@@ -616,7 +643,7 @@ class _Run:
             # Predicted: 2 sigma of the tool point's height above the top face, from the
             # fit's whole covariance, at the readings the poses will have once the
             # correction is written (true = reading + offset).
-            sig = await asyncio.to_thread(
+            sig = await self.offload(
                 predicted_height_sigma_mm, self.robot, self.mount, self.block,
                 self.observations(), self.weights, result,
                 plan.joints_deg - sag - result.offsets_deg, top_face(self.block))
@@ -658,13 +685,16 @@ async def run_calibration(
     *,
     sink: Sink | None = None,
     progress: ProgressSink | None = None,
+    offload: Offload = in_thread,
 ) -> CalibrationRun:
     """A whole calibration through the devices. Raises CalibrationFailedError (with the phase
     and the reason) on any failure, after stopping the arm; re-raises cancellation after
     stopping the arm. No correction is written unless validation passed. Without
-    `options`, those the cell config asks for (RunOptions.for_cell)."""
+    `options`, those the cell config asks for (RunOptions.for_cell). Every CPU-heavy
+    call runs through `offload` (uscald.offload: a worker thread by default, the
+    daemon's worker process in the daemon)."""
     opt = options or RunOptions.for_cell(cell)
-    run = _Run(robot, cell, devices, opt, sink, progress)
+    run = _Run(robot, cell, devices, opt, sink, progress, offload)
     written: Correction | None = None
     sent_before = _sent_again(devices)
     try:
@@ -672,18 +702,17 @@ async def run_calibration(
         run.correction_before = before
         taught = await run.teach()
         await run.round(Phase.COARSE, replace(opt.coarse, seed=opt.seed), taught, (),
-                        (await asyncio.to_thread(run.zero)).offsets_deg)
+                        (await run.zero()).offsets_deg)
         coarse_obs = tuple(p.observation() for p in run.peaks[len(taught):])
         try:
-            coarse = (await asyncio.to_thread(
-                identify, robot, run.mount, run.block, [*taught, *coarse_obs],
-                opt.steering)).offsets_deg
+            coarse = (await offload(identify, robot, run.mount, run.block,
+                                    [*taught, *coarse_obs], opt.steering)).offsets_deg
         except IdentificationError:
-            coarse = (await asyncio.to_thread(run.zero)).offsets_deg
+            coarse = (await run.zero()).offsets_deg
         await run.round(Phase.FINE, replace(opt.fine, seed=opt.seed + 1), taught, coarse_obs,
                         coarse)
         result = await run.solve()
-        first_order = await asyncio.to_thread(
+        first_order = await offload(
             taylor_step_offsets, robot, run.mount, run.block, run.observations(), run.weights)
         checks = run.validate(result, before)
         if not opt.dry_run:

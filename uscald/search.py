@@ -37,7 +37,6 @@ defined from one centre, so nothing drifts from step to step.
 
 from __future__ import annotations
 
-import asyncio
 import itertools
 import logging
 import math
@@ -57,6 +56,7 @@ from uscald.identification.observations import Observation
 from uscald.identification.sequential import Prediction
 from uscald.kinematics import Array, RobotModel, rotvec_to_matrix, unit
 from uscald.motion_time import SETTLE_S, move_duration_s
+from uscald.offload import Offload, in_thread
 from uscald.protocols.digitizer_can import SAMPLE_RATE_HZ, GateConfig, GateStatus
 from uscald.tof import ReferenceEcho, TimeOfFlight, tof_from_ascan
 
@@ -237,10 +237,12 @@ class EchoSearch:
         gain_db: float,
         prf_hz: float,
         probe: ProbeSpec | None = None,
+        offload: Offload = in_thread,
     ) -> None:
         """`settings` are for the reference beam (REFERENCE_BEAM_WIDTH_DEG); with the
         cell's `probe`, each search scales them to its beam at the predicted water path
-        (uscald.beam's estimate: the daemon's own, not the emulator's model)."""
+        (uscald.beam's estimate: the daemon's own, not the emulator's model). The
+        inverse kinematics run through `offload` (uscald.offload)."""
         self.robot = robot
         self.mount = mount
         self.block = block
@@ -254,6 +256,7 @@ class EchoSearch:
         self.temperature_c = water_temperature_c
         self.gain_db = gain_db
         self.prf_hz = prf_hz
+        self.offload = offload
         self.budget = Budget()
         self.reference_amplitude_pct: float | None = None
         self.reference_echo: ReferenceEcho | None = None
@@ -344,22 +347,6 @@ class EchoSearch:
                     len(echo), len(res), np.array([r.time_of_flight_ns for r in echo]))
 
     # ----------------------------------------------------------- geometry
-    def standoff(self, centre: Prediction, zero_deg: Array, back_mm: float) -> Prediction | None:
-        """The predicted pose moved back along the beam by `back_mm` (closer if negative)."""
-        if back_mm == 0:
-            return centre
-        u = centre.beam
-        dq = np.radians(zero_deg)
-        q0 = np.radians(centre.joints_deg) + dq
-        T = self.robot.flange(q0)
-        T[:3, 3] -= back_mm * u
-        q, ok = self.robot.inverse(T, q0)
-        q_enc = np.degrees(q - dq)
-        if not ok or not self.robot.within_limits(q_enc):
-            return None
-        return replace(centre, joints_deg=q_enc, water_path_mm=centre.water_path_mm + back_mm,
-                       face_point_mm=centre.face_point_mm - back_mm * u)
-
     def standoffs(self, centre: Prediction) -> list[float]:
         """Standoffs (mm, along the beam) whose water-path windows cover where the face
         may be: +-2.2 sigma of the prediction, the farthest first, so that the transducer
@@ -382,42 +369,11 @@ class EchoSearch:
         """`tilt_targets` off the event loop: an unreachable target costs the inverse
         kinematics its whole iteration budget (tens of ms), which would stall the device
         links and a service's requests."""
-        return await asyncio.to_thread(self.tilt_targets, centre, zero_deg, tilts_deg)
+        return await self.offload(tilt_targets, self.robot, self.block, centre, zero_deg,
+                                  tilts_deg, None)
 
     async def _reachable(self, centre: Prediction, zero_deg: Array, tilt: Tilt) -> bool:
         return bool((await self._targets(centre, zero_deg, np.array([tilt])))[1][0])
-
-    def tilt_targets(self, centre: Prediction, zero_deg: Array, tilts_deg: Array,
-                     back_mm: Array | None = None) -> tuple[Array, np.ndarray]:
-        """Encoder targets that turn the tool by tilts (k, 2) deg about the face centre,
-        about two axes normal to the predicted beam, the tool first moved back along the
-        beam by `back_mm` (k,) where given; and which of them are reachable."""
-        u = centre.beam
-        e1, e2 = tilt_axes(self.block, u)
-        dq = np.radians(zero_deg)
-        q0 = np.radians(centre.joints_deg) + dq
-        F0 = self.robot.flange(q0)
-        tilts = np.radians(np.atleast_2d(tilts_deg))
-        back = np.zeros(len(tilts)) if back_mm is None else np.asarray(back_mm, dtype=float)
-        p = centre.face_point_mm[None, :] - back[:, None] * u  # the face centre, moved back
-        k = len(tilts)
-        R = rotvec_to_matrix(tilts[:, :1] * e1 + tilts[:, 1:] * e2)
-        # The tilted targets, and the untilted ones at the same standoffs to judge the
-        # wrist's turn against: one batch of inverse kinematics.
-        T = np.repeat(F0[None], 2 * k, axis=0)
-        T[:k, :3, :3] = R @ F0[:3, :3]
-        T[:k, :3, 3] = p + np.einsum("kij,kj->ki", R, F0[:3, 3] - back[:, None] * u - p)
-        T[k:, :3, 3] = F0[:3, 3] - back[:, None] * u
-        q, ok = self.robot.inverse(T, np.repeat(q0[None], 2 * k, axis=0))
-        q_all = np.degrees(q - dq)
-        q_enc, q_ref = q_all[:k], q_all[k:]
-        # Near the wrist singularity a small tilt takes large, opposite turns of J4 and J6,
-        # which the real arm (its zero not yet known) would not follow as the model does:
-        # such a target is refused, as one outside the limits is.
-        turn = np.max(np.abs(q_enc - q_ref), axis=1)
-        sane = turn <= MAX_TURN_PER_TILT * np.degrees(np.linalg.norm(tilts, axis=1)) + 1.0
-        ok = ok[:k] & ok[k:] & self.robot.within_limits(q_enc) & sane
-        return q_enc, ok
 
     # ----------------------------------------------------------- the search
     def prediction_at(self, q_deg: Array, zero_deg: Array, like: Prediction) -> Prediction:
@@ -611,7 +567,7 @@ class EchoSearch:
         await self.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
         backs: list[float] = []
         for back in self.standoffs(centre):
-            at_pose = await asyncio.to_thread(self.standoff, centre, zero_deg, back)
+            at_pose = await self.offload(standoff, self.robot, centre, zero_deg, back)
             if at_pose is None:
                 tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
                 continue
@@ -630,7 +586,8 @@ class EchoSearch:
                                                          2 * cone_deg / 3, cone_deg]
         # Hundreds of inverse kinematics: off the event loop, which keeps the device links
         # (heartbeat, state stream) and a service's requests going meanwhile.
-        targets = await asyncio.to_thread(self._cone_targets, centre, zero_deg, P, backs)
+        targets = await self.offload(cone_targets, self.robot, self.mount, self.block, centre,
+                                     zero_deg, P, backs)
         await self._set_gain(min(self.gain_db + s.acquire_gain_boost_db, 60.0))
         try:
             for lo, hi in itertools.pairwise(edges):
@@ -640,40 +597,13 @@ class EchoSearch:
                     if hit is None:
                         continue
                     j, L = hit
-                    pose = await asyncio.to_thread(self.standoff, centre, zero_deg, float(bk[j]))
+                    pose = await self.offload(standoff, self.robot, centre, zero_deg,
+                                              float(bk[j]))
                     if pose is not None:
                         return pose, pts[idx[j]], L
             return None
         finally:
             await self._set_gain(self.gain_db)
-
-    def _cone_targets(self, centre: Prediction, zero_deg: Array, P: Array, backs: list[float]
-                      ) -> list[tuple[np.ndarray, Array, Array, np.ndarray]]:
-        """Per pass over the cone: its points, standoffs, joint targets and reachability."""
-        return [(idx, bk, *self.tilt_targets(centre, zero_deg, P[idx], bk))
-                for idx, bk in self._passes(centre, P, backs)]
-
-    def _passes(self, centre: Prediction, P: Array,
-                backs: list[float]) -> list[tuple[np.ndarray, Array]]:
-        """Which cone points (indices) to look at from which standoff (mm back along the
-        beam, per point): without a joint covariance, every point from every standoff
-        window; with one, each point from the farthest standoff whose window reaches
-        the nearest face the conditional water path allows (2.2 sigma), and from the
-        next window too where one does not cover it. Never nearer nor farther than the
-        marginal standoffs go."""
-        everyone = np.arange(len(P))
-        cond = conditional_water_path(self.block, centre, P) if len(backs) > 1 else None
-        if cond is None:
-            return [(everyone, np.full(len(P), b)) for b in backs]
-        mean, sig = cond
-        m = self.mount
-        w_lo, w_hi = m.water_path_min_mm + 5.0, m.water_path_max_mm - 5.0
-        width = w_hi - w_lo
-        k = 2.2 * sig
-        first = w_lo - (mean - k)
-        windows = 1 + math.ceil(max(0.0, 2 * k - width) / (width - 10.0))
-        return [(everyone, np.clip(first - j * (width - 10.0), min(backs), max(backs)))
-                for j in range(windows)]
 
     async def _acquire(self, q: Array, points: np.ndarray) -> tuple[int, float] | None:
         """Step and shoot over the targets `q[points]` (at the raised gain); the first
@@ -759,6 +689,91 @@ class EchoSearch:
         if self.reference_echo is None:
             self.reference_echo = ReferenceEcho.from_ascan(samples, t0_ns * 1e-9, dt)
         return tof_from_ascan(samples, t0_ns * 1e-9, dt, self.reference_echo)
+
+
+# ----------------------------------------------------------- geometry (offloaded: plain
+# functions of plain data, uscald.offload)
+def standoff(robot: RobotModel, centre: Prediction, zero_deg: Array,
+             back_mm: float) -> Prediction | None:
+    """The predicted pose moved back along the beam by `back_mm` (closer if negative)."""
+    if back_mm == 0:
+        return centre
+    u = centre.beam
+    dq = np.radians(zero_deg)
+    q0 = np.radians(centre.joints_deg) + dq
+    T = robot.flange(q0)
+    T[:3, 3] -= back_mm * u
+    q, ok = robot.inverse(T, q0)
+    q_enc = np.degrees(q - dq)
+    if not ok or not robot.within_limits(q_enc):
+        return None
+    return replace(centre, joints_deg=q_enc, water_path_mm=centre.water_path_mm + back_mm,
+                   face_point_mm=centre.face_point_mm - back_mm * u)
+
+
+def tilt_targets(robot: RobotModel, block: CalibrationBlock, centre: Prediction,
+                 zero_deg: Array, tilts_deg: Array,
+                 back_mm: Array | None = None) -> tuple[Array, np.ndarray]:
+    """Encoder targets that turn the tool by tilts (k, 2) deg about the face centre,
+    about two axes normal to the predicted beam, the tool first moved back along the
+    beam by `back_mm` (k,) where given; and which of them are reachable."""
+    u = centre.beam
+    e1, e2 = tilt_axes(block, u)
+    dq = np.radians(zero_deg)
+    q0 = np.radians(centre.joints_deg) + dq
+    F0 = robot.flange(q0)
+    tilts = np.radians(np.atleast_2d(tilts_deg))
+    back = np.zeros(len(tilts)) if back_mm is None else np.asarray(back_mm, dtype=float)
+    p = centre.face_point_mm[None, :] - back[:, None] * u  # the face centre, moved back
+    k = len(tilts)
+    R = rotvec_to_matrix(tilts[:, :1] * e1 + tilts[:, 1:] * e2)
+    # The tilted targets, and the untilted ones at the same standoffs to judge the
+    # wrist's turn against: one batch of inverse kinematics.
+    T = np.repeat(F0[None], 2 * k, axis=0)
+    T[:k, :3, :3] = R @ F0[:3, :3]
+    T[:k, :3, 3] = p + np.einsum("kij,kj->ki", R, F0[:3, 3] - back[:, None] * u - p)
+    T[k:, :3, 3] = F0[:3, 3] - back[:, None] * u
+    q, ok = robot.inverse(T, np.repeat(q0[None], 2 * k, axis=0))
+    q_all = np.degrees(q - dq)
+    q_enc, q_ref = q_all[:k], q_all[k:]
+    # Near the wrist singularity a small tilt takes large, opposite turns of J4 and J6,
+    # which the real arm (its zero not yet known) would not follow as the model does:
+    # such a target is refused, as one outside the limits is.
+    turn = np.max(np.abs(q_enc - q_ref), axis=1)
+    sane = turn <= MAX_TURN_PER_TILT * np.degrees(np.linalg.norm(tilts, axis=1)) + 1.0
+    ok = ok[:k] & ok[k:] & robot.within_limits(q_enc) & sane
+    return q_enc, ok
+
+
+def cone_targets(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
+                 centre: Prediction, zero_deg: Array, P: Array, backs: list[float]
+                 ) -> list[tuple[np.ndarray, Array, Array, np.ndarray]]:
+    """Per pass over the cone: its points, standoffs, joint targets and reachability."""
+    return [(idx, bk, *tilt_targets(robot, block, centre, zero_deg, P[idx], bk))
+            for idx, bk in _passes(mount, block, centre, P, backs)]
+
+
+def _passes(mount: TransducerMount, block: CalibrationBlock, centre: Prediction, P: Array,
+            backs: list[float]) -> list[tuple[np.ndarray, Array]]:
+    """Which cone points (indices) to look at from which standoff (mm back along the
+    beam, per point): without a joint covariance, every point from every standoff
+    window; with one, each point from the farthest standoff whose window reaches
+    the nearest face the conditional water path allows (2.2 sigma), and from the
+    next window too where one does not cover it. Never nearer nor farther than the
+    marginal standoffs go."""
+    everyone = np.arange(len(P))
+    cond = conditional_water_path(block, centre, P) if len(backs) > 1 else None
+    if cond is None:
+        return [(everyone, np.full(len(P), b)) for b in backs]
+    mean, sig = cond
+    m = mount
+    w_lo, w_hi = m.water_path_min_mm + 5.0, m.water_path_max_mm - 5.0
+    width = w_hi - w_lo
+    k = 2.2 * sig
+    first = w_lo - (mean - k)
+    windows = 1 + math.ceil(max(0.0, 2 * k - width) / (width - 10.0))
+    return [(everyone, np.clip(first - j * (width - 10.0), min(backs), max(backs)))
+            for j in range(windows)]
 
 
 def tilt_axes(block: CalibrationBlock, u: Array) -> tuple[Array, Array]:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -131,6 +133,9 @@ class UnobservableError(IdentificationError):
         super().__init__(message)
         self.parameters = parameters
 
+    def __reduce__(self) -> tuple[Any, ...]:  # raised in the daemon's worker process
+        return (type(self), (str(self), self.parameters))
+
 
 class GrossError(IdentificationError):
     """The observations do not fit the model: the chi-square test of the variance factor
@@ -149,3 +154,8 @@ class GrossError(IdentificationError):
         self.variance_factor = variance_factor
         self.limit = limit
         self.fits_face = fits_face
+
+    def __reduce__(self) -> tuple[Any, ...]:  # raised in the daemon's worker process
+        return (functools.partial(type(self), observation=self.observation, kind=self.kind,
+                                  variance_factor=self.variance_factor, limit=self.limit,
+                                  fits_face=self.fits_face), (str(self),))

@@ -7,13 +7,9 @@ import functools
 import json
 import logging
 import math
-import multiprocessing
-import os
 import secrets
 import time
-from collections.abc import AsyncIterator, Callable
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
@@ -33,7 +29,7 @@ from uscald.calibration import (
 )
 from uscald.config import load_cell, load_robot
 from uscald.errors import UscaldError
-from uscald.service.children import die_with_parent
+from uscald.service.children import Worker
 from uscald.service.guard import MAX_BODY_BYTES, Guard, allowed_methods
 from uscald.service.metrics import MeasureRequests, Metrics
 from uscald.service.models import (
@@ -93,37 +89,6 @@ def _sse(event: str, data: Any) -> str:
     return f"event: {event}\ndata: {json.dumps(data)}\n\n"
 
 
-class _Renderer:
-    """The figures (report, history plot) in a worker process of their own, one at a
-    time. Not a thread: matplotlib holds the interpreter's lock for long stretches, and
-    in a thread of the daemon a render delayed its other requests by hundreds of ms
-    (benchmarks/report_render.py). The worker starts at the first render (spawned: the
-    daemon has threads, so no fork) and lives as long as the app."""
-
-    def __init__(self) -> None:
-        self._pool: ProcessPoolExecutor | None = None
-        self._one = asyncio.Semaphore(1)
-
-    async def run(self, fn: Callable[..., str], *args: Any) -> str:
-        async with self._one:
-            if self._pool is None:
-                # niced: on the cell PC's two cores the device links and the solver
-                # come before a picture; and killed with the daemon (even by kill -9)
-                self._pool = ProcessPoolExecutor(
-                    max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=die_with_parent, initargs=(os.getpid(), 10))
-            try:
-                return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
-            except BrokenProcessPool:
-                self._pool = None  # the worker died (killed, out of memory): a new one next
-                raise
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
-
-
 # ---------------------------------------------------------------- the factory
 async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[DeviceEndpoints, Any]:
     """The device endpoints; in the embedded mode, the emulated cell started here first
@@ -133,15 +98,14 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
     if d.mode == "embedded":
         import numpy as np
 
-        from uscald.service.embedded import EmbeddedCell
-        from uscald.sim.cell import EmulatedCell
+        from uscald.service.embedded import EmbeddedCell, emulated_cell
 
         cell, robot = app.state.cell, app.state.robot
         e = d.emulated
         # in a child process of its own (uscald.service.embedded): the emulators' physics
         # off the daemon's loop and its interpreter lock; the bus is the host's choice
         emu = EmbeddedCell(functools.partial(
-            EmulatedCell, robot, cell, e.seed, noise=e.noise, model=e.model_errors,
+            emulated_cell, robot, cell, e.seed, noise=e.noise, model=e.model_errors,
             physics=e.physics,
             offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
             # as the VAL3 application keeps its data on the controller's
@@ -184,13 +148,14 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             if emu is not None:
                 await emu.close()
             renderer.close()
+            compute.close()
             await store.close()
             log.info("stopped")
 
         try:
             ends, emu = await _start_devices(settings, app)
             devices = await open_devices(robot, ends)
-            runner = Runner(settings, robot, cell, devices, store)
+            runner = Runner(settings, robot, cell, devices, store, offload=compute.run)
             if not await runner.check_links():
                 raise ServiceError(f"the devices do not answer: {runner.links_problem}")
             c = await runner.read_correction()
@@ -249,9 +214,15 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     metrics = Metrics(lambda: app.state.runner)
     app.state.metrics = metrics
     app.add_middleware(MeasureRequests, metrics=metrics)
-    # one figure rendered at a time: a burst of report requests queues, it does not
-    # take both cores from the device links and the solver
-    renderer = _Renderer()
+    # The figures (report, history plot) in a worker process of their own, one at a
+    # time. Not a thread: matplotlib holds the interpreter's lock for long stretches, and
+    # in a thread of the daemon a render delayed its other requests by hundreds of ms
+    # (benchmarks/report_render.py); a burst of report requests queues, it does not take
+    # both cores from the device links and the solver. Niced below the procedure's
+    # worker: the device links, then the solver, then a picture.
+    renderer = Worker("uscald-render", niceness=10)
+    # the procedure's fits, plans and inverse kinematics (uscald.offload)
+    compute = Worker("uscald-compute", niceness=5)
     history_cache: dict[str, Any] = {"key": None, "svg": ""}
 
     # async (as runner_of): FastAPI runs a plain-def dependency in a worker thread, a

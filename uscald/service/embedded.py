@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
-from uscald.service.children import die_with_parent
+from uscald.service.children import die_with_parent, name_process
 from uscald.sim import Endpoints, free_udp_port
 
 if TYPE_CHECKING:
@@ -271,6 +271,7 @@ def _child_main(build: Callable[[], EmulatedCell],
     # a backstop to the pipe (a cell hung in its start); not the kernel's death signal:
     # started from a worker thread of the daemon, whose end would fire it
     die_with_parent(parent_pid, deathsig=False)
+    name_process("uscald-cell")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon stops it, through the pipe
     from uscald.service.logs import setup_logging
 

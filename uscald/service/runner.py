@@ -39,6 +39,7 @@ from uscald.devices.controller import Correction, zero_adjustment_lines
 from uscald.errors import DeviceError, RobotRejectedError
 from uscald.identification.observations import JOINT_NAMES
 from uscald.kinematics import RobotModel
+from uscald.offload import Offload, in_thread
 from uscald.protocols.digitizer_can import GateConfig
 from uscald.protocols.simple_message import checksum
 from uscald.service.settings import ServiceSettings
@@ -241,8 +242,11 @@ def _proposed(robot: RobotModel, before: Correction, new_deg: Any) -> Correction
 
 class Runner:
     def __init__(self, settings: ServiceSettings, robot: RobotModel, cell: CellConfig,
-                 devices: CellDevices, store: Store) -> None:
+                 devices: CellDevices, store: Store, offload: Offload = in_thread) -> None:
         self.settings = settings
+        # the run's CPU-heavy calls and its summary (uscald.offload): in the daemon, its
+        # worker process
+        self.offload = offload
         self.robot = robot
         self.cell = cell
         self.devices = devices
@@ -352,7 +356,7 @@ class Runner:
             try:
                 result = await run_calibration(
                     self.robot, self.cell, self.devices, self.run_options(True),
-                    sink=self._sink(run), progress=self._progress(run))
+                    sink=self._sink(run), progress=self._progress(run), offload=self.offload)
             except asyncio.CancelledError:
                 run.state = RunState.CANCELLED
                 fields["failure"] = f"cancelled by {run.cancelled_by or 'the daemon'}"
@@ -366,7 +370,7 @@ class Runner:
                 fields["failure"] = f"internal error: {type(exc).__name__}: {exc}"
                 log.exception("calibration failed with an internal error")
             else:
-                summary = await asyncio.to_thread(summarize, result, self.robot, self.cell)
+                summary = await self.offload(summarize, result, self.robot, self.cell)
                 fields["result"] = summary
                 ver = result.verification
                 if ver is not None and not ver.passed:
