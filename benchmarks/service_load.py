@@ -1,6 +1,6 @@
 """The daemon under status polling during a calibration (issue 9's requirement: 200
 status requests/s for 60 s during a calibration, p99 latency < 20 ms, the event loop
-never blocked > 20 ms, idle RSS < 150 MB).
+never blocked > 20 ms; issue 17's: idle RSS < 120 MB).
 
 `uscald serve --config config/emulated.toml` (the emulated cell started by the daemon,
 in a child process of its own; `--external`: in a `uscald sim` process) is started as
@@ -16,7 +16,9 @@ history). Printed: p50/p99/max latency, the achieved rate, how much of the load 
 during a run, the event loop's stalls in the load's window (the daemon's own
 measurement: a 10 ms sleep's overshoot, split into computing on the loop, waiting for
 a CPU, and off the CPU), the same probe's figures in a bare asyncio process beside the
-load (the machine's share), the CPU used, and the idle RSS (the daemon's; its children's).
+load (the machine's share), the CPU used (the daemon, its worker process, the emulated
+cell), and the RSS (the daemon's idle and after the load; its children's, each by its
+process name: the emulated cell, the procedure's worker, the report's renderer).
 
 Usage: python benchmarks/service_load.py [--seconds 60] [--rate 200] [--external]
        [--idle] [--asyncio-debug]
@@ -63,19 +65,27 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+# The daemon's children by their process names (uscald.service.children.name_process).
+KINDS = {"uscald-cell": "the emulated cell", "uscald-compute": "the procedure's worker",
+         "uscald-render": "the report's renderer"}
+
+
+def kind_of(pid: int) -> str:
+    comm = Path(f"/proc/{pid}/comm").read_text().strip()
+    if comm in KINDS:
+        return KINDS[comm]
+    cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+    return "the resource tracker" if b"resource_tracker" in cmd else "another child"
+
+
 def children_rss_mb(pid: int) -> dict[str, float]:
-    """The RSS of the daemon's child processes, by what they are (the embedded mode's
-    emulated cell; multiprocessing's resource tracker)."""
+    """The RSS of the daemon's child processes, by what they are."""
     out: dict[str, float] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
+    for child in children_of(pid):
         try:
-            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != pid:
-                continue
-            cmd = (stat.parent / "cmdline").read_bytes()
-            name = ("the emulated cell" if b"spawn_main" in cmd else
-                    "the resource tracker" if b"resource_tracker" in cmd else "another child")
-            out[name] = out.get(name, 0.0) + rss_mb(int(stat.parent.name))
-        except (OSError, RuntimeError, ValueError, IndexError):
+            name = kind_of(child)
+            out[name] = out.get(name, 0.0) + rss_mb(child)
+        except (OSError, RuntimeError):
             continue
     return out
 
@@ -313,8 +323,13 @@ def main() -> None:
         control = mp.get_context("spawn").Process(target=control_process,
                                                   args=(args.seconds, cq))
         control.start()
-        cell_pids = [] if args.external else children_of(daemon.pid)
-        cpu0 = {p: cpu_s(p) for p in [daemon.pid, *cell_pids, *([sim.pid] if sim else [])]}
+        # the emulated cell's process(es) and the daemon's worker (its first run has
+        # started it by now)
+        kids = {p: kind_of(p) for p in children_of(daemon.pid)}
+        cell_pids = [p for p, k in kids.items() if k == KINDS["uscald-cell"]]
+        worker_pids = [p for p, k in kids.items() if k == KINDS["uscald-compute"]]
+        cpu0 = {p: cpu_s(p) for p in [daemon.pid, *cell_pids, *worker_pids,
+                                      *([sim.pid] if sim else [])]}
         t_cpu0, steal0 = time.monotonic(), steal_s()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
@@ -328,6 +343,7 @@ def main() -> None:
          control_seconds) = cq.get(timeout=60.0)
         control.join()
         busy_rss = rss_mb(daemon.pid)
+        busy_children = children_rss_mb(daemon.pid)
         runs.stop.set()
         if not args.idle:
             runs.join(120.0)
@@ -392,13 +408,19 @@ def main() -> None:
           f"20 ms, longest {lag['max_ms']:.1f} ms ({lag['max_on_cpu_ms']:.1f} ms computing)")
     span_s = t_lag_mono - t_cpu0
     emu_cpu = sum(cpu_used[p] for p in cell_pids) + (0.0 if sim is None else cpu_used[sim.pid])
+    work_cpu = sum(cpu_used[p] for p in worker_pids)
     print(f"CPU over the load ({span_s:.0f} s): the daemon {cpu_used[daemon.pid]:.1f} s "
-          f"({100 * cpu_used[daemon.pid] / span_s:.0f} % of one core), the emulated cell's "
+          f"({100 * cpu_used[daemon.pid] / span_s:.0f} % of one core), its worker process "
+          f"{work_cpu:.1f} s ({100 * work_cpu / span_s:.0f} %), the emulated cell's "
           f"process(es) {emu_cpu:.1f} s ({100 * emu_cpu / span_s:.0f} %); the machine's "
           f"steal time (its CPUs taken by the VM's host) {stolen_s:.2f} s")
-    print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 150 MB) -> "
-          f"{'PASS' if idle_rss < 150.0 else 'FAIL'}; after the load {busy_rss:.1f} MB"
-          + "".join(f"; {k} (its child) {v:.1f} MB idle" for k, v in idle_children.items()))
+    print(f"daemon RSS: idle {idle_rss:.1f} MB (requirement < 120 MB) -> "
+          f"{'PASS' if idle_rss < 120.0 else 'FAIL'}; after the load {busy_rss:.1f} MB")
+    print("  its children (each its own RSS): idle "
+          + (", ".join(f"{k} {v:.1f} MB" for k, v in sorted(idle_children.items())) or "none")
+          + "; after the load "
+          + (", ".join(f"{k} {v:.1f} MB" for k, v in sorted(busy_children.items()))
+             or "none"))
     if args.asyncio_debug:
         text = log_path.read_text()
         served = text[text.find("listening on"):]
