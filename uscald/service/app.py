@@ -85,6 +85,12 @@ class CancelRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def _said_if_failed(task: asyncio.Task[Any]) -> None:
+    """A background task's failure in the log (nobody awaits it)."""
+    if not task.cancelled() and task.exception() is not None:
+        log.warning("%s failed: %s", task.get_name(), task.exception())
+
+
 def _sse(event: str, data: Any) -> str:
     return f"event: {event}\ndata: {json.dumps(data)}\n\n"
 
@@ -168,9 +174,15 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             log.error("cannot start: %s", exc)
             await close()
             raise
+        # The history drawn now, in the background: the renderer's process started and
+        # matplotlib imported (seconds) before the status page first asks for the plot
+        drawing = asyncio.create_task(history_svg(runner), name="history-at-start")
+        drawing.add_done_callback(_said_if_failed)
+        history_cache["drawing"] = drawing
         try:
             yield
         finally:
+            drawing.cancel()
             await close()
 
     app = FastAPI(title="uscald", version=__version__, lifespan=lifespan, docs_url=None,
@@ -223,7 +235,22 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     renderer = Worker("uscald-render", niceness=10)
     # the procedure's fits, plans and inverse kinematics (uscald.offload)
     compute = Worker("uscald-compute", niceness=5)
-    history_cache: dict[str, Any] = {"key": None, "svg": ""}
+    history_cache: dict[str, Any] = {"key": None, "svg": "", "drawing": None}
+
+    async def history_svg(runner: Runner) -> str:
+        """The offsets-history plot, drawn again only when a run ended or a version was
+        seen since it was last drawn (the one drawn at the start first waited for)."""
+        drawing = history_cache["drawing"]
+        if drawing not in (None, asyncio.current_task()) and not drawing.done():
+            with contextlib.suppress(Exception):
+                await asyncio.shield(drawing)
+        rows = await runner.store.list_runs(200)
+        seen = await runner.store.corrections()
+        key = json.dumps([[r["id"], r["state"]] for r in rows] + [s["version"] for s in seen])
+        if history_cache["key"] != key:
+            history_cache["svg"] = await renderer.run(offsets_history_svg, rows, seen)
+            history_cache["key"] = key
+        return str(history_cache["svg"])
 
     # async (as runner_of): FastAPI runs a plain-def dependency in a worker thread, a
     # thread hop per request that stalls the loop when the machine is busy
@@ -442,14 +469,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                               "description": "each succeeded run's offsets over time, and "
                               "the controller's correction by version"}})
     async def offsets_history(who: Who, runner: R) -> Response:
-        rows = await runner.store.list_runs(200)
-        seen = await runner.store.corrections()
-        # drawn again only when a run ended or a version was seen since
-        key = json.dumps([[r["id"], r["state"]] for r in rows] + [s["version"] for s in seen])
-        if history_cache["key"] != key:
-            history_cache["svg"] = await renderer.run(offsets_history_svg, rows, seen)
-            history_cache["key"] = key
-        return Response(history_cache["svg"], media_type="image/svg+xml",
+        return Response(await history_svg(runner), media_type="image/svg+xml",
                         headers={"Cache-Control": "no-store"})
 
     app.include_router(api)

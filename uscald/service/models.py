@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 
 class _In(BaseModel):
@@ -14,6 +14,12 @@ class _In(BaseModel):
 
 
 class CalibrationRequest(_In):
+    # the one combination refused, in the schema too: a client (or a fuzzer) reads it
+    # there instead of meeting it as a 422 of a request the schema allowed
+    model_config = ConfigDict(json_schema_extra={
+        "not": {"required": ["dry_run", "apply"],
+                "properties": {"dry_run": {"const": True}, "apply": {"const": "auto"}}}})
+
     apply: Literal["manual", "auto"] = Field(
         "manual", description="manual: written only on POST .../apply; auto: written at "
         "once if the offsets are within the configured bounds")
@@ -26,8 +32,14 @@ class ApplyRequest(_In):
     why: str | None = Field(None, max_length=500)
 
 
+def _integral(v: Any) -> Any:
+    """A JSON number with no fraction (3.0) as the integer it is: JSON Schema's integer
+    admits it; a string or a bool stays refused (strict)."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
 class RollbackRequest(_In):
-    version: Annotated[int, Field(ge=0)]
+    version: Annotated[int, BeforeValidator(_integral), Field(ge=0)]
     why: str | None = Field(None, max_length=500)
 
 
