@@ -323,20 +323,21 @@ def main() -> None:
         control = mp.get_context("spawn").Process(target=control_process,
                                                   args=(args.seconds, cq))
         control.start()
-        # the emulated cell's process(es) and the daemon's worker (its first run has
-        # started it by now)
+        # the emulated cell's process(es) and the daemon's worker (started at the first
+        # run's first fit: maybe only after this, then all its CPU counts)
         kids = {p: kind_of(p) for p in children_of(daemon.pid)}
         cell_pids = [p for p, k in kids.items() if k == KINDS["uscald-cell"]]
-        worker_pids = [p for p, k in kids.items() if k == KINDS["uscald-compute"]]
-        cpu0 = {p: cpu_s(p) for p in [daemon.pid, *cell_pids, *worker_pids,
-                                      *([sim.pid] if sim else [])]}
+        cpu0 = {p: cpu_s(p) for p in [daemon.pid, *kids, *([sim.pid] if sim else [])]}
         t_cpu0, steal0 = time.monotonic(), steal_s()
         loader.start()
         results = q.get(timeout=args.seconds + 120.0)
         # at once: the daemon's per-second figures reach back 120 s
         lag = httpx.get(base + API + "/health").json()["loop_lag"]
         t_lag_mono = time.monotonic()
-        cpu_used = {pid: cpu_s(pid) - c for pid, c in cpu0.items()}
+        worker_pids = [p for p in children_of(daemon.pid)
+                       if kind_of(p) == KINDS["uscald-compute"]]
+        cpu_used = {pid: cpu_s(pid) - cpu0.get(pid, 0.0)
+                    for pid in {*cpu0, *worker_pids}}
         stolen_s = steal_s() - steal0
         loader.join()
         (control_max_ms, control_cpu_ms, control_wait_ms, control_gil_ms, control_over,
