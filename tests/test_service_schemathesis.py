@@ -132,3 +132,26 @@ def test_the_schema_documents_the_error_bodies(daemon: Daemon) -> None:
         ref = op["responses"][status]["content"]["application/json"]["schema"]["$ref"]
         assert ref.endswith("/ErrorOut"), (status, ref)
     assert "HTTPValidationError" not in str(spec["paths"])
+
+
+def test_what_the_schema_allows_is_accepted_and_what_it_refuses_too() -> None:
+    """schemathesis' ST202 (a schema-valid request rejected): the one refused combination
+    of a trigger is in its schema, and a version 3.0 is the integer JSON Schema says."""
+    import jsonschema
+    from pydantic import ValidationError
+
+    from uscald.service.models import CalibrationRequest, RollbackRequest
+
+    trigger = CalibrationRequest.model_json_schema()
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({"dry_run": True, "apply": "auto"}, trigger)
+    for ok in ({}, {"dry_run": True}, {"apply": "auto"}, {"dry_run": False, "apply": "auto"}):
+        jsonschema.validate(ok, trigger)
+        CalibrationRequest.model_validate(ok)
+    rollback = RollbackRequest.model_json_schema()
+    assert rollback["properties"]["version"]["minimum"] == 0
+    jsonschema.validate({"version": 3.0}, rollback)
+    assert RollbackRequest.model_validate({"version": 3.0}).version == 3
+    for bad in ({"version": -1}, {"version": 2.5}, {"version": "3"}, {"version": True}):
+        with pytest.raises(ValidationError):
+            RollbackRequest.model_validate(bad)

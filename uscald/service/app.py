@@ -238,15 +238,17 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     history_cache: dict[str, Any] = {"key": None, "svg": "", "drawing": None}
 
     async def history_svg(runner: Runner) -> str:
-        """The offsets-history plot, drawn again only when a run ended or a version was
-        seen since it was last drawn (the one drawn at the start first waited for)."""
+        """The offsets-history plot, drawn again only when a run succeeded or a version
+        was seen since it was last drawn (what it draws: a run that failed or was
+        cancelled changes nothing in it); the one drawn at the start first waited for."""
         drawing = history_cache["drawing"]
         if drawing not in (None, asyncio.current_task()) and not drawing.done():
             with contextlib.suppress(Exception):
                 await asyncio.shield(drawing)
         rows = await runner.store.list_runs(200)
         seen = await runner.store.corrections()
-        key = json.dumps([[r["id"], r["state"]] for r in rows] + [s["version"] for s in seen])
+        key = json.dumps([r["id"] for r in rows if r["state"] == "succeeded"]
+                         + [s["version"] for s in seen])
         if history_cache["key"] != key:
             history_cache["svg"] = await renderer.run(offsets_history_svg, rows, seen)
             history_cache["key"] = key

@@ -39,7 +39,8 @@ def _integral(v: Any) -> Any:
 
 
 class RollbackRequest(_In):
-    version: Annotated[int, BeforeValidator(_integral), Field(ge=0)]
+    # (the constraint first: after the validator it would not reach the schema)
+    version: Annotated[int, Field(ge=0), BeforeValidator(_integral)]
     why: str | None = Field(None, max_length=500)
 
 
