@@ -193,13 +193,16 @@ def test_the_cell_ends_when_the_daemon_is_killed(tmp_path: Path) -> None:
     children: list[int] = []
     try:
         d.wait_ready()
-        # the cell, and multiprocessing's resource tracker: both must end
+        # the cell, the report's renderer (started with the daemon) and multiprocessing's
+        # resource tracker: all must end
         children = children_of(d.p.pid)
-        cmdlines = [Path(f"/proc/{c}/cmdline").read_bytes() for c in children]
-        assert sum(b"spawn_main" in c for c in cmdlines) == 1, cmdlines
+        names = [Path(f"/proc/{c}/comm").read_text().strip() for c in children]
+        assert names.count("uscald-cell") == 1, names
         d.p.kill()
         d.p.wait(10)
-        deadline = time.monotonic() + 15.0
+        # (the renderer, killed while it imports, ends once its imports are done: on this
+        # shared machine, tens of seconds)
+        deadline = time.monotonic() + 60.0
         while any(map(running, children)) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not any(map(running, children)), f"left behind: {children}"
