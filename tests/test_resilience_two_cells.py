@@ -43,7 +43,7 @@ from uscald.protocols.digitizer_can import (
     frame_id,
     isotp_ids,
 )
-from uscald.sim.cell import free_udp_port
+from uscald.sim import free_udp_port
 from uscald.sim.digitizer import DigitizerEmulator
 from uscald.sim.twin import GeometricTwin
 from uscald.sim.world import CellWorld

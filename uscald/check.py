@@ -28,6 +28,7 @@ cancellation stop the arm and leave it settled, as a calibration's do.
 from __future__ import annotations
 
 import asyncio
+import functools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -53,9 +54,10 @@ from uscald.identification.check import (
     reference_model,
 )
 from uscald.identification.observations import Observation
-from uscald.identification.sequential import ProvisionalZero
+from uscald.identification.sequential import Prediction, ProvisionalZero, predict_normal_incidence
 from uscald.identification.weighting import identify_weighted
 from uscald.kinematics import Array, JointLimitError, RobotModel
+from uscald.offload import Offload, in_thread
 from uscald.planning import PlanSettings, plan_poses
 from uscald.search import Budget, EchoPeak, SearchSettings
 
@@ -145,23 +147,34 @@ class _CheckRun(_Run):
     aimed by the last model instead of a provisional zero from nothing."""
 
     def __init__(self, ref: ReferenceModel, cell: CellConfig, devices: CellDevices,
-                 settings: CheckSettings, sink: Sink | None, progress: ProgressSink | None
-                 ) -> None:
+                 settings: CheckSettings, sink: Sink | None, progress: ProgressSink | None,
+                 offload: Offload) -> None:
         opt = RunOptions.for_cell(cell, dry_run=True, seed=settings.seed, search=settings.search)
         arm, _ = prediction_zero(ref, ref.correction_deg, settings.change_sigma_deg)
-        super().__init__(arm, cell, devices, opt, sink, progress)
+        super().__init__(arm, cell, devices, opt, sink, progress, offload)
         self.ref = ref
         self.check = settings
         self.total = settings.poses
         self.profile_first = False  # the beam was measured by the calibration
         self.correction_now: Array = ref.correction_deg
 
-    def zero(self) -> ProvisionalZero:
-        return prediction_zero(self.ref, self.correction_now, self.check.change_sigma_deg,
-                               tuple(self.observations()))[1]
+    async def zero(self) -> ProvisionalZero:
+        return (await self.offload(prediction_zero, self.ref, self.correction_now,
+                                   self.check.change_sigma_deg, tuple(self.observations())))[1]
 
-    def plan(self) -> list[tuple[Array, int, bool]]:
-        return plan_check(self.robot, self.ref, self.correction_now, self.check)
+    async def aim(self, q_deg: Array, face: int) -> tuple[ProvisionalZero, Prediction | None]:
+        return await self.offload(_aimed, self.ref, self.robot, self.correction_now,
+                                  self.check.change_sigma_deg, tuple(self.observations()),
+                                  q_deg, face)
+
+
+def _aimed(ref: ReferenceModel, arm: RobotModel, correction_now_deg: Array,
+           change_sigma_deg: float, observations: tuple[Observation, ...], q_deg: Array,
+           face: int) -> tuple[ProvisionalZero, Prediction | None]:
+    """The check's aim (`_CheckRun.aim`): the last model's zero updated by the check's
+    observations so far, and where it predicts normal incidence (one offloaded call)."""
+    z = prediction_zero(ref, correction_now_deg, change_sigma_deg, observations)[1]
+    return z, predict_normal_incidence(arm, ref.mount, ref.block, z, q_deg, face)
 
 
 def plan_check(arm: RobotModel, ref: ReferenceModel, correction_now_deg: Array,
@@ -191,26 +204,27 @@ async def run_check(
     *,
     sink: Sink | None = None,
     progress: ProgressSink | None = None,
+    offload: Offload = in_thread,
 ) -> CheckRun:
     """A zero check through the devices. Raises CalibrationFailedError (with the phase
     and the reason) when the devices fail, after stopping the arm; re-raises
     cancellation after stopping the arm. Never writes a correction."""
     settings = settings or CheckSettings()
-    run = _CheckRun(ref, cell, devices, settings, sink, progress)
+    run = _CheckRun(ref, cell, devices, settings, sink, progress, offload)
     try:
         temp, now = await run.preflight()
         run.correction_now = np.array(now.values_deg)
         run.phase = Phase.CHECK
         run.progress("planning the check's poses")
-        poses = await asyncio.to_thread(run.plan)
+        poses = await offload(plan_check, run.robot, ref, run.correction_now, settings)
         for i, (q, face, taught) in enumerate(poses):
             run.progress(f"pose {i + 1} of {len(poses)}")
             await run.measure(q, face, required=False, taught=taught)
         run.progress("testing the observations against the last calibration", 1.0)
-        result = await asyncio.to_thread(
+        result = await offload(functools.partial(
             evaluate_check, ref, run.observations(), run.correction_now,
             false_alarm_rate=settings.false_alarm_rate, min_observations=settings.min_echoes,
-            planned=len(poses))
+            planned=len(poses)))
     except asyncio.CancelledError:
         await _leave_stopped(devices.controller)
         raise

@@ -7,13 +7,9 @@ import functools
 import json
 import logging
 import math
-import multiprocessing
-import os
 import secrets
 import time
 from collections.abc import AsyncIterator, Callable
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
@@ -34,7 +30,7 @@ from uscald.calibration import (
 from uscald.config import load_cell, load_robot
 from uscald.errors import UscaldError
 from uscald.service.checks import Checker
-from uscald.service.children import die_with_parent
+from uscald.service.children import Worker
 from uscald.service.guard import MAX_BODY_BYTES, Guard, allowed_methods
 from uscald.service.metrics import MeasureRequests, Metrics
 from uscald.service.models import (
@@ -93,39 +89,14 @@ class CancelRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def _said_if_failed(task: asyncio.Task[Any]) -> None:
+    """A background task's failure in the log (nobody awaits it)."""
+    if not task.cancelled() and task.exception() is not None:
+        log.warning("%s failed: %s", task.get_name(), task.exception())
+
+
 def _sse(event: str, data: Any) -> str:
     return f"event: {event}\ndata: {json.dumps(data)}\n\n"
-
-
-class _Renderer:
-    """The figures (report, history plot) in a worker process of their own, one at a
-    time. Not a thread: matplotlib holds the interpreter's lock for long stretches, and
-    in a thread of the daemon a render delayed its other requests by hundreds of ms
-    (benchmarks/report_render.py). The worker starts at the first render (spawned: the
-    daemon has threads, so no fork) and lives as long as the app."""
-
-    def __init__(self) -> None:
-        self._pool: ProcessPoolExecutor | None = None
-        self._one = asyncio.Semaphore(1)
-
-    async def run(self, fn: Callable[..., str], *args: Any) -> str:
-        async with self._one:
-            if self._pool is None:
-                # niced: on the cell PC's two cores the device links and the solver
-                # come before a picture; and killed with the daemon (even by kill -9)
-                self._pool = ProcessPoolExecutor(
-                    max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=die_with_parent, initargs=(os.getpid(), 10))
-            try:
-                return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
-            except BrokenProcessPool:
-                self._pool = None  # the worker died (killed, out of memory): a new one next
-                raise
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
 
 
 # ---------------------------------------------------------------- the factory
@@ -137,15 +108,14 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
     if d.mode == "embedded":
         import numpy as np
 
-        from uscald.service.embedded import EmbeddedCell
-        from uscald.sim.cell import EmulatedCell
+        from uscald.service.embedded import EmbeddedCell, emulated_cell
 
         cell, robot = app.state.cell, app.state.robot
         e = d.emulated
         # in a child process of its own (uscald.service.embedded): the emulators' physics
         # off the daemon's loop and its interpreter lock; the bus is the host's choice
         emu = EmbeddedCell(functools.partial(
-            EmulatedCell, robot, cell, e.seed, noise=e.noise, model=e.model_errors,
+            emulated_cell, robot, cell, e.seed, noise=e.noise, model=e.model_errors,
             physics=e.physics, can_node=d.digitizer.node,
             offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
             # as the VAL3 application keeps its data on the controller's
@@ -191,13 +161,14 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             if emu is not None:
                 await emu.close()
             renderer.close()
+            compute.close()
             await store.close()
             log.info("stopped")
 
         try:
             ends, emu = await _start_devices(settings, app)
             devices = await open_devices(robot, ends)
-            runner = Runner(settings, robot, cell, devices, store)
+            runner = Runner(settings, robot, cell, devices, store, offload=compute.run)
             if not await runner.check_links():
                 raise ServiceError(f"the devices do not answer: {runner.links_problem}")
             c = await runner.read_correction()
@@ -214,9 +185,15 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             log.error("cannot start: %s", exc)
             await close()
             raise
+        # The history drawn now, in the background: the renderer's process started and
+        # matplotlib imported (seconds) before the status page first asks for the plot
+        drawing = asyncio.create_task(history_svg(runner), name="history-at-start")
+        drawing.add_done_callback(_said_if_failed)
+        history_cache["drawing"] = drawing
         try:
             yield
         finally:
+            drawing.cancel()
             await close()
 
     app = FastAPI(title="uscald", version=__version__, lifespan=lifespan, docs_url=None,
@@ -261,10 +238,33 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     metrics = Metrics(lambda: app.state.runner, lambda: app.state.checker)
     app.state.metrics = metrics
     app.add_middleware(MeasureRequests, metrics=metrics)
-    # one figure rendered at a time: a burst of report requests queues, it does not
-    # take both cores from the device links and the solver
-    renderer = _Renderer()
-    history_cache: dict[str, Any] = {"key": None, "svg": ""}
+    # The figures (report, history plot) in a worker process of their own, one at a
+    # time. Not a thread: matplotlib holds the interpreter's lock for long stretches, and
+    # in a thread of the daemon a render delayed its other requests by hundreds of ms
+    # (benchmarks/report_render.py); a burst of report requests queues, it does not take
+    # both cores from the device links and the solver. Niced below the procedure's
+    # worker: the device links, then the solver, then a picture.
+    renderer = Worker("uscald-render", niceness=10)
+    # the procedure's fits, plans and inverse kinematics (uscald.offload)
+    compute = Worker("uscald-compute", niceness=5)
+    history_cache: dict[str, Any] = {"key": None, "svg": "", "drawing": None}
+
+    async def history_svg(runner: Runner) -> str:
+        """The offsets-history plot, drawn again only when a run succeeded or a version
+        was seen since it was last drawn (what it draws: a run that failed or was
+        cancelled changes nothing in it); the one drawn at the start first waited for."""
+        drawing = history_cache["drawing"]
+        if drawing not in (None, asyncio.current_task()) and not drawing.done():
+            with contextlib.suppress(Exception):
+                await asyncio.shield(drawing)
+        rows = await runner.store.list_runs(200)
+        seen = await runner.store.corrections()
+        key = json.dumps([r["id"] for r in rows if r["state"] == "succeeded"]
+                         + [s["version"] for s in seen])
+        if history_cache["key"] != key:
+            history_cache["svg"] = await renderer.run(offsets_history_svg, rows, seen)
+            history_cache["key"] = key
+        return str(history_cache["svg"])
 
     # async (as runner_of): FastAPI runs a plain-def dependency in a worker thread, a
     # thread hop per request that stalls the loop when the machine is busy
@@ -491,14 +491,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                               "description": "each succeeded run's offsets over time, and "
                               "the controller's correction by version"}})
     async def offsets_history(who: Who, runner: R) -> Response:
-        rows = await runner.store.list_runs(200)
-        seen = await runner.store.corrections()
-        # drawn again only when a run ended or a version was seen since
-        key = json.dumps([[r["id"], r["state"]] for r in rows] + [s["version"] for s in seen])
-        if history_cache["key"] != key:
-            history_cache["svg"] = await renderer.run(offsets_history_svg, rows, seen)
-            history_cache["key"] = key
-        return Response(history_cache["svg"], media_type="image/svg+xml",
+        return Response(await history_svg(runner), media_type="image/svg+xml",
                         headers={"Cache-Control": "no-store"})
 
     # compensated targets and the exported model (uscald.service.products)

@@ -152,8 +152,8 @@ class Checker:
                for o in rows]
         before = run["result"]["correction_before"]["values_deg"]
         r = self.runner
-        ref = await asyncio.to_thread(reference_from_observations, r.robot, r.cell, obs,
-                                      np.array(before, dtype=float))
+        ref = await r.offload(reference_from_observations, r.robot, r.cell, obs,
+                                np.array(before, dtype=float))
         self._reference = (run["id"], ref)
         return ref
 
@@ -198,7 +198,8 @@ class Checker:
             try:
                 ref = await self.reference(ref_run)
                 checked = await run_check(ref, r.cell, r.devices, settings,
-                                          sink=self._sink(run), progress=self._progress(run))
+                                          sink=self._sink(run), progress=self._progress(run),
+                                          offload=r.offload)
             except asyncio.CancelledError:
                 run.state = RunState.CANCELLED
                 fields["failure"] = f"cancelled by {run.cancelled_by or 'the daemon'}"
