@@ -6,10 +6,11 @@ Pure math, no I/O. Lengths in mm, angles in radians (the config layer converts).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
-from uscald.kinematics import Array, rotvec_to_matrix, unit, xyz_rotation
+from uscald.kinematics import Array, cross3, rotvec_to_matrix, unit, xyz_rotation
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 COAXIAL_TOLERANCE = 1e-6
@@ -55,30 +56,36 @@ class TransducerMount:
         """True when the beam lies along joint 6's axis (a straight holder)."""
         return bool(np.linalg.norm(np.cross([0.0, 0.0, 1.0], self.beam)) < COAXIAL_TOLERANCE)
 
-    @property
+    @cached_property
     def squint_axes(self) -> tuple[Array, Array]:
-        """Rotation axes (flange frame) of the in-plane and the out-of-plane squint."""
+        """Rotation axes (flange frame) of the in-plane and the out-of-plane squint
+        (computed once: the identification asks at every model evaluation)."""
         z = np.array([0.0, 0.0, 1.0])
-        a = np.cross(z, self.beam)
+        a = cross3(z, self.beam)
         if np.linalg.norm(a) < COAXIAL_TOLERANCE:
-            a = np.cross(self.beam, [1.0, 0.0, 0.0])
+            a = cross3(self.beam, np.array([1.0, 0.0, 0.0]))
         a = unit(a)
-        b = unit(np.cross(self.beam, a))
+        b = unit(cross3(self.beam, a))
+        a.flags.writeable = b.flags.writeable = False
         return a, b
 
     def squinted_beam(self, in_plane_rad: float, out_of_plane_rad: float) -> Array:
         """The beam axis after a squint (flange frame): the in-plane tilt first, then the
-        out-of-plane one, u = R_b(out) R_a(in) u0."""
+        out-of-plane one, u = R_b(out) R_a(in) u0. (u0, a, b) is right-handed and
+        orthonormal (a x u0 = -b, b x u0 = a), so the two rotations are, exactly,
+        u = cos(in) (cos(out) u0 + sin(out) a) - sin(in) b."""
         a, b = self.squint_axes
-        out: Array = rotvec_to_matrix(out_of_plane_rad * b) @ (
-            rotvec_to_matrix(in_plane_rad * a) @ self.beam
-        )
+        ci, si = np.cos(in_plane_rad), np.sin(in_plane_rad)
+        co, so = np.cos(out_of_plane_rad), np.sin(out_of_plane_rad)
+        out: Array = ci * (co * self.beam + so * a) - si * b
         return out
 
     def squint_rates(self, out_of_plane_rad: float) -> tuple[Array, Array]:
-        """Axes w with du/d(in) = w_in x u and du/d(out) = w_out x u, exactly."""
+        """Axes w with du/d(in) = w_in x u and du/d(out) = w_out x u, exactly: w_in is
+        R_b(out) a = cos(out) a - sin(out) u0 (b x a = -u0)."""
         a, b = self.squint_axes
-        return rotvec_to_matrix(out_of_plane_rad * b) @ a, b
+        w: Array = np.cos(out_of_plane_rad) * a - np.sin(out_of_plane_rad) * self.beam
+        return w, b
 
     def with_errors(
         self, in_plane_rad: float, out_of_plane_rad: float, face_error_mm: Array
@@ -101,9 +108,8 @@ def tilt_matrix(tilt_rad: Array) -> Array:
 def tilt_rates(tilt_rad: Array) -> Array:
     """Rows w_i with dR/dt_i = [w_i]x R for R = tilt_matrix(t): x, Rx y, Rx Ry z."""
     tx, ty, _ = (float(v) for v in tilt_rad)
-    Rx = rotvec_to_matrix(np.array([tx, 0.0, 0.0]))
-    Ry = rotvec_to_matrix(np.array([0.0, ty, 0.0]))
-    return np.array([[1.0, 0.0, 0.0], Rx @ [0.0, 1.0, 0.0], Rx @ Ry @ [0.0, 0.0, 1.0]])
+    cx, sx, cy, sy = np.cos(tx), np.sin(tx), np.cos(ty), np.sin(ty)
+    return np.array([[1.0, 0.0, 0.0], [0.0, cx, sx], [sy, -sx * cy, cx * cy]])
 
 
 @dataclass(frozen=True)

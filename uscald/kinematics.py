@@ -152,28 +152,7 @@ class RobotModel:
     # ------------------------------------------------------------------ forward
     def frames(self, q_rad: Array) -> Array:
         """All frames T0_i, i = 0..6, for joint readings q (..., 6): shape (..., 7, 4, 4)."""
-        q = np.asarray(q_rad, dtype=float)
-        th = q + self._off
-        ct, st = np.cos(th), np.sin(th)
-        batch = q.shape[:-1]
-        A = np.zeros((*batch, 6, 4, 4))
-        A[..., 0, 0] = ct
-        A[..., 0, 1] = -st * self._ca
-        A[..., 0, 2] = st * self._sa
-        A[..., 0, 3] = self._a * ct
-        A[..., 1, 0] = st
-        A[..., 1, 1] = ct * self._ca
-        A[..., 1, 2] = -ct * self._sa
-        A[..., 1, 3] = self._a * st
-        A[..., 2, 1] = self._sa
-        A[..., 2, 2] = self._ca
-        A[..., 2, 3] = self._d
-        A[..., 3, 3] = 1.0
-        out = np.empty((*batch, 7, 4, 4))
-        out[..., 0, :, :] = np.eye(4)
-        for i in range(6):
-            out[..., i + 1, :, :] = out[..., i, :, :] @ A[..., i, :, :]
-        return out
+        return dh_frames(q_rad, self._off, self._d, self._a, self._ca, self._sa)
 
     def flange(self, q_rad: Array) -> Array:
         """Flange pose T0_6 (..., 4, 4)."""
@@ -293,20 +272,71 @@ class RobotModel:
         return qf.reshape(*batch, 6), done.reshape(batch)
 
 
+def dh_frames(q_rad: Array, theta_offset_rad: Array, d_mm: Array, a_mm: Array,
+              cos_alpha: Array, sin_alpha: Array) -> Array:
+    """RobotModel.frames of the D-H rows given as arrays (6,) each: the identification
+    evaluates arms whose rows it changes at every step, without building a model."""
+    q = np.asarray(q_rad, dtype=float)
+    th = q + theta_offset_rad
+    ct, st = np.cos(th), np.sin(th)
+    batch = q.shape[:-1]
+    A = np.zeros((*batch, 6, 4, 4))
+    A[..., 0, 0] = ct
+    A[..., 0, 1] = -st * cos_alpha
+    A[..., 0, 2] = st * sin_alpha
+    A[..., 0, 3] = a_mm * ct
+    A[..., 1, 0] = st
+    A[..., 1, 1] = ct * cos_alpha
+    A[..., 1, 2] = -ct * sin_alpha
+    A[..., 1, 3] = a_mm * st
+    A[..., 2, 1] = sin_alpha
+    A[..., 2, 2] = cos_alpha
+    A[..., 2, 3] = d_mm
+    A[..., 3, 3] = 1.0
+    out = np.empty((*batch, 7, 4, 4))
+    out[..., 0, :, :] = np.eye(4)
+    for i in range(6):
+        out[..., i + 1, :, :] = out[..., i, :, :] @ A[..., i, :, :]
+    return out
+
+
 def rotvec_to_matrix(rotvec: Array) -> Array:
-    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians."""
+    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians.
+
+    Rodrigues' formula R = I + A K + B K^2 (K the cross-product matrix of the vector),
+    with A = sin t / t and B = (1 - cos t) / t^2 = A(t/2)^2 / 2 written so that neither
+    loses digits at small angles; numpy only, as fast for one vector as for many (the
+    identification evaluates a few per model evaluation)."""
     rv = np.asarray(rotvec, dtype=float)
-    m: Array = Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(*rv.shape[:-1], 3, 3)
+    t = np.sqrt(np.einsum("...i,...i->...", rv, rv))
+    A = np.sinc(t / np.pi)[..., None, None]
+    B = 0.5 * np.sinc(t / (2.0 * np.pi))[..., None, None] ** 2
+    K = np.zeros((*rv.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -rv[..., 2], rv[..., 1], -rv[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = rv[..., 2], -rv[..., 1], rv[..., 0]
+    m: Array = np.eye(3) + A * K + B * (K @ K)
     return m
+
+
+def cross3(a: Array, b: Array) -> Array:
+    """a x b over the last axis of 3, broadcast like np.cross (which spends several
+    times the arithmetic's time on moving axes, for the identification's small batches)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out: Array = np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+    return out
 
 
 def xyz_rotation(angles_rad: Array) -> Array:
     """Rx(a) Ry(b) Rz(c): successive rotations about x, then the new y, then the new z
     (VAL3's trsf convention, and the block tilt's)."""
-    a, b, c = (float(v) for v in angles_rad)
-    out: Array = (rotvec_to_matrix(np.array([a, 0.0, 0.0]))
-                  @ rotvec_to_matrix(np.array([0.0, b, 0.0]))
-                  @ rotvec_to_matrix(np.array([0.0, 0.0, c])))
+    ca, cb, cc = np.cos(angles_rad)
+    sa, sb, sc = np.sin(angles_rad)
+    out: Array = np.array([
+        [cb * cc, -cb * sc, sb],
+        [ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb],
+        [sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb],
+    ])
     return out
 
 

@@ -22,7 +22,14 @@ import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
 from uscald.identification.observations import ObservationSet
-from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, DHLink, RobotModel
+from uscald.kinematics import (
+    CONTROLLER_CORRECTION_LIMIT_DEG,
+    Array,
+    DHLink,
+    RobotModel,
+    cross3,
+    dh_frames,
+)
 
 BLOCK_TILT_AXES = ("x", "y", "z")
 # The D-H deltas the extended identification may estimate: d, a (mm) and alpha (deg) of
@@ -197,7 +204,22 @@ class MeasurementModel:
         self.q_rad = np.radians(obs.joints_deg)
         self.dh = [(i, layout.index[f"dh_{kind}_{i + 1}"], kind) for i in range(6)
                    for kind in DH_KINDS if f"dh_{kind}_{i + 1}" in layout.index]
+        # the nominal D-H rows as arrays, and where each estimated delta adds to them
+        # (row 0 d, 1 a, 2 alpha): with_dh_deltas' sums, without building a model
+        self._theta_off = np.array([lk.theta_offset_rad for lk in robot.links])
+        self._dh_rows = np.array([[lk.d_mm for lk in robot.links],
+                                  [lk.a_mm for lk in robot.links],
+                                  [lk.alpha_rad for lk in robot.links]])
+        self._dh_at = (np.array([DH_KINDS.index(kind) for _, _, kind in self.dh], dtype=int),
+                       np.array([i for i, _, _ in self.dh], dtype=int),
+                       np.array([col for _, col, _ in self.dh], dtype=int))
         self.face_col = np.array([layout.index[f"face_{k}_offset"] for k in obs.face])
+        # each observation's two other faces: their normals are its face's tangents
+        others = np.array([[j for j in range(3) if j != f] for f in range(3)])
+        self._t1_face, self._t2_face = others[obs.face, 0], others[obs.face, 1]
+        self._squint = any(n.startswith("squint_") for n in layout.names)
+        self._tilt = [(i, layout.index[f"block_tilt_{a}"]) for i, a in enumerate(BLOCK_TILT_AXES)
+                      if f"block_tilt_{a}" in layout.index]
         o = layout.options
         # compliance: (joint index, column) and the gravity torques (kN m) at the
         # readings (at the offsets' scale, a torque moves by far less than its error)
@@ -239,6 +261,16 @@ class MeasurementModel:
         return with_dh_deltas(self.robot, {self.layout.names[col]: float(x[col])
                                            for _, col, _ in self.dh})
 
+    def _frames(self, x: Array, q: Array) -> Array:
+        """The frames of the arm with the estimated D-H deltas (self.arm(x).frames(q))."""
+        if not self.dh:
+            return self.robot.frames(q)
+        rows = self._dh_rows.copy()
+        kind, link, col = self._dh_at
+        rows[kind, link] += x[col]
+        return dh_frames(q, self._theta_off, rows[0], rows[1], np.cos(rows[2]),
+                         np.sin(rows[2]))
+
     def initial_guess(self) -> Array:
         """Zero offsets, unit sound speed, no squint or tilt, faces fitted to the data."""
         x = np.zeros(len(self.layout))
@@ -257,29 +289,29 @@ class MeasurementModel:
 
     # ------------------------------------------------------------ evaluation
     def evaluate(self, x: Array, want_jac: bool = True) -> tuple[Array, Array | None]:
-        """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n)."""
+        """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n).
+
+        One batch over the observations (the arm's frames in one call, every column from
+        (m, 3) arrays). The joint and twist columns are triple products: t . (w x u) =
+        w . (u x t), so u x t1 and u x t2 serve every joint axis and every alpha."""
         dq, psi, chi, s, tilt = self.unpack(x)
         q = self.q_rad + dq + self.c0 * self.tau_knm
         for j, col in self.compliance:
             q[:, j] += x[col] * self.tau_knm[:, j]
-        F = self.arm(x).frames(q)
+        F = self._frames(x, q)
         R6 = F[:, 6, :3, :3]
         beam_f = self.mount.squinted_beam(psi, chi)
         u = R6 @ beam_f
         p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
-        N = self.block.normals @ tilt_matrix(tilt).T  # nominal normals, tilted by the estimate
-        k = self.obs.face
-        n = N[k]
-        others = np.array([[j for j in range(3) if j != f] for f in range(3)])
-        t1 = N[others[k, 0]]
-        t2 = N[others[k, 1]]
-        c = x[self.face_col]
+        # nominal normals, tilted by the estimate
+        N = self.block.normals @ tilt_matrix(tilt).T if self._tilt else self.block.normals
+        n, t1, t2 = N[self.obs.face], N[self._t1_face], N[self._t2_face]
         L = self.obs.water_path_mm
         m = len(self.obs)
         r = np.empty((m, 3))
         r[:, 0] = np.einsum("ij,ij->i", t1, u)
         r[:, 1] = np.einsum("ij,ij->i", t2, u)
-        r[:, 2] = np.einsum("ij,ij->i", n, p) - c - s * L
+        r[:, 2] = np.einsum("ij,ij->i", n, p) - x[self.face_col] - s * L
         r *= self.w
         if not want_jac:
             return r.reshape(-1), None
@@ -288,31 +320,32 @@ class MeasurementModel:
         J = np.zeros((m, 3, nparam))
         z = F[:, :6, :3, 2]  # joint axes
         o = F[:, :6, :3, 3]
-        du = np.cross(z, u[:, None, :])  # (m, 6, 3)
-        dp = np.cross(z, p[:, None, :] - o)
-        J[:, 0, :6] = np.einsum("ij,ikj->ik", t1, du)
-        J[:, 1, :6] = np.einsum("ij,ikj->ik", t2, du)
-        J[:, 2, :6] = np.einsum("ij,ikj->ik", n, dp)
+        ut1, ut2 = cross3(u, t1), cross3(u, t2)
+        pn = cross3(p, n)
+        # n . (z x (p - o)) = z . (p x n) - n . (o x z)... written as z . ((p - o) x n)
+        J[:, 0, :6] = np.einsum("ikj,ij->ik", z, ut1)
+        J[:, 1, :6] = np.einsum("ikj,ij->ik", z, ut2)
+        J[:, 2, :6] = np.einsum("ikj,ikj->ik", z, pn[:, None, :] - cross3(o, n[:, None, :]))
         J[np.arange(m), 2, self.face_col] = -1.0
         for j, col in self.compliance:  # d(link angle)/dc_j = tau_j
             J[:, :, col] = J[:, :, j] * self.tau_knm[:, j, None]
-        a, b = self.mount.squint_rates(chi)
         idx = self.layout.index
-        for name, axis in (("squint_in_plane", a), ("squint_out_of_plane", b)):
-            if name in idx:
-                dv = R6 @ np.cross(axis, beam_f)  # exact: axis from squint_rates
-                J[:, 0, idx[name]] = np.einsum("ij,ij->i", t1, dv)
-                J[:, 1, idx[name]] = np.einsum("ij,ij->i", t2, dv)
+        if self._squint:
+            a, b = self.mount.squint_rates(chi)
+            for name, axis in (("squint_in_plane", a), ("squint_out_of_plane", b)):
+                if name in idx:
+                    dv = R6 @ cross3(axis, beam_f)  # exact: axis from squint_rates
+                    J[:, 0, idx[name]] = np.einsum("ij,ij->i", t1, dv)
+                    J[:, 1, idx[name]] = np.einsum("ij,ij->i", t2, dv)
         if "sound_speed_scale" in idx:
             J[:, 2, idx["sound_speed_scale"]] = -L
-        rates = tilt_rates(tilt)
-        for ax_i, ax in enumerate(BLOCK_TILT_AXES):
-            name = f"block_tilt_{ax}"
-            if name in idx:
-                e = rates[ax_i]
-                J[:, 0, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t1), u)
-                J[:, 1, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t2), u)
-                J[:, 2, idx[name]] = np.einsum("ij,ij->i", np.cross(e, n), p)
+        if self._tilt:
+            rates = tilt_rates(tilt)
+            for ax_i, col in self._tilt:
+                e = rates[ax_i]  # (e x t) . u = e . (t x u)
+                J[:, 0, col] = -ut1 @ e
+                J[:, 1, col] = -ut2 @ e
+                J[:, 2, col] = -pn @ e
         for i, col, kind in self.dh:
             # Link i+1 = Rz(theta) Tz(d) Tx(a) Rx(alpha), frames i (before) and i+1 (after):
             # d translates along z_i, a along x_(i+1), alpha turns about x_(i+1) at o_(i+1).
@@ -322,10 +355,9 @@ class MeasurementModel:
                 J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i + 1, :3, 0])
             else:
                 xa = F[:, i + 1, :3, 0]
-                dv = np.cross(xa, u)
-                J[:, 0, col] = np.einsum("ij,ij->i", t1, dv)
-                J[:, 1, col] = np.einsum("ij,ij->i", t2, dv)
-                J[:, 2, col] = np.einsum("ij,ij->i", n, np.cross(xa, p - F[:, i + 1, :3, 3]))
+                J[:, 0, col] = np.einsum("ij,ij->i", xa, ut1)
+                J[:, 1, col] = np.einsum("ij,ij->i", xa, ut2)
+                J[:, 2, col] = np.einsum("ij,ij->i", xa, pn - cross3(F[:, i + 1, :3, 3], n))
         J *= self.w[None, :, None]
         return r.reshape(-1), J.reshape(3 * m, nparam)
 
