@@ -242,8 +242,7 @@ def _tests(fit: _Fit, alpha: float) -> _Tests:
     r = fit.r.reshape(m, 3)
     Ub = U.reshape(m, 3, -1)
     Q = np.eye(3)[None] - Ub @ Ub.transpose(0, 2, 1)
-    T = np.array([float(ri @ np.linalg.pinv(Qi, rcond=1e-9, hermitian=True) @ ri)
-                  for ri, Qi in zip(r, Q, strict=True)])
+    T = np.einsum("ni,nij,nj->n", r, np.linalg.pinv(Q, rcond=1e-9, hermitian=True), r)
     return _Tests(
         variance_factor=fit.variance_factor,
         upper=float(chi2.ppf(1 - alpha, dof) / dof),

@@ -139,9 +139,12 @@ def identifiable_set(J: Array, names: list[str], prior: Array,
         Q = np.hstack([Q, Qs[:, :k]])
     K = [col[n] for n in kept]
     out = IdentifiableSet(kept, [])
-    for name, info in dropped_names:
+    # every dropped column against the kept ones, in one solve
+    betas = np.linalg.lstsq(Js[:, K], Js[:, [col[n] for n, _ in dropped_names]],
+                            rcond=None)[0] if dropped_names else np.zeros((len(K), 0))
+    for d, (name, info) in enumerate(dropped_names):
         c = Js[:, col[name]]
-        beta = np.linalg.lstsq(Js[:, K], c, rcond=None)[0]
+        beta = betas[:, d]
         # each kept parameter's share of the dropped one's column (the null vector's
         # entries weighed by what they move in the residuals)
         share = np.abs(beta) * np.linalg.norm(Js[:, K], axis=0) / max(
