@@ -189,10 +189,20 @@ class _Fit:
 
 
 def _fit(model: MeasurementModel, x0: Array) -> _Fit:
+    # MINPACK asks for the Jacobian at the point it has just evaluated and accepted: the
+    # residuals are evaluated with their Jacobian (most of one evaluation's cost is the
+    # arm's frames, which both share) and the Jacobian kept for that call.
+    last: dict[str, Array] = {}
+
     def fun(x: Array) -> Array:
-        return model.evaluate(x, want_jac=False)[0]
+        r, J = model.evaluate(x)
+        assert J is not None
+        last["x"], last["J"] = np.array(x), J
+        return r
 
     def jac(x: Array) -> Array:
+        if "x" in last and np.array_equal(last["x"], x):
+            return last["J"]
         J = model.evaluate(x)[1]
         assert J is not None
         return J
@@ -413,16 +423,21 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
     x = _fit(plain, plain.initial_guess()).x
     src = plain
     opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    fit: _Fit | None = None
     for _ in range(2):
         reduced = _rebuild(model, opts)
-        x = _fit(reduced, _transfer(src, x, reduced)).x
+        fit = _fit(reduced, _transfer(src, x, reduced))
+        x = fit.x
         src = reduced
         opts2, fixed = _reduce(model, full, _transfer(src, x, full))
         if opts2 == opts:
             break
         opts = opts2
+        fit = None
+    # the set settled: its fit is the solution (fitting it again from there moved the
+    # estimate by 1e-10 of a sigma, and cost a tenth of the solve)
     reduced = _rebuild(model, opts)
-    return _identify(reduced, _transfer(src, x, reduced), fixed)
+    return _identify(reduced, _transfer(src, x, reduced), fixed, fit)
 
 
 def fitted_options(options: IdentificationOptions, result: CalibrationResult
@@ -473,13 +488,14 @@ def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, 
 
 
 def _identify(model: MeasurementModel, x0: Array | None = None,
-              fixed: _Fixed | None = None) -> CalibrationResult:
+              fixed: _Fixed | None = None, fit: _Fit | None = None) -> CalibrationResult:
+    """The result of the fit from x0 (or of `fit`, one of this layout ending at x0)."""
     layout = model.layout
     o = layout.options
     n = len(layout)
     x0 = model.initial_guess() if x0 is None else x0
     warns = check_observability(model, x0)
-    fit = _fit(model, x0)
+    fit = _fit(model, x0) if fit is None else fit
     x, J, sol = fit.x, fit.J, fit.sol
     # Observability where it matters: at the solution, with the prior ranges.
     report = analyse(J, layout.names, layout.prior())

@@ -50,15 +50,16 @@ def identify_weighted(
     # A single bad observation (an outlier, a mislabelled face) is named with the assumed
     # sigmas, before it could inflate the estimated ones; a misfit of the whole set may
     # be the assumed sigmas' own, which is what the estimation decides.
+    opts = replace(final, gross_error_alpha=0.0)
     try:
-        identify(robot, mount, block, observations, final)
+        result = identify(robot, mount, block, observations, final)
     except GrossError as exc:
         if exc.kind != "misfit":
             raise
-    # The fits that estimate the sigmas run no chi-square test (alpha 0); the final fit,
-    # with the sigmas estimated, runs them all.
-    opts = replace(final, gross_error_alpha=0.0)
-    result = identify(robot, mount, block, observations, opts)
+        # The fits that estimate the sigmas run no chi-square test (alpha 0); the final
+        # fit, with the sigmas estimated, runs them all. (When the assumed sigmas pass,
+        # the fit without the tests is this one: the tests change no estimate.)
+        result = identify(robot, mount, block, observations, opts)
     for _ in range(iterations):
         model = build_model(robot, mount, block, observations, fitted_options(opts, result))
         layout = model.layout
