@@ -321,10 +321,11 @@ def rotvec_to_matrix(rotvec: Array) -> Array:
 def cross3(a: Array, b: Array) -> Array:
     """a x b over the last axis of 3, broadcast like np.cross (which spends several
     times the arithmetic's time on moving axes, for the identification's small batches)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out: Array = np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+    out: Array = a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
     return out
+
+
+_NEXT, _PREV = [1, 2, 0], [2, 0, 1]  # cross3's component order
 
 
 def xyz_rotation(angles_rad: Array) -> Array:

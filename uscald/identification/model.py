@@ -174,6 +174,13 @@ def _nominal_compliance(o: IdentificationOptions) -> Array:
     return c
 
 
+def _index_columns(rows: list[tuple[int, int, int]]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame, axis, column) triples as three index arrays."""
+    a = np.array(rows, dtype=int).reshape(-1, 3)
+    return a[:, 0], a[:, 1], a[:, 2]
+
+
 def with_dh_deltas(robot: RobotModel, deltas: dict[str, float]) -> RobotModel:
     """`robot` with D-H deltas added ({"dh_a_2": mm, "dh_alpha_3": rad, ...})."""
     if not deltas:
@@ -214,9 +221,18 @@ class MeasurementModel:
                        np.array([i for i, _, _ in self.dh], dtype=int),
                        np.array([col for _, col, _ in self.dh], dtype=int))
         self.face_col = np.array([layout.index[f"face_{k}_offset"] for k in obs.face])
-        # each observation's two other faces: their normals are its face's tangents
-        others = np.array([[j for j in range(3) if j != f] for f in range(3)])
-        self._t1_face, self._t2_face = others[obs.face, 0], others[obs.face, 1]
+        # each observation's two other faces (their normals are its face's tangents), then
+        # its own
+        faces3 = np.array([[j for j in range(3) if j != f] + [f] for f in range(3)])
+        self._faces3 = faces3[obs.face]
+        # the Jacobian's columns by kind (evaluate): rotations (frame, axis column of
+        # it, parameter column): the joints about z_j, the D-H twists about x_(i+1); and
+        # translations: the D-H d along z_i, a along x_(i+1)
+        rot = [(j, 2, j) for j in range(6)] + [(i + 1, 0, col) for i, col, kind in self.dh
+                                               if kind == "alpha"]
+        trans = [(i, 2, col) if kind == "d" else (i + 1, 0, col)
+                 for i, col, kind in self.dh if kind != "alpha"]
+        self._rot, self._trans = _index_columns(rot), _index_columns(trans)
         self._squint = any(n.startswith("squint_") for n in layout.names)
         self._tilt = [(i, layout.index[f"block_tilt_{a}"]) for i, a in enumerate(BLOCK_TILT_AXES)
                       if f"block_tilt_{a}" in layout.index]
@@ -291,9 +307,12 @@ class MeasurementModel:
     def evaluate(self, x: Array, want_jac: bool = True) -> tuple[Array, Array | None]:
         """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n).
 
-        One batch over the observations (the arm's frames in one call, every column from
-        (m, 3) arrays). The joint and twist columns are triple products: t . (w x u) =
-        w . (u x t), so u x t1 and u x t2 serve every joint axis and every alpha."""
+        One batch over the observations, a handful of numpy calls whatever the layout.
+        Each residual is a dot product b . a: (t1, u), (t2, u), (n, p). A rotation w
+        about an axis through o turns u by w x u and p by w x (p - o), so its column is
+        w . (u x t1), w . (u x t2), w . (p x n) - w . (o x n) (triple products): the
+        joint offsets (z_j at o_j) and the D-H twists (x_(i+1) at o_(i+1)) in one call;
+        a D-H length moves p along its axis v only: n . v."""
         dq, psi, chi, s, tilt = self.unpack(x)
         q = self.q_rad + dq + self.c0 * self.tau_knm
         for j, col in self.compliance:
@@ -305,59 +324,42 @@ class MeasurementModel:
         p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
         # nominal normals, tilted by the estimate
         N = self.block.normals @ tilt_matrix(tilt).T if self._tilt else self.block.normals
-        n, t1, t2 = N[self.obs.face], N[self._t1_face], N[self._t2_face]
-        L = self.obs.water_path_mm
-        m = len(self.obs)
-        r = np.empty((m, 3))
-        r[:, 0] = np.einsum("ij,ij->i", t1, u)
-        r[:, 1] = np.einsum("ij,ij->i", t2, u)
-        r[:, 2] = np.einsum("ij,ij->i", n, p) - x[self.face_col] - s * L
+        B = N[self._faces3]  # (m, 3, 3): t1, t2, n
+        A = np.stack((u, u, p), axis=1)
+        r = np.einsum("mrj,mrj->mr", B, A)
+        r[:, 2] -= x[self.face_col] + s * self.obs.water_path_mm
         r *= self.w
         if not want_jac:
             return r.reshape(-1), None
 
-        nparam = len(self.layout)
+        m, nparam = len(self.obs), len(self.layout)
         J = np.zeros((m, 3, nparam))
-        z = F[:, :6, :3, 2]  # joint axes
-        o = F[:, :6, :3, 3]
-        ut1, ut2 = cross3(u, t1), cross3(u, t2)
-        pn = cross3(p, n)
-        # n . (z x (p - o)) = z . (p x n) - n . (o x z)... written as z . ((p - o) x n)
-        J[:, 0, :6] = np.einsum("ikj,ij->ik", z, ut1)
-        J[:, 1, :6] = np.einsum("ikj,ij->ik", z, ut2)
-        J[:, 2, :6] = np.einsum("ikj,ikj->ik", z, pn[:, None, :] - cross3(o, n[:, None, :]))
+        G = cross3(A, B)  # u x t1, u x t2, p x n
+        n = B[:, 2]
+        fr, ax, cols = self._rot
+        W = F[:, fr, :3, ax]  # (k, m, 3): the rotation axes, at the points O
+        Jr = G @ W.transpose(1, 2, 0)  # (einsum takes 30 times as long here)
+        Jr[:, 2] -= np.einsum("kmj,kmj->mk", W, cross3(F[:, fr, :3, 3], n))
+        J[:, :, cols] = Jr
+        fr, ax, cols = self._trans
+        if len(cols):
+            J[:, 2, cols] = np.einsum("kmj,mj->mk", F[:, fr, :3, ax], n)
         J[np.arange(m), 2, self.face_col] = -1.0
         for j, col in self.compliance:  # d(link angle)/dc_j = tau_j
             J[:, :, col] = J[:, :, j] * self.tau_knm[:, j, None]
         idx = self.layout.index
         if self._squint:
-            a, b = self.mount.squint_rates(chi)
-            for name, axis in (("squint_in_plane", a), ("squint_out_of_plane", b)):
+            # the beam turns about R6 w (squint_rates' exact axes), the face stays
+            for name, w in zip(("squint_in_plane", "squint_out_of_plane"),
+                               self.mount.squint_rates(chi), strict=True):
                 if name in idx:
-                    dv = R6 @ cross3(axis, beam_f)  # exact: axis from squint_rates
-                    J[:, 0, idx[name]] = np.einsum("ij,ij->i", t1, dv)
-                    J[:, 1, idx[name]] = np.einsum("ij,ij->i", t2, dv)
+                    J[:, :2, idx[name]] = np.einsum("mrj,mj->mr", G[:, :2], R6 @ w)
         if "sound_speed_scale" in idx:
-            J[:, 2, idx["sound_speed_scale"]] = -L
+            J[:, 2, idx["sound_speed_scale"]] = -self.obs.water_path_mm
         if self._tilt:
-            rates = tilt_rates(tilt)
-            for ax_i, col in self._tilt:
-                e = rates[ax_i]  # (e x t) . u = e . (t x u)
-                J[:, 0, col] = -ut1 @ e
-                J[:, 1, col] = -ut2 @ e
-                J[:, 2, col] = -pn @ e
-        for i, col, kind in self.dh:
-            # Link i+1 = Rz(theta) Tz(d) Tx(a) Rx(alpha), frames i (before) and i+1 (after):
-            # d translates along z_i, a along x_(i+1), alpha turns about x_(i+1) at o_(i+1).
-            if kind == "d":
-                J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i, :3, 2])
-            elif kind == "a":
-                J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i + 1, :3, 0])
-            else:
-                xa = F[:, i + 1, :3, 0]
-                J[:, 0, col] = np.einsum("ij,ij->i", xa, ut1)
-                J[:, 1, col] = np.einsum("ij,ij->i", xa, ut2)
-                J[:, 2, col] = np.einsum("ij,ij->i", xa, pn - cross3(F[:, i + 1, :3, 3], n))
+            # the normals turn by e x N: (e x b) . a = -e . (a x b)
+            ax_i = [i for i, _ in self._tilt]
+            J[:, :, [c for _, c in self._tilt]] = -G @ tilt_rates(tilt)[ax_i].T
         J *= self.w[None, :, None]
         return r.reshape(-1), J.reshape(3 * m, nparam)
 
