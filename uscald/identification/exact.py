@@ -62,6 +62,11 @@ CORRELATION_REPORTED = 0.9
 # A measured water path may exceed the transducer's nominal range by the sound-speed
 # error and the noise (the range is on the true path); beyond this it is no reading.
 WATER_PATH_MARGIN_MM = 1.0
+# The extended identification's first fit, of the plain model, only gives the point at
+# which the set is reduced and the start of the reduced fits (which converge to 1e-15):
+# 1e-10 moves that point by ~1e-10 of itself and saves a fifth of the weighted solve's
+# model evaluations.
+PLAIN_TOL = 1e-10
 
 
 def build_model(
@@ -82,15 +87,17 @@ def build_model(
         raise IdentificationError(
             f"observation {int(np.flatnonzero(bad)[0])}: joints or water path not a number"
         )
-    for i, q in enumerate(obs.joints_deg):
-        outside = robot.limit_violations(q)
-        if outside:
-            raise IdentificationError(f"observation {i}: {outside[0]}")
+    outside = np.flatnonzero(~robot.within_limits(obs.joints_deg))
+    if outside.size:
+        i = int(outside[0])
+        raise IdentificationError(
+            f"observation {i}: {robot.limit_violations(obs.joints_deg[i])[0]}")
     lo = mount.water_path_min_mm - WATER_PATH_MARGIN_MM
     hi = mount.water_path_max_mm + WATER_PATH_MARGIN_MM
-    for i, L in enumerate(obs.water_path_mm):
-        if not lo <= L <= hi:
-            raise IdentificationError(
+    beyond = np.flatnonzero(~((lo <= obs.water_path_mm) & (obs.water_path_mm <= hi)))
+    if beyond.size:
+        i, L = int(beyond[0]), float(obs.water_path_mm[beyond[0]])
+        raise IdentificationError(
                 f"observation {i}: water path {L:g} mm is outside the transducer's range "
                 f"[{mount.water_path_min_mm:g}, {mount.water_path_max_mm:g}] mm"
             )
@@ -188,34 +195,33 @@ class _Fit:
         return float(self.r @ self.r) / self.dof if self.dof > 0 else float("nan")
 
 
-def _fit(model: MeasurementModel, x0: Array) -> _Fit:
-    # MINPACK asks for the Jacobian at the point it has just evaluated and accepted: the
-    # residuals are evaluated with their Jacobian (most of one evaluation's cost is the
-    # arm's frames, which both share) and the Jacobian kept for that call.
-    last: dict[str, Array] = {}
+def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
+    # MINPACK asks for the Jacobian at the point it has just evaluated and accepted, and
+    # the solution is one it evaluated: the residuals are evaluated with their Jacobian
+    # (most of one evaluation's cost is the arm's frames, which both share) and the last
+    # few points kept.
+    seen: list[tuple[Array, Array, Array]] = []
 
-    def fun(x: Array) -> Array:
+    def evaluate(x: Array) -> tuple[Array, Array]:
+        for point in seen:
+            if np.array_equal(point[0], x):
+                return point[1], point[2]
         r, J = model.evaluate(x)
         assert J is not None
-        last["x"], last["J"] = np.array(x), J
-        return r
-
-    def jac(x: Array) -> Array:
-        if "x" in last and np.array_equal(last["x"], x):
-            return last["J"]
-        J = model.evaluate(x)[1]
-        assert J is not None
-        return J
+        seen.insert(0, (np.array(x), r, J))
+        del seen[3:]
+        return r, J
 
     m3, n = 3 * len(model.obs), len(model.layout)
     sol = least_squares(
-        fun, x0, jac=jac, method="lm" if m3 >= n else "trf", xtol=1e-15, ftol=1e-15,
-        gtol=1e-15, max_nfev=200 * n, x_scale="jac",
+        # (copies to MINPACK: the kept arrays stay the model's)
+        lambda x: evaluate(x)[0].copy(), x0, jac=lambda x: evaluate(x)[1].copy(),
+        method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=200 * n,
+        x_scale="jac",
     )
     x = np.array(sol.x)
     x[:6] = _wrap_rad(x[:6])
-    r, J = model.evaluate(x)
-    assert J is not None
+    r, J = evaluate(x)
     return _Fit(x, r, J, sol)
 
 
@@ -364,7 +370,8 @@ class _Fixed:
 
 def _transfer(src: MeasurementModel, x: Array, dst: MeasurementModel) -> Array:
     """A parameter vector of `src` in `dst`'s layout (nominal where src has none)."""
-    y = dst.initial_guess()
+    same_faces = all(f"face_{k}_offset" in src.layout.index for k in dst.layout.faces)
+    y = dst.nominal() if same_faces else dst.initial_guess()
     y[:6] = x[:6]
     for name, j in dst.layout.index.items():
         if name.startswith("dh_") or name.startswith(("block_tilt", "squint_")):
@@ -420,7 +427,7 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
     full = _rebuild(model, full_opts)
     plain = _rebuild(model, replace(o, extended=False))
     check_observability(plain, plain.initial_guess())
-    x = _fit(plain, plain.initial_guess()).x
+    x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
     src = plain
     opts, fixed = _reduce(model, full, _transfer(src, x, full))
     fit: _Fit | None = None

@@ -124,6 +124,7 @@ class ParameterLayout:
         names += [f"compliance_j{j}" for j in sorted(set(options.estimate_compliance))]
         self.names = names
         self.index = {n: i for i, n in enumerate(names)}
+        self._prior: Array | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -138,7 +139,14 @@ class ParameterLayout:
         return "deg"
 
     def prior(self) -> Array:
-        """Each unknown's prior range in internal units (rad, mm, 1)."""
+        """Each unknown's prior range in internal units (rad, mm, 1); read-only, computed
+        once (the extended identification asks a dozen times a solve)."""
+        if self._prior is None:
+            self._prior = self._priors()
+            self._prior.flags.writeable = False
+        return self._prior
+
+    def _priors(self) -> Array:
         o = self.options
         out = []
         for name in self.names:
@@ -287,14 +295,20 @@ class MeasurementModel:
         return dh_frames(q, self._theta_off, rows[0], rows[1], np.cos(rows[2]),
                          np.sin(rows[2]))
 
-    def initial_guess(self) -> Array:
-        """Zero offsets, unit sound speed, no squint or tilt, faces fitted to the data."""
+    def nominal(self) -> Array:
+        """Zero offsets, unit sound speed, no squint or tilt, the compliance at its stated
+        value, the faces at zero."""
         x = np.zeros(len(self.layout))
         if "sound_speed_scale" in self.layout.index:
             x[self.layout.index["sound_speed_scale"]] = 1.0
         c_nom = np.radians(_nominal_compliance(self.layout.options))
         for j, col in self.compliance:
             x[col] = c_nom[j]
+        return x
+
+    def initial_guess(self) -> Array:
+        """The nominal values with the faces fitted to the data."""
+        x = self.nominal()
         F = self.robot.flange(self.q_rad)
         p = F[:, :3, 3] + F[:, :3, :3] @ self.mount.face_mm
         n = self.block.face_normals[self.obs.face]
