@@ -15,7 +15,10 @@ quartiles, through the same calls the procedure makes:
   the holder's unknowns, no D-H deltas, no chi-square test, which this arm's D-H errors
   would fail).
 
-BLAS is held to one thread before numpy loads.
+BLAS is held to one thread before numpy loads. Each line gives the wall-clock median
+and quartiles, and the median of the process's CPU time (time.process_time): on a shared
+machine the wall clock mostly measures the other processes, the CPU time much less so;
+the load average is printed with them.
 
 Usage: python benchmarks/solver_timing.py [--repeat N]
 """
@@ -65,14 +68,16 @@ async def run_observations(seed: int) -> tuple[list[Observation], RunOptions, An
     return [p.observation() for p in run.peaks], opt, truth
 
 
-def timed(f: Callable[[], Any], repeat: int) -> tuple[Any, np.ndarray]:
+def timed(f: Callable[[], Any], repeat: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The result, and the wall-clock and CPU times of each call (ms)."""
     out = f()  # warm-up
-    t = []
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = f()
-        t.append(time.perf_counter() - t0)
-    return out, np.array(t) * 1e3
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return out, np.array(wall) * 1e3, np.array(cpu) * 1e3
 
 
 def main() -> None:
@@ -86,7 +91,8 @@ def main() -> None:
     mount, block = cell.transducer.to_mount(), cell.block.to_block()
     obs, opt, truth = asyncio.run(run_observations(args.seed))
     print(f"one dry run of the procedure (seed {args.seed}): {len(obs)} observations; "
-          f"timing, median of {args.repeat} (quartiles), one core")
+          f"timing, median of {args.repeat} (quartiles), one core; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     fits: list[tuple[str, Callable[[], Any]]] = [
         ("daemon's solve: identify_weighted, extended",
          lambda: identify_weighted(robot, mount, block, obs, opt.identification)[0]),
@@ -95,15 +101,15 @@ def main() -> None:
     ]
     med = {}
     for name, f in fits:
-        res, t = timed(f, args.repeat)
+        res, t, cpu = timed(f, args.repeat)
         q1, m, q3 = np.percentile(t, [25, 50, 75])
         med[name] = m
         err = np.max(np.abs(res.offsets_deg - truth))
-        print(f"  {name:45s} {m:7.1f} ms  ({q1:.1f} / {q3:.1f})  unknowns "
-              f"{len(res.parameters):2d}  max joint error {err:.4f} deg")
+        print(f"  {name:45s} {m:7.1f} ms  ({q1:.1f} / {q3:.1f})  CPU {np.median(cpu):6.1f} ms"
+              f"  unknowns {len(res.parameters):2d}  max joint error {err:.4f} deg")
     a, b = med[fits[0][0]], med[fits[1][0]]
     print(f"  ratio extended weighted / offsets-only: {a / b:.1f}  (goal for the daemon's "
-          "solve: <= 50 ms)")
+          f"solve: <= 50 ms); load average after: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
