@@ -233,6 +233,7 @@ class MeasurementModel:
         # its own
         faces3 = np.array([[j for j in range(3) if j != f] + [f] for f in range(3)])
         self._faces3 = faces3[obs.face]
+        self._rows = np.arange(len(obs))
         # the Jacobian's columns by kind (evaluate): rotations (frame, axis column of
         # it, parameter column): the joints about z_j, the D-H twists about x_(i+1); and
         # translations: the D-H d along z_i, a along x_(i+1)
@@ -348,17 +349,19 @@ class MeasurementModel:
 
         m, nparam = len(self.obs), len(self.layout)
         J = np.zeros((m, 3, nparam))
-        G = cross3(A, B)  # u x t1, u x t2, p x n
+        # u x t1, u x t2, p x n, whitened: every column below is whitened as it is made
+        G = cross3(A, B) * self.w[:, None]
+        w2 = self.w[2]
         n = B[:, 2]
         fr, ax, cols = self._rot
         W = F[:, fr, :3, ax]  # (k, m, 3): the rotation axes, at the points O
         Jr = G @ W.transpose(1, 2, 0)  # (einsum takes 30 times as long here)
-        Jr[:, 2] -= np.einsum("kmj,kmj->mk", W, cross3(F[:, fr, :3, 3], n))
+        Jr[:, 2] -= w2 * np.einsum("kmj,kmj->mk", W, cross3(F[:, fr, :3, 3], n))
         J[:, :, cols] = Jr
         fr, ax, cols = self._trans
         if len(cols):
-            J[:, 2, cols] = np.einsum("kmj,mj->mk", F[:, fr, :3, ax], n)
-        J[np.arange(m), 2, self.face_col] = -1.0
+            J[:, 2, cols] = w2 * np.einsum("kmj,mj->mk", F[:, fr, :3, ax], n)
+        J[self._rows, 2, self.face_col] = -w2
         for j, col in self.compliance:  # d(link angle)/dc_j = tau_j
             J[:, :, col] = J[:, :, j] * self.tau_knm[:, j, None]
         idx = self.layout.index
@@ -369,12 +372,11 @@ class MeasurementModel:
                 if name in idx:
                     J[:, :2, idx[name]] = np.einsum("mrj,mj->mr", G[:, :2], R6 @ w)
         if "sound_speed_scale" in idx:
-            J[:, 2, idx["sound_speed_scale"]] = -self.obs.water_path_mm
+            J[:, 2, idx["sound_speed_scale"]] = -w2 * self.obs.water_path_mm
         if self._tilt:
             # the normals turn by e x N: (e x b) . a = -e . (a x b)
             ax_i = [i for i, _ in self._tilt]
             J[:, :, [c for _, c in self._tilt]] = -G @ tilt_rates(tilt)[ax_i].T
-        J *= self.w[None, :, None]
         return r.reshape(-1), J.reshape(3 * m, nparam)
 
     def physical_residuals(self, x: Array) -> Array:
