@@ -30,10 +30,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from uscald.identification.observations import CalibrationResult, Parameter
-from uscald.kinematics import Array, RobotModel, xyz_rotation
+from uscald.kinematics import Array, RobotModel, matrix_to_rotvec, xyz_rotation
 from uscald.verification import calibrated_robot, joint_sag_deg
 
 # A compensated target must reach its pose under the calibrated model to this (its
@@ -53,6 +52,9 @@ def pose_matrix(pose: Array) -> Array:
 
 def pose_values(T: Array) -> Array:
     """A 4x4 pose -> x, y, z mm, rx, ry, rz deg (VAL3's trsf, rx, ry, rz in (-180, 180])."""
+    # scipy where it is used: the daemon imports this module (uscald.offload's reasons)
+    from scipy.spatial.transform import Rotation
+
     out = np.empty(6)
     out[:3] = T[:3, 3]
     out[3:] = Rotation.from_matrix(T[:3, :3]).as_euler("XYZ", degrees=True)
@@ -173,8 +175,8 @@ def compensate(cell: CalibratedCell, targets: list[Target], tool: Array | None =
     true = cmd + cell.zero_deg + joint_sag_deg(robot, cell.result, u_deg)
     F = arm.flange(np.radians(true))
     dp = np.linalg.norm(F[:, :3, 3] - flange_T[:, :3, 3], axis=1)
-    dr = np.degrees(np.linalg.norm(Rotation.from_matrix(
-        F[:, :3, :3] @ np.swapaxes(flange_T[:, :3, :3], -1, -2)).as_rotvec(), axis=1))
+    dr = np.degrees(np.linalg.norm(matrix_to_rotvec(
+        F[:, :3, :3] @ np.swapaxes(flange_T[:, :3, :3], -1, -2)), axis=1))
     pre = robot.flange(np.radians(cmd)) @ tool_T
     held = np.asarray(cell.held_deg, dtype=float)
     lo, hi = conv.limits_to_controller(np.array(robot.joint_min_deg),

@@ -20,11 +20,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from uscald.geometry import TransducerMount
 from uscald.identification.observations import CalibrationResult
-from uscald.kinematics import Array, RobotModel, aim_wrist, rotvec_to_matrix, unit
+from uscald.kinematics import (
+    Array,
+    RobotModel,
+    aim_wrist,
+    matrix_to_rotvec,
+    rotvec_to_matrix,
+    unit,
+)
 from uscald.verification import calibrated_robot, joint_sag_deg
 
 # Fewer poses inside the volume than this: the fit would describe a few poses, not the
@@ -142,7 +148,7 @@ def _tool_errors(nominal: RobotModel, arm: RobotModel, mount: TransducerMount, q
     Fc = arm.flange(np.radians(true_deg))
     dp = (Fc[:, :3, 3] + Fc[:, :3, :3] @ mount.face_mm) - (Fn[:, :3, 3] + Fn[:, :3, :3]
                                                              @ mount.face_mm)
-    dr = Rotation.from_matrix(Fc[:, :3, :3] @ np.swapaxes(Fn[:, :3, :3], -1, -2)).as_rotvec()
+    dr = matrix_to_rotvec(Fc[:, :3, :3] @ np.swapaxes(Fn[:, :3, :3], -1, -2))
     return dp, dr
 
 

@@ -151,28 +151,7 @@ class RobotModel:
     # ------------------------------------------------------------------ forward
     def frames(self, q_rad: Array) -> Array:
         """All frames T0_i, i = 0..6, for joint readings q (..., 6): shape (..., 7, 4, 4)."""
-        q = np.asarray(q_rad, dtype=float)
-        th = q + self._off
-        ct, st = np.cos(th), np.sin(th)
-        batch = q.shape[:-1]
-        A = np.zeros((*batch, 6, 4, 4))
-        A[..., 0, 0] = ct
-        A[..., 0, 1] = -st * self._ca
-        A[..., 0, 2] = st * self._sa
-        A[..., 0, 3] = self._a * ct
-        A[..., 1, 0] = st
-        A[..., 1, 1] = ct * self._ca
-        A[..., 1, 2] = -ct * self._sa
-        A[..., 1, 3] = self._a * st
-        A[..., 2, 1] = self._sa
-        A[..., 2, 2] = self._ca
-        A[..., 2, 3] = self._d
-        A[..., 3, 3] = 1.0
-        out = np.empty((*batch, 7, 4, 4))
-        out[..., 0, :, :] = np.eye(4)
-        for i in range(6):
-            out[..., i + 1, :, :] = out[..., i, :, :] @ A[..., i, :, :]
-        return out
+        return dh_frames(q_rad, self._off, self._d, self._a, self._ca, self._sa)
 
     def flange(self, q_rad: Array) -> Array:
         """Flange pose T0_6 (..., 4, 4)."""
@@ -292,28 +271,49 @@ class RobotModel:
         return qf.reshape(*batch, 6), done.reshape(batch)
 
 
-# Below this angle (rad) the rotations' sin(t)/t terms are taken from their series: the
-# quotients lose their precision near zero. (numpy, not scipy's Rotation: the daemon
-# imports this module, and scipy would take 40 MB of its memory for these two maps.)
-_SMALL_ANGLE_RAD = 1e-3
+def dh_frames(q_rad: Array, theta_offset_rad: Array, d_mm: Array, a_mm: Array,
+              cos_alpha: Array, sin_alpha: Array) -> Array:
+    """RobotModel.frames of the D-H rows given as arrays (6,) each: the identification
+    evaluates arms whose rows it changes at every step, without building a model."""
+    q = np.asarray(q_rad, dtype=float)
+    th = q + theta_offset_rad
+    ct, st = np.cos(th), np.sin(th)
+    batch = q.shape[:-1]
+    A = np.zeros((*batch, 6, 4, 4))
+    A[..., 0, 0] = ct
+    A[..., 0, 1] = -st * cos_alpha
+    A[..., 0, 2] = st * sin_alpha
+    A[..., 0, 3] = a_mm * ct
+    A[..., 1, 0] = st
+    A[..., 1, 1] = ct * cos_alpha
+    A[..., 1, 2] = -ct * sin_alpha
+    A[..., 1, 3] = a_mm * st
+    A[..., 2, 1] = sin_alpha
+    A[..., 2, 2] = cos_alpha
+    A[..., 2, 3] = d_mm
+    A[..., 3, 3] = 1.0
+    out = np.empty((*batch, 7, 4, 4))
+    out[..., 0, :, :] = np.eye(4)
+    for i in range(6):
+        out[..., i + 1, :, :] = out[..., i, :, :] @ A[..., i, :, :]
+    return out
 
 
 def rotvec_to_matrix(rotvec: Array) -> Array:
-    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians
-    (Rodrigues: I + sin t / t K + 2 sin^2(t/2) / t^2 K^2, K the cross-product matrix)."""
+    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) in radians.
+
+    Rodrigues' formula R = I + A K + B K^2 (K the cross-product matrix of the vector),
+    with A = sin t / t and B = (1 - cos t) / t^2 = A(t/2)^2 / 2 written so that neither
+    loses digits at small angles; numpy only, as fast for one vector as for many (the
+    identification evaluates a few per model evaluation)."""
     rv = np.asarray(rotvec, dtype=float)
-    t = np.linalg.norm(rv, axis=-1)
-    t2 = t * t
-    safe = np.where(t < _SMALL_ANGLE_RAD, 1.0, t)
-    small = t < _SMALL_ANGLE_RAD
-    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0,
-                 2.0 * np.sin(0.5 * safe) ** 2 / (safe * safe))
-    x, y, z = rv[..., 0], rv[..., 1], rv[..., 2]
-    zero = np.zeros_like(x)
-    K = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
-                  np.stack([-y, x, zero], -1)], -2)
-    m: Array = np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    t = np.sqrt(np.einsum("...i,...i->...", rv, rv))
+    A = np.sinc(t / np.pi)[..., None, None]
+    B = 0.5 * np.sinc(t / (2.0 * np.pi))[..., None, None] ** 2
+    K = np.zeros((*rv.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -rv[..., 2], rv[..., 1], -rv[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = rv[..., 2], -rv[..., 1], rv[..., 0]
+    m: Array = np.eye(3) + A * K + B * (K @ K)
     return m
 
 
@@ -351,17 +351,33 @@ def matrix_to_rotvec(matrix: Array) -> Array:
     return out
 
 
+# Below this angle (rad) matrix_to_rotvec's t / sin(t/2) is taken from its series: the
+# quotient loses its precision near zero. (numpy, not scipy's Rotation, for both maps:
+# the daemon imports this module, and scipy would take 40 MB of its memory.)
+_SMALL_ANGLE_RAD = 1e-3
+
+
+def cross3(a: Array, b: Array) -> Array:
+    """a x b over the last axis of 3, broadcast like np.cross (which spends several
+    times the arithmetic's time on moving axes, for the identification's small batches)."""
+    out: Array = a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+    return out
+
+
+_NEXT, _PREV = [1, 2, 0], [2, 0, 1]  # cross3's component order
+
+
 def xyz_rotation(angles_rad: Array) -> Array:
     """Rx(a) Ry(b) Rz(c): successive rotations about x, then the new y, then the new z
     (VAL3's trsf convention, and the block tilt's)."""
-    a, b, c = (float(v) for v in angles_rad)
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    # the three elementary rotations' product written out (the emulator calls this at
-    # every pulse: scipy's Rotation is general, and ~20x slower per small call)
-    return np.array([
+    ca, cb, cc = np.cos(angles_rad)
+    sa, sb, sc = np.sin(angles_rad)
+    out: Array = np.array([
         [cb * cc, -cb * sc, sb],
-        [sa * sb * cc + ca * sc, -sa * sb * sc + ca * cc, -sa * cb],
-        [-ca * sb * cc + sa * sc, ca * sb * sc + sa * cc, ca * cb]])
+        [ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb],
+        [sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb],
+    ])
+    return out
 
 
 def unit(v: Array) -> Array:

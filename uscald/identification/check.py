@@ -35,8 +35,6 @@ from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.stats import chi2, norm
 
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.exact import build_model, fitted_options
@@ -167,6 +165,8 @@ def prediction_zero(ref: ReferenceModel, correction_now_deg: Array, change_sigma
             assert J is not None
             return np.vstack([J, L.T])
 
+        from scipy.optimize import least_squares  # (the daemon keeps scipy out: offload)
+
         sol = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12,
                             max_nfev=50 * len(x0))
         A = jac(sol.x)
@@ -245,12 +245,16 @@ def _floats(a: Array) -> list[float]:
 
 def chi2_limit(alpha: float, dof: int) -> float:
     """The test's threshold: the chi-square quantile 1 - alpha for `dof` degrees of freedom."""
+    from scipy.stats import chi2
+
     return float(chi2.ppf(1.0 - alpha, dof))
 
 
 def significance_k(alpha: float, n: int = 6) -> float:
     """How many sigmas a joint's change must reach to count: the two-sided normal
     quantile at alpha shared by the n joints (Bonferroni)."""
+    from scipy.stats import norm
+
     return float(norm.ppf(1.0 - alpha / (2.0 * n)))
 
 

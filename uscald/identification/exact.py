@@ -64,6 +64,11 @@ CORRELATION_REPORTED = 0.9
 # A measured water path may exceed the transducer's nominal range by the sound-speed
 # error and the noise (the range is on the true path); beyond this it is no reading.
 WATER_PATH_MARGIN_MM = 1.0
+# The extended identification's first fit, of the plain model, only gives the point at
+# which the set is reduced and the start of the reduced fits (which converge to 1e-15):
+# 1e-10 moves that point by ~1e-10 of itself and saves a fifth of the weighted solve's
+# model evaluations.
+PLAIN_TOL = 1e-10
 
 
 def build_model(
@@ -84,15 +89,17 @@ def build_model(
         raise IdentificationError(
             f"observation {int(np.flatnonzero(bad)[0])}: joints or water path not a number"
         )
-    for i, q in enumerate(obs.joints_deg):
-        outside = robot.limit_violations(q)
-        if outside:
-            raise IdentificationError(f"observation {i}: {outside[0]}")
+    outside = np.flatnonzero(~robot.within_limits(obs.joints_deg))
+    if outside.size:
+        i = int(outside[0])
+        raise IdentificationError(
+            f"observation {i}: {robot.limit_violations(obs.joints_deg[i])[0]}")
     lo = mount.water_path_min_mm - WATER_PATH_MARGIN_MM
     hi = mount.water_path_max_mm + WATER_PATH_MARGIN_MM
-    for i, L in enumerate(obs.water_path_mm):
-        if not lo <= L <= hi:
-            raise IdentificationError(
+    beyond = np.flatnonzero(~((lo <= obs.water_path_mm) & (obs.water_path_mm <= hi)))
+    if beyond.size:
+        i, L = int(beyond[0]), float(obs.water_path_mm[beyond[0]])
+        raise IdentificationError(
                 f"observation {i}: water path {L:g} mm is outside the transducer's range "
                 f"[{mount.water_path_min_mm:g}, {mount.water_path_max_mm:g}] mm"
             )
@@ -190,28 +197,37 @@ class _Fit:
         return float(self.r @ self.r) / self.dof if self.dof > 0 else float("nan")
 
 
-def _fit(model: MeasurementModel, x0: Array) -> _Fit:
+def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
     # scipy where a fit runs: the daemon imports this module but runs its fits in its
     # worker process (uscald.offload), and keeps scipy's ~75 MB out of its memory
     from scipy.optimize import least_squares
 
-    def fun(x: Array) -> Array:
-        return model.evaluate(x, want_jac=False)[0]
+    # MINPACK asks for the Jacobian at the point it has just evaluated and accepted, and
+    # the solution is one it evaluated: the residuals are evaluated with their Jacobian
+    # (most of one evaluation's cost is the arm's frames, which both share) and the last
+    # few points kept.
+    seen: list[tuple[Array, Array, Array]] = []
 
-    def jac(x: Array) -> Array:
-        J = model.evaluate(x)[1]
+    def evaluate(x: Array) -> tuple[Array, Array]:
+        for point in seen:
+            if np.array_equal(point[0], x):
+                return point[1], point[2]
+        r, J = model.evaluate(x)
         assert J is not None
-        return J
+        seen.insert(0, (np.array(x), r, J))
+        del seen[3:]
+        return r, J
 
     m3, n = 3 * len(model.obs), len(model.layout)
     sol = least_squares(
-        fun, x0, jac=jac, method="lm" if m3 >= n else "trf", xtol=1e-15, ftol=1e-15,
-        gtol=1e-15, max_nfev=200 * n, x_scale="jac",
+        # (copies to MINPACK: the kept arrays stay the model's)
+        lambda x: evaluate(x)[0].copy(), x0, jac=lambda x: evaluate(x)[1].copy(),
+        method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=200 * n,
+        x_scale="jac",
     )
     x = np.array(sol.x)
     x[:6] = _wrap_rad(x[:6])
-    r, J = model.evaluate(x)
-    assert J is not None
+    r, J = evaluate(x)
     return _Fit(x, r, J, sol)
 
 
@@ -250,8 +266,7 @@ def _tests(fit: _Fit, alpha: float) -> _Tests:
     r = fit.r.reshape(m, 3)
     Ub = U.reshape(m, 3, -1)
     Q = np.eye(3)[None] - Ub @ Ub.transpose(0, 2, 1)
-    T = np.array([float(ri @ np.linalg.pinv(Qi, rcond=1e-9, hermitian=True) @ ri)
-                  for ri, Qi in zip(r, Q, strict=True)])
+    T = np.einsum("ni,nij,nj->n", r, np.linalg.pinv(Q, rcond=1e-9, hermitian=True), r)
     return _Tests(
         variance_factor=fit.variance_factor,
         upper=float(chi2.ppf(1 - alpha, dof) / dof),
@@ -363,7 +378,8 @@ class _Fixed:
 
 def _transfer(src: MeasurementModel, x: Array, dst: MeasurementModel) -> Array:
     """A parameter vector of `src` in `dst`'s layout (nominal where src has none)."""
-    y = dst.initial_guess()
+    same_faces = all(f"face_{k}_offset" in src.layout.index for k in dst.layout.faces)
+    y = dst.nominal() if same_faces else dst.initial_guess()
     y[:6] = x[:6]
     for name, j in dst.layout.index.items():
         if name.startswith("dh_") or name.startswith(("block_tilt", "squint_")):
@@ -419,19 +435,24 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
     full = _rebuild(model, full_opts)
     plain = _rebuild(model, replace(o, extended=False))
     check_observability(plain, plain.initial_guess())
-    x = _fit(plain, plain.initial_guess()).x
+    x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
     src = plain
     opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    fit: _Fit | None = None
     for _ in range(2):
         reduced = _rebuild(model, opts)
-        x = _fit(reduced, _transfer(src, x, reduced)).x
+        fit = _fit(reduced, _transfer(src, x, reduced))
+        x = fit.x
         src = reduced
         opts2, fixed = _reduce(model, full, _transfer(src, x, full))
         if opts2 == opts:
             break
         opts = opts2
+        fit = None
+    # the set settled: its fit is the solution (fitting it again from there moved the
+    # estimate by 1e-10 of a sigma, and cost a tenth of the solve)
     reduced = _rebuild(model, opts)
-    return _identify(reduced, _transfer(src, x, reduced), fixed)
+    return _identify(reduced, _transfer(src, x, reduced), fixed, fit)
 
 
 def fitted_options(options: IdentificationOptions, result: CalibrationResult
@@ -482,13 +503,14 @@ def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, 
 
 
 def _identify(model: MeasurementModel, x0: Array | None = None,
-              fixed: _Fixed | None = None) -> CalibrationResult:
+              fixed: _Fixed | None = None, fit: _Fit | None = None) -> CalibrationResult:
+    """The result of the fit from x0 (or of `fit`, one of this layout ending at x0)."""
     layout = model.layout
     o = layout.options
     n = len(layout)
     x0 = model.initial_guess() if x0 is None else x0
     warns = check_observability(model, x0)
-    fit = _fit(model, x0)
+    fit = _fit(model, x0) if fit is None else fit
     x, J, sol = fit.x, fit.J, fit.sol
     # Observability where it matters: at the solution, with the prior ranges.
     report = analyse(J, layout.names, layout.prior())

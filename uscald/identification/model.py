@@ -22,7 +22,14 @@ import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
 from uscald.identification.observations import ObservationSet
-from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, DHLink, RobotModel
+from uscald.kinematics import (
+    CONTROLLER_CORRECTION_LIMIT_DEG,
+    Array,
+    DHLink,
+    RobotModel,
+    cross3,
+    dh_frames,
+)
 
 BLOCK_TILT_AXES = ("x", "y", "z")
 # The D-H deltas the extended identification may estimate: d, a (mm) and alpha (deg) of
@@ -117,6 +124,7 @@ class ParameterLayout:
         names += [f"compliance_j{j}" for j in sorted(set(options.estimate_compliance))]
         self.names = names
         self.index = {n: i for i, n in enumerate(names)}
+        self._prior: Array | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -131,7 +139,14 @@ class ParameterLayout:
         return "deg"
 
     def prior(self) -> Array:
-        """Each unknown's prior range in internal units (rad, mm, 1)."""
+        """Each unknown's prior range in internal units (rad, mm, 1); read-only, computed
+        once (the extended identification asks a dozen times a solve)."""
+        if self._prior is None:
+            self._prior = self._priors()
+            self._prior.flags.writeable = False
+        return self._prior
+
+    def _priors(self) -> Array:
         o = self.options
         out = []
         for name in self.names:
@@ -167,6 +182,13 @@ def _nominal_compliance(o: IdentificationOptions) -> Array:
     return c
 
 
+def _index_columns(rows: list[tuple[int, int, int]]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame, axis, column) triples as three index arrays."""
+    a = np.array(rows, dtype=int).reshape(-1, 3)
+    return a[:, 0], a[:, 1], a[:, 2]
+
+
 def with_dh_deltas(robot: RobotModel, deltas: dict[str, float]) -> RobotModel:
     """`robot` with D-H deltas added ({"dh_a_2": mm, "dh_alpha_3": rad, ...})."""
     if not deltas:
@@ -197,7 +219,32 @@ class MeasurementModel:
         self.q_rad = np.radians(obs.joints_deg)
         self.dh = [(i, layout.index[f"dh_{kind}_{i + 1}"], kind) for i in range(6)
                    for kind in DH_KINDS if f"dh_{kind}_{i + 1}" in layout.index]
+        # the nominal D-H rows as arrays, and where each estimated delta adds to them
+        # (row 0 d, 1 a, 2 alpha): with_dh_deltas' sums, without building a model
+        self._theta_off = np.array([lk.theta_offset_rad for lk in robot.links])
+        self._dh_rows = np.array([[lk.d_mm for lk in robot.links],
+                                  [lk.a_mm for lk in robot.links],
+                                  [lk.alpha_rad for lk in robot.links]])
+        self._dh_at = (np.array([DH_KINDS.index(kind) for _, _, kind in self.dh], dtype=int),
+                       np.array([i for i, _, _ in self.dh], dtype=int),
+                       np.array([col for _, col, _ in self.dh], dtype=int))
         self.face_col = np.array([layout.index[f"face_{k}_offset"] for k in obs.face])
+        # each observation's two other faces (their normals are its face's tangents), then
+        # its own
+        faces3 = np.array([[j for j in range(3) if j != f] + [f] for f in range(3)])
+        self._faces3 = faces3[obs.face]
+        self._rows = np.arange(len(obs))
+        # the Jacobian's columns by kind (evaluate): rotations (frame, axis column of
+        # it, parameter column): the joints about z_j, the D-H twists about x_(i+1); and
+        # translations: the D-H d along z_i, a along x_(i+1)
+        rot = [(j, 2, j) for j in range(6)] + [(i + 1, 0, col) for i, col, kind in self.dh
+                                               if kind == "alpha"]
+        trans = [(i, 2, col) if kind == "d" else (i + 1, 0, col)
+                 for i, col, kind in self.dh if kind != "alpha"]
+        self._rot, self._trans = _index_columns(rot), _index_columns(trans)
+        self._squint = any(n.startswith("squint_") for n in layout.names)
+        self._tilt = [(i, layout.index[f"block_tilt_{a}"]) for i, a in enumerate(BLOCK_TILT_AXES)
+                      if f"block_tilt_{a}" in layout.index]
         o = layout.options
         # compliance: (joint index, column) and the gravity torques (kN m) at the
         # readings (at the offsets' scale, a torque moves by far less than its error)
@@ -239,14 +286,30 @@ class MeasurementModel:
         return with_dh_deltas(self.robot, {self.layout.names[col]: float(x[col])
                                            for _, col, _ in self.dh})
 
-    def initial_guess(self) -> Array:
-        """Zero offsets, unit sound speed, no squint or tilt, faces fitted to the data."""
+    def _frames(self, x: Array, q: Array) -> Array:
+        """The frames of the arm with the estimated D-H deltas (self.arm(x).frames(q))."""
+        if not self.dh:
+            return self.robot.frames(q)
+        rows = self._dh_rows.copy()
+        kind, link, col = self._dh_at
+        rows[kind, link] += x[col]
+        return dh_frames(q, self._theta_off, rows[0], rows[1], np.cos(rows[2]),
+                         np.sin(rows[2]))
+
+    def nominal(self) -> Array:
+        """Zero offsets, unit sound speed, no squint or tilt, the compliance at its stated
+        value, the faces at zero."""
         x = np.zeros(len(self.layout))
         if "sound_speed_scale" in self.layout.index:
             x[self.layout.index["sound_speed_scale"]] = 1.0
         c_nom = np.radians(_nominal_compliance(self.layout.options))
         for j, col in self.compliance:
             x[col] = c_nom[j]
+        return x
+
+    def initial_guess(self) -> Array:
+        """The nominal values with the faces fitted to the data."""
+        x = self.nominal()
         F = self.robot.flange(self.q_rad)
         p = F[:, :3, 3] + F[:, :3, :3] @ self.mount.face_mm
         n = self.block.face_normals[self.obs.face]
@@ -257,76 +320,63 @@ class MeasurementModel:
 
     # ------------------------------------------------------------ evaluation
     def evaluate(self, x: Array, want_jac: bool = True) -> tuple[Array, Array | None]:
-        """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n)."""
+        """Whitened residuals (3m,) and, if asked, their Jacobian (3m, n).
+
+        One batch over the observations, a handful of numpy calls whatever the layout.
+        Each residual is a dot product b . a: (t1, u), (t2, u), (n, p). A rotation w
+        about an axis through o turns u by w x u and p by w x (p - o), so its column is
+        w . (u x t1), w . (u x t2), w . (p x n) - w . (o x n) (triple products): the
+        joint offsets (z_j at o_j) and the D-H twists (x_(i+1) at o_(i+1)) in one call;
+        a D-H length moves p along its axis v only: n . v."""
         dq, psi, chi, s, tilt = self.unpack(x)
         q = self.q_rad + dq + self.c0 * self.tau_knm
         for j, col in self.compliance:
             q[:, j] += x[col] * self.tau_knm[:, j]
-        F = self.arm(x).frames(q)
+        F = self._frames(x, q)
         R6 = F[:, 6, :3, :3]
         beam_f = self.mount.squinted_beam(psi, chi)
         u = R6 @ beam_f
         p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
-        N = self.block.normals @ tilt_matrix(tilt).T  # nominal normals, tilted by the estimate
-        k = self.obs.face
-        n = N[k]
-        others = np.array([[j for j in range(3) if j != f] for f in range(3)])
-        t1 = N[others[k, 0]]
-        t2 = N[others[k, 1]]
-        c = x[self.face_col]
-        L = self.obs.water_path_mm
-        m = len(self.obs)
-        r = np.empty((m, 3))
-        r[:, 0] = np.einsum("ij,ij->i", t1, u)
-        r[:, 1] = np.einsum("ij,ij->i", t2, u)
-        r[:, 2] = np.einsum("ij,ij->i", n, p) - c - s * L
+        # nominal normals, tilted by the estimate
+        N = self.block.normals @ tilt_matrix(tilt).T if self._tilt else self.block.normals
+        B = N[self._faces3]  # (m, 3, 3): t1, t2, n
+        A = np.stack((u, u, p), axis=1)
+        r = np.einsum("mrj,mrj->mr", B, A)
+        r[:, 2] -= x[self.face_col] + s * self.obs.water_path_mm
         r *= self.w
         if not want_jac:
             return r.reshape(-1), None
 
-        nparam = len(self.layout)
+        m, nparam = len(self.obs), len(self.layout)
         J = np.zeros((m, 3, nparam))
-        z = F[:, :6, :3, 2]  # joint axes
-        o = F[:, :6, :3, 3]
-        du = np.cross(z, u[:, None, :])  # (m, 6, 3)
-        dp = np.cross(z, p[:, None, :] - o)
-        J[:, 0, :6] = np.einsum("ij,ikj->ik", t1, du)
-        J[:, 1, :6] = np.einsum("ij,ikj->ik", t2, du)
-        J[:, 2, :6] = np.einsum("ij,ikj->ik", n, dp)
-        J[np.arange(m), 2, self.face_col] = -1.0
+        # u x t1, u x t2, p x n, whitened: every column below is whitened as it is made
+        G = cross3(A, B) * self.w[:, None]
+        w2 = self.w[2]
+        n = B[:, 2]
+        fr, ax, cols = self._rot
+        W = F[:, fr, :3, ax]  # (k, m, 3): the rotation axes, at the points O
+        Jr = G @ W.transpose(1, 2, 0)  # (einsum takes 30 times as long here)
+        Jr[:, 2] -= w2 * np.einsum("kmj,kmj->mk", W, cross3(F[:, fr, :3, 3], n))
+        J[:, :, cols] = Jr
+        fr, ax, cols = self._trans
+        if len(cols):
+            J[:, 2, cols] = w2 * np.einsum("kmj,mj->mk", F[:, fr, :3, ax], n)
+        J[self._rows, 2, self.face_col] = -w2
         for j, col in self.compliance:  # d(link angle)/dc_j = tau_j
             J[:, :, col] = J[:, :, j] * self.tau_knm[:, j, None]
-        a, b = self.mount.squint_rates(chi)
         idx = self.layout.index
-        for name, axis in (("squint_in_plane", a), ("squint_out_of_plane", b)):
-            if name in idx:
-                dv = R6 @ np.cross(axis, beam_f)  # exact: axis from squint_rates
-                J[:, 0, idx[name]] = np.einsum("ij,ij->i", t1, dv)
-                J[:, 1, idx[name]] = np.einsum("ij,ij->i", t2, dv)
+        if self._squint:
+            # the beam turns about R6 w (squint_rates' exact axes), the face stays
+            for name, w in zip(("squint_in_plane", "squint_out_of_plane"),
+                               self.mount.squint_rates(chi), strict=True):
+                if name in idx:
+                    J[:, :2, idx[name]] = np.einsum("mrj,mj->mr", G[:, :2], R6 @ w)
         if "sound_speed_scale" in idx:
-            J[:, 2, idx["sound_speed_scale"]] = -L
-        rates = tilt_rates(tilt)
-        for ax_i, ax in enumerate(BLOCK_TILT_AXES):
-            name = f"block_tilt_{ax}"
-            if name in idx:
-                e = rates[ax_i]
-                J[:, 0, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t1), u)
-                J[:, 1, idx[name]] = np.einsum("ij,ij->i", np.cross(e, t2), u)
-                J[:, 2, idx[name]] = np.einsum("ij,ij->i", np.cross(e, n), p)
-        for i, col, kind in self.dh:
-            # Link i+1 = Rz(theta) Tz(d) Tx(a) Rx(alpha), frames i (before) and i+1 (after):
-            # d translates along z_i, a along x_(i+1), alpha turns about x_(i+1) at o_(i+1).
-            if kind == "d":
-                J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i, :3, 2])
-            elif kind == "a":
-                J[:, 2, col] = np.einsum("ij,ij->i", n, F[:, i + 1, :3, 0])
-            else:
-                xa = F[:, i + 1, :3, 0]
-                dv = np.cross(xa, u)
-                J[:, 0, col] = np.einsum("ij,ij->i", t1, dv)
-                J[:, 1, col] = np.einsum("ij,ij->i", t2, dv)
-                J[:, 2, col] = np.einsum("ij,ij->i", n, np.cross(xa, p - F[:, i + 1, :3, 3]))
-        J *= self.w[None, :, None]
+            J[:, 2, idx["sound_speed_scale"]] = -w2 * self.obs.water_path_mm
+        if self._tilt:
+            # the normals turn by e x N: (e x b) . a = -e . (a x b)
+            ax_i = [i for i, _ in self._tilt]
+            J[:, :, [c for _, c in self._tilt]] = -G @ tilt_rates(tilt)[ax_i].T
         return r.reshape(-1), J.reshape(3 * m, nparam)
 
     def physical_residuals(self, x: Array) -> Array:
