@@ -44,6 +44,8 @@ def free_port() -> int:
     raise RuntimeError("no free port below the ephemeral range")
 
 
+# fine_poses: 6 is the shortest run that succeeds (tests whose daemon needs "a
+# succeeded run", not its accuracy, take it: each pose is seconds of the suite's CPU)
 def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 20,
                  devices: str = 'mode = "embedded"\n') -> Path:
     fine = "" if fine_poses is None else f"[calibration]\nfine_poses = {fine_poses}\n"

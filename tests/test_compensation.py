@@ -163,7 +163,7 @@ def test_the_daemon_compensates_for_its_correction(robot, cal, poses, tmp_path, 
 
     asyncio.run(seed())
     port = free_port()
-    d = Daemon(write_config(tmp_path / "serve.toml", state, port), port)
+    d = Daemon(write_config(tmp_path / "serve.toml", state, port, fine_poses=6), port)
     daemons.append(d)
     d.wait_ready()
     c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=60.0)

@@ -99,10 +99,12 @@ async def test_a_link_cut_at_one_pose_is_waited_for_and_the_run_goes_on(
                 cut.at(n_bytes)
                 outage.append(asyncio.create_task(_outage(cut, float(rng.uniform(0.3, 1.0)))))
 
-        # 8 fine poses: 6 leave J2's sigma at the check's limit for some seeds (0.0101
-        # deg against 0.01), which is not what this test is about
-        run = await run_calibration(robot, cell, devices, RunOptions.for_cell(
-            cell, seed=seed, fine_poses=8, dry_run=True, reconnect_budget_s=5.0), sink=sink)
+        # a short run, its sigma checks eased: a reconnect, not the accuracy, is under test
+        # (8 fine poses leave J2's sigma at the cell's 0.01 deg for some seeds)
+        eased = cell.model_copy(update={"checks": cell.checks.model_copy(
+            update={"max_offset_sigma_deg": 0.05})})
+        run = await run_calibration(robot, eased, devices, RunOptions.for_cell(
+            eased, seed=seed, fine_poses=6, dry_run=True, reconnect_budget_s=5.0), sink=sink)
         await outage[0]
         assert cut.in_motion_while_down == [0]  # the arm stopped meanwhile
         assert devices.controller.counters.lost >= 1 and devices.controller.counters.connects >= 2

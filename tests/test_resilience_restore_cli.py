@@ -25,7 +25,7 @@ def test_a_controller_restarted_without_its_data_is_an_alarm_and_restore_fixes_i
         tmp_path: Path) -> None:
     state = tmp_path / "state"
     port = free_port()
-    config = write_config(tmp_path / "serve.toml", state, port, fine_poses=20)
+    config = write_config(tmp_path / "serve.toml", state, port, fine_poses=6)
     d = Daemon(config, port)
     try:
         d.wait_ready(timeout=120)

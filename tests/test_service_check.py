@@ -16,7 +16,7 @@ from test_service_metrics import samples, value
 
 def test_check_through_the_daemon_writes_nothing(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    d = Daemon(write_config(tmp_path / "c.toml", tmp_path / "state", port,
+    d = Daemon(write_config(tmp_path / "c.toml", tmp_path / "state", port, fine_poses=6,
                             devices='mode = "embedded"\n[check]\nposes = 6\n'), port)
     daemons.append(d)
     d.wait_ready()

@@ -45,7 +45,7 @@ def test_a_second_daemon_on_the_state_directory_exits_2_and_the_first_run_succee
         tmp_path: Path) -> None:
     state = tmp_path / "state"
     port = free_port()
-    first = Daemon(write_config(tmp_path / "a.toml", state, port, fine_poses=20), port)
+    first = Daemon(write_config(tmp_path / "a.toml", state, port, fine_poses=6), port)
     second = None
     try:
         first.wait_ready(timeout=120)
@@ -55,7 +55,7 @@ def test_a_second_daemon_on_the_state_directory_exits_2_and_the_first_run_succee
         port2 = free_port()
         second = subprocess.Popen(
             [sys.executable, "-c", _PRIMED, "serve", "--config",
-             str(write_config(tmp_path / "b.toml", state, port2, fine_poses=20))],
+             str(write_config(tmp_path / "b.toml", state, port2, fine_poses=6))],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, env=env, cwd=ROOT)
         assert second.stdout is not None and second.stdin is not None

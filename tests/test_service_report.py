@@ -51,7 +51,7 @@ def _run(d: Daemon, body: dict[str, Any]) -> tuple[httpx.Client, str, dict[str, 
 def test_report_of_a_succeeded_run(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
     state = tmp_path / "state"
-    d = Daemon(write_config(tmp_path / "ok.toml", state, port), port)
+    d = Daemon(write_config(tmp_path / "ok.toml", state, port, fine_poses=6), port)
     daemons.append(d)
     d.wait_ready()
     c, run_id, end = _run(d, {"apply": "manual", "why": HOSTILE})

@@ -311,6 +311,10 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         (422, "a field at fault"),
         (502, "a correction write not read back as written (restored)"),
         (503, "the controller does not answer"))
+    # an HTML route's refusals are JSON all the same (FastAPI would document them in the
+    # route's own media type)
+    html_errors = {s: {"description": r["description"], "content": {"application/json": {
+        "schema": {"$ref": "#/components/schemas/ErrorOut"}}}} for s, r in errors.items()}
     # what a POST may be refused with besides
     posting = described(
         (403, "from another site's page (Origin)"),
@@ -470,9 +474,10 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             links_ok_at=runner.links_ok_at, links_problem=runner.links_problem)
 
     @api.get("/calibrations/{run_id}/report", response_class=HTMLResponse,
-             responses={200: {"content": {"text/html": {}},
+             responses={**html_errors,
+                        200: {"content": {"text/html": {}},
                               "description": "the run's self-contained HTML report"},
-                        404: {"description": "no such run"}})
+                        404: {**html_errors[404], "description": "no such run"}})
     async def report(run_id: str, who: Who, runner: R) -> Response:
         row = await runner.get(run_id)
         obs = await runner.store.observations(run_id)
@@ -497,7 +502,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     # compensated targets and the exported model (uscald.service.products)
     add_product_routes(api, Who, R, posting, described(
         (409, "no calibration applied yet, or the run named not succeeded")))
-    _check_routes(api, Who, C, posting, described)
+    _check_routes(api, Who, C, posting, described, html_errors)
     app.include_router(api)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
@@ -530,7 +535,8 @@ class _UnauthorizedError(Exception):
 
 
 def _check_routes(api: APIRouter, Who: Any, C: Any, posting: dict[int | str, Any],
-                  described: Callable[..., dict[int | str, Any]]) -> None:
+                  described: Callable[..., dict[int | str, Any]],
+                  html_errors: dict[int | str, Any]) -> None:
     """The zero check's routes (uscald.service.checks; docs/check.md)."""
 
     @api.post("/checks", status_code=202, response_model=Accepted, responses={
@@ -561,8 +567,10 @@ def _check_routes(api: APIRouter, Who: Any, C: Any, posting: dict[int | str, Any
         return rows
 
     @api.get("/checks/{check_id}/report", response_class=HTMLResponse,
-             responses={200: {"content": {"text/html": {}},
-                              "description": "the check's one-page HTML report"}})
+             responses={**html_errors,
+                        200: {"content": {"text/html": {}},
+                              "description": "the check's one-page HTML report"},
+                        404: {**html_errors[404], "description": "no such check"}})
     async def check_report(check_id: str, who: Who, checker: C) -> Response:
         row = await checker.get(check_id)
         obs = await checker.runner.store.check_observations(check_id)
