@@ -119,7 +119,10 @@ class DigitizerAdapter:
         self.client: Digitizer | None = None
 
     async def connect(self) -> None:
-        self.client = Digitizer(DigitizerSettings(channel=self.ends.can_channel))
+        # no frame is lost on this bus: a watchdog that a loaded machine cannot outlast
+        # (the watchdog is test_digitizer.py's)
+        self.client = Digitizer(DigitizerSettings(channel=self.ends.can_channel,
+                                                  watchdog_s=10.0))
         await self.client.start()
 
     async def request(self) -> Any:

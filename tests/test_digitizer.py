@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import time
+import threading
 from collections.abc import AsyncIterator
 
 import can
 import numpy as np
 import pytest
-from fakes.faulty_can import FaultyCanRelay
+from conftest import eventually
+from fakes.faulty_can import CountingVirtualBus, FaultyCanRelay, relayed_digitizer
 
 from uscald.acoustics import water_path_mm
 from uscald.devices.digitizer import (
@@ -59,13 +60,17 @@ async def rig(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-d
     at_normal(world)
     emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=dev))
     await emu.start()
-    client = Digitizer(DigitizerSettings(channel=host, watchdog_s=0.3))
+    # the watchdog in the device's time while frames are on their way, real time once
+    # the bus is quiet (relayed_digitizer)
+    host_bus = CountingVirtualBus(host)
+    client = relayed_digitizer(relay, DigitizerSettings(channel=host, watchdog_s=0.3),
+                               host_bus, world)
     await client.start()
     yield world, emu, client, relay
-    await client.close()
-    await emu.close()
+    # at once: each stop waits out its reader's receive timeout (0.22 s in a row)
+    await asyncio.gather(client.close(), emu.close(), asyncio.to_thread(relay.close))
     emu.bus.shutdown()
-    relay.close()
+    host_bus.shutdown()
 
 
 async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-def]
@@ -83,11 +88,10 @@ async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-d
     other_host = can.Bus(interface="virtual", channel=client.settings.channel)
     other_host.send(can.Message(arbitration_id=m.frame_id, data=raw, is_extended_id=False))
     other_host.shutdown()
-    for _ in range(100):  # an ack nobody waits for is kept as the last one, not queued
-        if client.last_ack is not None and client.last_ack.status.name == "BAD_VALUE":
-            break
-        await asyncio.sleep(0.01)
-    assert client.last_ack is not None and client.last_ack.status.name == "BAD_VALUE"
+    # an ack nobody waits for is kept as the last one, not queued
+    await eventually(lambda: client.last_ack is not None
+                     and client.last_ack.status != AckStatus.OK, "the device's answer")
+    assert client.last_ack is not None and client.last_ack.status == AckStatus.BAD_VALUE
     assert emu.config == cfg
 
 
@@ -192,7 +196,7 @@ async def test_garbage_frames_are_counted_and_survived(rig) -> None:  # type: ig
     relay.host_side.send(can.Message(arbitration_id=gate_id, data=b"\x01", is_extended_id=False))
     relay.host_side.send(can.Message(arbitration_id=0x281, data=b"\x07" * 8,
                                      is_extended_id=False))
-    await asyncio.sleep(0.05)
+    await eventually(lambda: client.counters.frames == 2, "the two frames handled")
     assert client.counters.bad_frames == 2
     assert len((await client.acquire(5)).results) == 5
 
@@ -214,42 +218,44 @@ def test_cantools_choices_are_not_strings() -> None:
     assert GateResult.decode(raw).status is GateStatus.ECHO
 
 
-async def test_close_does_not_block_the_loop(robot, cell) -> None:  # type: ignore[no-untyped-def]
-    """Notifier.stop() joins its thread for up to its timeout (~80 ms here); the client
-    keeps it off the loop. A ticker (1 ms sleeps) records the loop's longest gap during
-    close(); over 5 closes the smallest of those gaps must stay under 20 ms (a blocking
-    close() gives ~80 ms every time; a loaded machine may stretch one gap, not five)."""
-    gap_limit_s = 0.020
-    longest: list[float] = []
-    took: list[float] = []
-    for _ in range(5):
-        client = Digitizer(DigitizerSettings(channel=f"close-{next(_ids)}"))
-        await client.start()
-        gaps: list[float] = []
-        closing = asyncio.Event()
+class _LoopWitnessBus(CountingVirtualBus):
+    """A bus whose reader, once `witness` is set, returns from its receive only after the
+    loop has run a callback it hands the loop; the callback notes whether the reader's
+    Notifier was still stopping then (still registered: python-can unregisters it as
+    stop() returns). Stopping joins this reader, so a close() that stopped it on the
+    loop would let the loop run only after the join gave up, with the Notifier gone."""
 
-        async def tick(gaps: list[float] = gaps, closing: asyncio.Event = closing) -> None:
-            last = time.perf_counter()
-            while not closing.is_set():
-                await asyncio.sleep(0.001)
-                now = time.perf_counter()
-                gaps.append(now - last)
-                last = now
+    def __init__(self, channel: str) -> None:
+        super().__init__(channel)
+        self.witness: asyncio.AbstractEventLoop | None = None
+        self.ran_while_stopping: bool | None = None
+        self._ran = threading.Event()
 
-        t = asyncio.create_task(tick())
-        await asyncio.sleep(0.01)
-        gaps.clear()
-        t0 = time.perf_counter()
-        await client.close()
-        took.append(time.perf_counter() - t0)
-        closing.set()
-        await t
-        longest.append(max(gaps))
-    print(f"\nclose() took {[f'{x * 1e3:.0f}' for x in took]} ms; the loop's longest gap "
-          f"{[f'{x * 1e3:.1f}' for x in longest]} ms")
-    # the check can see a blocking close only if close() lasts well beyond the limit
-    assert max(took) > 2 * gap_limit_s, took
-    assert min(longest) < gap_limit_s, longest
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        got = super()._recv_internal(timeout)
+        if self.witness is not None and not self._ran.is_set():
+            self.witness.call_soon_threadsafe(self._note)
+            self._ran.wait(30.0)  # the deadline only catches a hang
+        return got
+
+    def _note(self) -> None:
+        self.ran_while_stopping = bool(can.Notifier.find_instances(self))
+        self._ran.set()
+
+
+async def test_close_does_not_block_the_loop() -> None:
+    """Notifier.stop() joins its receive thread (up to its receive timeout, 0.1 s); the
+    client keeps that off the loop: the loop runs while the reader is being stopped.
+    The mutant (`self._notifier.stop()` on the loop) blocks the loop until the join
+    gives up (5 s), and the witness sees the Notifier already gone. A state, not a time:
+    no threshold a loaded machine can cross."""
+    bus = _LoopWitnessBus(f"close-{next(_ids)}")
+    client = Digitizer(DigitizerSettings(channel=bus.channel_id), bus=bus)
+    await client.start()
+    bus.witness = asyncio.get_running_loop()
+    await client.close()
+    bus.shutdown()
+    assert bus.ran_while_stopping is True
 
 
 async def test_over_udp_multicast(robot, cell) -> None:  # type: ignore[no-untyped-def]
@@ -264,7 +270,9 @@ async def test_over_udp_multicast(robot, cell) -> None:  # type: ignore[no-untyp
     at_normal(world)
     emu = DigitizerEmulator(world, can.Bus(interface="udp_multicast", channel=group))
     await emu.start()
-    client = Digitizer(DigitizerSettings(interface="udp_multicast", channel=group))
+    # nothing lost on the loopback: a watchdog a loaded machine cannot outlast
+    client = Digitizer(DigitizerSettings(interface="udp_multicast", channel=group,
+                                         watchdog_s=10.0))
     await client.start()
     try:
         for n in (4, 16, 8):
@@ -287,6 +295,7 @@ async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_b
     every GateResult of the stopped burst comes before that answer, and the ACQUIRE fires
     its pulses, consecutive from where the stopped burst ended."""
     ch = f"dig-raw-{next(_ids)}"
+    HANG_S = 30.0  # the waits only catch a hang: the frames come, however late
     world = CellWorld.build(robot, cell, seed=2, noise="realistic")
     at_normal(world)
     emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=ch))
@@ -301,14 +310,14 @@ async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_b
 
     try:
         send("Control", Control(Command.ACQUIRE, 1000).encode())
-        first = await asyncio.wait_for(reader.get_message(), 2.0)
+        first = await asyncio.wait_for(reader.get_message(), HANG_S)
         assert first.arbitration_id == gate_id
         send("Control", Control(Command.STOP).encode())
         send("GateConfig", emu.config.encode())
         send("Control", Control(Command.ACQUIRE, 5).encode())
         before, after, ack = [GateResult.decode(bytes(first.data))], [], None
         while len(after) < 5:
-            msg = await asyncio.wait_for(reader.get_message(), 2.0)
+            msg = await asyncio.wait_for(reader.get_message(), HANG_S)
             if msg.arbitration_id == ack_id:
                 ack = GateConfigAck.decode(bytes(msg.data))
             elif msg.arbitration_id == gate_id:

@@ -7,13 +7,14 @@ from __future__ import annotations
 import asyncio
 import itertools
 import random
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 
 import can
 import pytest
-from fakes.faulty_can import FailingVirtualBus, FaultyCanRelay
+from fakes.faulty_can import FailingVirtualBus, FaultyCanRelay, relayed_digitizer
 from test_digitizer import at_normal
 
 from uscald.devices.digitizer import (
@@ -48,16 +49,18 @@ async def rig(robot, cell, seed: int) -> AsyncIterator[Rig]:  # type: ignore[no-
     emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=dev))
     await emu.start()
     host_bus = FailingVirtualBus(host)
-    client = Digitizer(DigitizerSettings(channel=host, watchdog_s=0.25), bus=host_bus)
+    # the watchdog in the device's time while frames are on their way, real time once
+    # the bus is quiet (relayed_digitizer): a loaded machine delays frames, loses none
+    client = relayed_digitizer(relay, DigitizerSettings(channel=host, watchdog_s=0.25),
+                               host_bus, world)
     await client.start()
     try:
         yield Rig(world, emu, client, relay, host_bus)
     finally:
-        await client.close()
-        await emu.close()
+        # at once: each stop waits out its reader's receive timeout (0.22 s in a row)
+        await asyncio.gather(client.close(), emu.close(), asyncio.to_thread(relay.close))
         emu.bus.shutdown()
         host_bus.shutdown()
-        relay.close()
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -186,19 +189,23 @@ async def test_frames_of_a_failed_burst_held_back_on_the_way_are_not_taken_by_th
 @pytest.mark.parametrize("seed", SEEDS[:10])
 async def test_a_stopped_burst_whose_end_is_not_answered_is_ended_by_the_next_call(
         robot, cell, seed: int, caplog: pytest.LogCaptureFixture) -> None:  # type: ignore[no-untyped-def]
-    """The stall outlasts the request timeout: the failing burst raises its own error
-    without knowing where its frames end (a warning says so). The next acquire stops and
-    asks again first, and its bursts still get exactly their own pulses."""
+    """The stall outlasts the request timeout (it lasts until the test ends it): the
+    failing burst raises its own error without knowing where its frames end (a warning
+    says so). The next acquire stops and asks again first, and its bursts still get
+    exactly their own pulses."""
     rng = random.Random(seed)
     async with rig(robot, cell, seed) as r:
         await r.client.configure_gate(GateConfig(20_000.0, 190_000.0, 10.0, 1))
         r.relay.error_probability = 0.8
         r.relay.stall_after_error_frames = r.client.settings.error_frames_tolerated + 1
-        r.relay.stall_s = r.client.settings.request_timeout_s + 0.2
+        r.relay.stall_s = None  # the answer held back until release_stall()
         with pytest.raises(DigitizerBusError, match="error frames since the last burst"):
             await r.client.acquire(200)
+        r.relay.release_stall()
         assert "the stopped burst is not known to be over: " in caplog.text
-        assert "no GateConfigAck within 0.5 s" in caplog.text
+        # the wait follows the link's latency, never below the floor (0.5 s)
+        waited = re.search(r"no GateConfigAck within ([\d.]+) s", caplog.text)
+        assert waited and float(waited[1]) >= r.client.settings.request_timeout_s
         r.relay.error_probability = 0.0
         for _ in range(3):
             count = rng.randint(4, 16)

@@ -1,29 +1,52 @@
 """A CAN relay between two python-can virtual channels that drops frames, repeats them
 (repeated pulse counters), raises error frames, stalls (frames held back, in order) and
-goes bus-off; and a virtual bus whose controller fails as a real one does
-(CanOperationError on send or receive). Seeded."""
+goes bus-off; a virtual bus whose controller fails as a real one does
+(CanOperationError on send or receive); and the digitizer client's watchdog clock for
+a test, which stands still while frames are on their way (BusQuietClock). Seeded."""
 
 from __future__ import annotations
 
 import random
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import can
 from can.interfaces.virtual import VirtualBus
 
+from uscald.devices.digitizer import BusCounters, Digitizer, DigitizerSettings
 from uscald.protocols.digitizer_can import Command, Control, frame_id
+from uscald.sim.world import CellWorld
 
 _GATE_ID = frame_id("GateResult")
 _ACK_ID = frame_id("GateConfigAck")
 _CONTROL_ID = frame_id("Control")
 
 
+class CountingVirtualBus(VirtualBus):
+    """A virtual bus that counts the frames it puts on its channel (from any thread)."""
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        super().__init__(channel=channel, **kwargs)
+        self.sent = 0
+        self._count_lock = threading.Lock()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        with self._count_lock:  # counted before it is on its way: never seen uncounted
+            self.sent += 1
+        try:
+            super().send(msg, timeout)
+        except BaseException:
+            with self._count_lock:
+                self.sent -= 1
+            raise
+
+
 class FaultyCanRelay:
     def __init__(self, device_channel: str, host_channel: str, seed: int = 0) -> None:
-        self.device_side = can.Bus(interface="virtual", channel=device_channel)
-        self.host_side = can.Bus(interface="virtual", channel=host_channel)
+        self.device_side = CountingVirtualBus(device_channel)
+        self.host_side = CountingVirtualBus(host_channel)
         self.rng = random.Random(seed)
         self.drop_probability = 0.0
         self.repeat_probability = 0.0
@@ -32,7 +55,7 @@ class FaultyCanRelay:
         # Once, after that many error frames: the path to the host stalls for stall_s, the
         # device's frames waiting in order (a loaded host reading late, a full socket buffer)
         self.stall_after_error_frames: int | None = None
-        self.stall_s = 0.0
+        self.stall_s: float | None = 0.0
         # Once: the next GateConfigAck (and all behind it, in order) held back this long,
         # as a host too busy to read its socket (a late answer, not a lost one)
         self.hold_next_ack_s = 0.0
@@ -48,6 +71,13 @@ class FaultyCanRelay:
         # pulse counters of the GateResults passed to the host, and of those dropped
         self.forwarded: list[int] = []
         self.lost: list[int] = []
+        # the bus's work in hand, for busy(): the host's frames taken (relayed or not), and
+        # the GateResults still due of the last ACQUIRE relayed (none after a STOP)
+        self.from_host = 0
+        self.pulses_due = 0
+        # a stall held until release_stall() (stall_s None): an event that comes late by
+        # the test's doing, not by a time that a loaded machine may outlast
+        self._stall_released = threading.Event()
         self._lock = threading.Lock()
         self._notifiers = [
             can.Notifier(self.device_side, [self._to_host], timeout=0.05),
@@ -55,46 +85,76 @@ class FaultyCanRelay:
         ]
 
     def _to_host(self, msg: can.Message) -> None:
+        gate = msg.arbitration_id == _GATE_ID and len(msg.data) >= 2
         with self._lock:
-            if self.bus_off:
-                return
-            gate = msg.arbitration_id == _GATE_ID and len(msg.data) >= 2
-            counter = int.from_bytes(msg.data[:2], "little") if gate else -1
-            if gate and self._losing:
-                self.dropped += 1
-                self.lost.append(counter)
-                return
-            if self.rng.random() < self.drop_probability:
-                self.dropped += 1
-                if gate:
-                    self.lost.append(counter)
-                return
-            if msg.arbitration_id == _ACK_ID and self.hold_next_ack_s > 0:
-                hold, self.hold_next_ack_s = self.hold_next_ack_s, 0.0
-                self.acks_held += 1
-                time.sleep(hold)  # this thread forwards all: the rest wait
-            if self.rng.random() < self.error_probability:
-                self._error_frame()
-                if self.error_frames_sent == self.stall_after_error_frames:
-                    time.sleep(self.stall_s)  # this thread forwards all: the rest wait
-            self.host_side.send(msg)
+            try:
+                self._relay_to_host(msg, gate)
+            finally:
+                if gate and self.pulses_due > 0:
+                    self.pulses_due -= 1  # relayed or not, it is no longer due
+
+    def _relay_to_host(self, msg: can.Message, gate: bool) -> None:
+        """Under self._lock."""
+        if self.bus_off:
+            return
+        counter = int.from_bytes(msg.data[:2], "little") if gate else -1
+        if gate and self._losing:
+            self.dropped += 1
+            self.lost.append(counter)
+            return
+        if self.rng.random() < self.drop_probability:
+            self.dropped += 1
             if gate:
-                self.forwarded.append(counter)
-            if self.rng.random() < self.repeat_probability:
-                self.repeated += 1
-                self.host_side.send(msg)
+                self.lost.append(counter)
+            return
+        if msg.arbitration_id == _ACK_ID and self.hold_next_ack_s > 0:
+            hold, self.hold_next_ack_s = self.hold_next_ack_s, 0.0
+            self.acks_held += 1
+            time.sleep(hold)  # this thread forwards all: the rest wait
+        if self.rng.random() < self.error_probability:
+            self._error_frame()
+            if self.error_frames_sent == self.stall_after_error_frames:
+                self._stall()  # this thread forwards all: the rest wait
+        self.host_side.send(msg)
+        if gate:
+            self.forwarded.append(counter)
+        if self.rng.random() < self.repeat_probability:
+            self.repeated += 1
+            self.host_side.send(msg)
 
     def _to_device(self, msg: can.Message) -> None:
-        if msg.arbitration_id == _CONTROL_ID:
-            with self._lock:
-                cmd = Control.decode(bytes(msg.data)).command
-                if cmd == Command.ACQUIRE and self.lose_next_burst:
-                    self.lose_next_burst, self._losing = False, True
-                    self.bursts_lost += 1
-                elif cmd == Command.STOP:
-                    self._losing = False
-        if not self.bus_off:
-            self.device_side.send(msg)
+        try:
+            if msg.arbitration_id == _CONTROL_ID:
+                with self._lock:
+                    ctl = Control.decode(bytes(msg.data))
+                    if ctl.command == Command.ACQUIRE and self.lose_next_burst:
+                        self.lose_next_burst, self._losing = False, True
+                        self.bursts_lost += 1
+                    elif ctl.command == Command.STOP:
+                        self._losing = False
+                    if not self.bus_off and ctl.command in (Command.ACQUIRE, Command.STOP):
+                        self.pulses_due = ctl.count if ctl.command == Command.ACQUIRE else 0
+            if not self.bus_off:
+                self.device_side.send(msg)
+        finally:
+            self.from_host += 1  # once it is relayed: in hand until then
+
+    def _stall(self) -> None:
+        if self.stall_s is None:
+            self._stall_released.wait(30.0)  # the deadline only catches a test that hangs
+        else:
+            time.sleep(self.stall_s)
+
+    def release_stall(self) -> None:
+        self._stall_released.set()
+
+    def busy(self, host_bus: CountingVirtualBus, host: BusCounters) -> bool:
+        """Frames on their way between the client (on `host_bus`, `host` its counters)
+        and the device, or pulses of its burst still to come: the host's frames not yet
+        taken here, GateResults due, frames sent to the host that its client has not
+        handled yet (counters.frames counts every frame it handles)."""
+        return (host_bus.sent > self.from_host or self.pulses_due > 0
+                or self.host_side.sent > host.frames)
 
     def _error_frame(self) -> None:
         self.error_frames_sent += 1
@@ -112,13 +172,14 @@ class FaultyCanRelay:
         self.bus_off = True
 
     def close(self) -> None:
+        self.release_stall()
         for n in self._notifiers:
             n.stop(timeout=0.2)
         self.device_side.shutdown()
         self.host_side.shutdown()
 
 
-class FailingVirtualBus(VirtualBus):
+class FailingVirtualBus(CountingVirtualBus):
     """A virtual bus whose controller fails as socketcan's does: with `send_error` set,
     send raises it (bus-off is ENETDOWN, a full queue ENOBUFS: CanOperationError); with
     `queue_full`, send waits its whole timeout for room, then fails (ENOBUFS); with
@@ -126,7 +187,7 @@ class FailingVirtualBus(VirtualBus):
     down), which ends the Notifier's thread."""
 
     def __init__(self, channel: str, **kwargs: Any) -> None:
-        super().__init__(channel=channel, **kwargs)
+        super().__init__(channel, **kwargs)
         self.send_error: can.CanError | None = None
         self.queue_full = False
         self.recv_error: can.CanError | None = None
@@ -152,3 +213,49 @@ class FailingVirtualBus(VirtualBus):
         if msg is not None:
             self._frames_before_error -= 1
         return msg, filtered
+
+
+class BusQuietClock:
+    """The digitizer client's watchdog clock in a test (`Digitizer(clock=)`). While the
+    bus is busy (`busy()`: frames on their way through the relay, pulses of the burst
+    still to come) it follows the emulated cell's modelled time (`modelled()`: a pulse
+    period per pulse, the time a real digitizer takes), not the wall clock: the
+    emulator's synthesis of a pulse and a loaded machine's delays add none. While the
+    bus is idle, real time. So a burst ends quiet only once nothing more can come (then
+    after the watchdog's time, as on an idle machine), and a watchdog that counted from
+    the burst's start would still see a long burst's modelled time. Only the loop calls
+    it. Held at most `hang_s` in a row: a miscount fails the test instead of hanging it.
+    """
+
+    def __init__(self, modelled: Callable[[], float], busy: Callable[[], bool] = lambda: False,
+                 hang_s: float = 30.0) -> None:
+        self.modelled = modelled
+        self.busy = busy
+        self.hang_s = hang_s
+        self.held_s = 0.0  # wall time not counted (busy), less the modelled time counted
+        self._last = time.monotonic()
+        self._last_modelled = modelled()
+        self._since: float | None = None  # when the present busy spell began
+
+    def __call__(self) -> float:
+        t, m = time.monotonic(), self.modelled()
+        if self.busy():
+            # since the last reading, frames were on their way: the device's time counts
+            if self._since is None:
+                self._since = self._last
+            if t - self._since < self.hang_s:
+                self.held_s += (t - self._last) - max(m - self._last_modelled, 0.0)
+        else:
+            self._since = None
+        self._last, self._last_modelled = t, m
+        return t - self.held_s
+
+
+def relayed_digitizer(relay: FaultyCanRelay, settings: DigitizerSettings,
+                      bus: CountingVirtualBus, world: CellWorld) -> Digitizer:
+    """The client on the relay's host side (`bus`), its watchdog on a BusQuietClock that
+    the relay holds while frames are on their way, on `world`'s modelled time."""
+    clock = BusQuietClock(lambda: world.clock.now())
+    client = Digitizer(settings, bus=bus, clock=clock)
+    clock.busy = lambda: relay.busy(bus, client.counters)
+    return client

@@ -158,8 +158,12 @@ class Digitizer:
     STOP_ATTEMPTS = 3  # STOPs sent before a device still BUSY fails the call
 
     def __init__(self, settings: DigitizerSettings | None = None,
-                 bus: can.BusABC | None = None) -> None:
+                 bus: can.BusABC | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """`clock`: the watchdog's seconds (a burst's quiet time); the tests' stands still
+        while frames are on their way (tests/fakes/faulty_can.py's BusQuietClock)."""
         self.settings = settings or DigitizerSettings()
+        self._clock = clock
         s = self.settings
         if s.node not in NODES:
             raise DigitizerError(f"digitizer node {s.node!r}: must be {NODES.start}.."
@@ -271,7 +275,7 @@ class Digitizer:
     def handle(self, msg: can.Message) -> None:
         c = self.counters
         c.frames += 1
-        c.last_frame_at = time.monotonic()
+        c.last_frame_at = self._clock()
         if msg.is_error_frame:
             c.error_frames += 1
             self._errors += 1
@@ -452,7 +456,7 @@ class Digitizer:
                                      f"before is not known to be over ({exc}); configuring "
                                      f"the gate ends it") from None
         loop = asyncio.get_running_loop()
-        w = _Window(count, loop.create_future(), last_at=time.monotonic())
+        w = _Window(count, loop.create_future(), last_at=self._clock())
         self._window = w
         # or "complete" (the last pulse's frame arrived), "quiet", or "stopped" (failed
         # midway, then closed by the device's answer: _next is set by that)
@@ -460,7 +464,7 @@ class Digitizer:
         try:
             await self._send("Control", self._control(Command.ACQUIRE, count),
                              f"ACQUIRE {count}")
-            w.last_at = time.monotonic()
+            w.last_at = self._clock()
             wait = self.settings.watchdog_s
             # Only the watchdog's end wakes this loop, never a frame: it sleeps again for
             # what is left of the watchdog time after the last frame.
@@ -475,7 +479,7 @@ class Digitizer:
                         raise
                     ended = "complete"
                     break
-                wait = w.last_at + self.settings.watchdog_s - time.monotonic()
+                wait = w.last_at + self.settings.watchdog_s - self._clock()
                 if wait <= 0:
                     ended = "quiet"
                     break
