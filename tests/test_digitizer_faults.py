@@ -234,26 +234,15 @@ async def test_bus_off_on_send_fails_the_burst_naming_it_then_recovers(
 async def test_a_send_waiting_for_room_does_not_block_the_loop(
         robot, cell) -> None:  # type: ignore[no-untyped-def]
     """The transmit queue is full: bus.send waits its timeout, then fails. The loop keeps
-    running meanwhile (other tasks tick), and the failure names the frame."""
+    running meanwhile (the bus's witness: a callback the waiting send hands the loop runs
+    while it still waits), and the failure names the frame."""
     async with rig(robot, cell, 0) as r:
         r.host_bus.queue_full = True
-        ticks = 0
-
-        async def tick() -> None:
-            nonlocal ticks
-            while True:
-                ticks += 1
-                await asyncio.sleep(0.005)
-
-        t = asyncio.create_task(tick())
-        await asyncio.sleep(0)
-        ticks = 0
+        r.host_bus.witness = asyncio.get_running_loop()
         with pytest.raises(DigitizerBusError, match=r"cannot send Control \(ACQUIRE 4\): "
                                                     r"Transmit buffer full"):
             await r.client.acquire(4)
-        during = ticks
-        t.cancel()
-        assert during >= 2  # the loop ran while the send waited
+        assert r.host_bus.loop_ran_while_waiting is True
         r.host_bus.queue_full = False
         assert len((await r.client.acquire(4)).results) == 4
 

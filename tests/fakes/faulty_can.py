@@ -6,6 +6,7 @@ a test, which stands still while frames are on their way (BusQuietClock). Seeded
 
 from __future__ import annotations
 
+import asyncio
 import random
 import threading
 import time
@@ -184,12 +185,18 @@ class FailingVirtualBus(CountingVirtualBus):
     send raises it (bus-off is ENETDOWN, a full queue ENOBUFS: CanOperationError); with
     `queue_full`, send waits its whole timeout for room, then fails (ENOBUFS); with
     `fail_recv`, the receive after the next `after` frames raises (the interface went
-    down), which ends the Notifier's thread."""
+    down), which ends the Notifier's thread. With `witness` (a loop) set, a send waiting
+    for room also waits for that loop to run a callback it hands it, which notes whether
+    the send was still waiting then (`loop_ran_while_waiting`): a send made on the loop
+    would let it run only after it failed."""
 
     def __init__(self, channel: str, **kwargs: Any) -> None:
         super().__init__(channel, **kwargs)
         self.send_error: can.CanError | None = None
         self.queue_full = False
+        self.witness: asyncio.AbstractEventLoop | None = None
+        self.loop_ran_while_waiting: bool | None = None
+        self._waiting = False
         self.recv_error: can.CanError | None = None
         self._frames_before_error = 0
 
@@ -201,9 +208,21 @@ class FailingVirtualBus(CountingVirtualBus):
         if self.send_error is not None:
             raise self.send_error
         if self.queue_full:
-            time.sleep(timeout or 0.0)  # socketcan: select() for room, up to the timeout
+            self._waiting = True
+            try:
+                if self.witness is not None:
+                    ran = threading.Event()
+                    self.witness.call_soon_threadsafe(self._note_waiting, ran)
+                    ran.wait(30.0)  # the deadline only catches a hang
+                time.sleep(timeout or 0.0)  # socketcan: select() for room, up to the timeout
+            finally:
+                self._waiting = False
             raise can.CanOperationError("Transmit buffer full", 105)
         super().send(msg, timeout)
+
+    def _note_waiting(self, ran: threading.Event) -> None:
+        self.loop_ran_while_waiting = self._waiting
+        ran.set()
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self.recv_error is not None and self._frames_before_error <= 0:
