@@ -75,10 +75,19 @@ async def test_verify_catches_a_device_that_does_not_apply(rig, monkeypatch) -> 
 
 
 async def test_late_replies_within_timeout(rig) -> None:  # type: ignore[no-untyped-def]
-    world, emu, flaky, client = rig
+    """Replies late (the line delays 0.1 s each way) are waited for, up to the client's
+    timeout: one far longer than the delay (a loaded machine adds its own to the 0.2 s,
+    and could outlast the rig's 0.3 s), and yet a client that waited less than 0.2 s
+    would fail."""
+    world, emu, flaky, _ = rig
+    client = PulserReceiver(PulserSettings(flaky.url, timeout_s=10.0))
     await client.open()
-    flaky.late(0.1)
-    assert await client.set("GN", 30) == "30.0"
+    try:
+        flaky.late(0.1)
+        assert await client.set("GN", 30) == "30.0"
+        assert client.bad_replies == 0
+    finally:
+        await client.close()
 
 
 async def test_silent_device_times_out(rig) -> None:  # type: ignore[no-untyped-def]
