@@ -77,8 +77,8 @@ async def test_verify_catches_a_device_that_does_not_apply(rig, monkeypatch) -> 
 async def test_late_replies_within_timeout(rig) -> None:  # type: ignore[no-untyped-def]
     """Replies late (the line delays 0.1 s each way) are waited for, up to the client's
     timeout: one far longer than the delay (a loaded machine adds its own to the 0.2 s,
-    and could outlast the rig's 0.3 s), and yet a client that waited less than 0.2 s
-    would fail."""
+    and could outlast the rig's 0.3 s). A client that gave up within 0.1 s fails here
+    (tried: 0.09 s; at 0.15 s its second try takes the first's late reply)."""
     world, emu, flaky, _ = rig
     client = PulserReceiver(PulserSettings(flaky.url, timeout_s=10.0))
     await client.open()
