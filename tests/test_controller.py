@@ -136,7 +136,7 @@ async def test_unknown_and_malformed_requests(link) -> None:  # type: ignore[no-
     world, emu, client = link
     assert client._writer is not None
     client._writer.write(Frame(MsgType.MOVE_JOINTS, 2, 0, b"\x00" * 7).encode())  # short body
-    await asyncio.sleep(0.05)
+    await eventually(lambda: emu.garbage > 0, "the frame refused")
     assert emu.garbage == 1
     assert np.allclose(await client.read_joints(), world.arm.encoders_deg)  # link still fine
 
@@ -225,8 +225,7 @@ async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ig
         target = world.arm.encoders_deg + np.array([30.0, 0, 0, 0, 0, 0])
         with pytest.raises(RobotStateStaleError, match="motion stopped"):
             await client.move_joints(target, 10.0)
-        await asyncio.sleep(0.05)
-        assert not world.arm.moving
+        await eventually(lambda: not world.arm.moving, "the arm stopped")
         assert world.arm.encoders_deg[0] < target[0]
     finally:
         await client.close()

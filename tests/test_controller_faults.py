@@ -161,14 +161,18 @@ async def test_corrupted_state_stream_never_gives_a_wrong_reading(robot, cell) -
 async def test_a_lost_state_link_is_recovered(robot, cell) -> None:  # type: ignore[no-untyped-def]
     """Cut the state link (only it) again and again: each time `connected` goes false
     and the next move reconnects both links and succeeds, for the life of the client."""
+    # the state stream's staleness (0.25 s) is not under test: a loaded machine must not
+    # stop a move on it
     world, emu, client, _, ps = await rig(robot, cell, time_scale=1.0, proxy_motion=False,
-                                          proxy_state=True)
+                                          proxy_state=True, stale_after_s=10.0)
     assert ps is not None
     try:
         for _ in range(3):
             ps.cut()
-            await asyncio.sleep(0.05)
-            assert not client.connected
+            await eventually(lambda: not client.connected, "the cut seen by the client")
+            # and by the controller: until then it refuses a new state client (one per
+            # port), which the proxy has already accepted (formerly a 50 ms sleep covered it)
+            await eventually(lambda: emu._state_writer is None, "the cut seen by the controller")
             target = world.arm.encoders_deg + np.array([0.5, 0, 0, 0, 0, 0])
             reached = await client.move_joints(target, 20.0)
             assert np.allclose(reached, target, atol=1e-9)
