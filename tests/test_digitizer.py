@@ -58,13 +58,14 @@ async def rig(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-d
     relay = FaultyCanRelay(dev, host, seed=n)
     world = CellWorld.build(robot, cell, seed=2, noise="realistic")
     at_normal(world)
-    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=dev))
+    dev_bus = CountingVirtualBus(dev)
+    emu = DigitizerEmulator(world, dev_bus)
     await emu.start()
     # the watchdog in the device's time while frames are on their way, real time once
     # the bus is quiet (relayed_digitizer)
     host_bus = CountingVirtualBus(host)
     client = relayed_digitizer(relay, DigitizerSettings(channel=host, watchdog_s=0.3),
-                               host_bus, world)
+                               host_bus, world, dev_bus)
     await client.start()
     yield world, emu, client, relay
     # at once: each stop waits out its reader's receive timeout (0.22 s in a row)

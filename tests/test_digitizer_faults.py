@@ -14,7 +14,12 @@ from dataclasses import dataclass
 
 import can
 import pytest
-from fakes.faulty_can import FailingVirtualBus, FaultyCanRelay, relayed_digitizer
+from fakes.faulty_can import (
+    CountingVirtualBus,
+    FailingVirtualBus,
+    FaultyCanRelay,
+    relayed_digitizer,
+)
 from test_digitizer import at_normal
 
 from uscald.devices.digitizer import (
@@ -46,13 +51,14 @@ async def rig(robot, cell, seed: int) -> AsyncIterator[Rig]:  # type: ignore[no-
     relay = FaultyCanRelay(dev, host, seed=seed)
     world = CellWorld.build(robot, cell, seed=2, noise="realistic")
     at_normal(world)
-    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=dev))
+    dev_bus = CountingVirtualBus(dev)
+    emu = DigitizerEmulator(world, dev_bus)
     await emu.start()
     host_bus = FailingVirtualBus(host)
     # the watchdog in the device's time while frames are on their way, real time once
     # the bus is quiet (relayed_digitizer): a loaded machine delays frames, loses none
     client = relayed_digitizer(relay, DigitizerSettings(channel=host, watchdog_s=0.25),
-                               host_bus, world)
+                               host_bus, world, dev_bus)
     await client.start()
     try:
         yield Rig(world, emu, client, relay, host_bus)

@@ -75,6 +75,7 @@ class FaultyCanRelay:
         # the bus's work in hand, for busy(): the host's frames taken (relayed or not), and
         # the GateResults still due of the last ACQUIRE relayed (none after a STOP)
         self.from_host = 0
+        self.from_device = 0
         self.pulses_due = 0
         # a stall held until release_stall() (stall_s None): an event that comes late by
         # the test's doing, not by a time that a loaded machine may outlast
@@ -91,6 +92,7 @@ class FaultyCanRelay:
             try:
                 self._relay_to_host(msg, gate)
             finally:
+                self.from_device += 1
                 if gate and self.pulses_due > 0:
                     self.pulses_due -= 1  # relayed or not, it is no longer due
 
@@ -149,12 +151,12 @@ class FaultyCanRelay:
     def release_stall(self) -> None:
         self._stall_released.set()
 
-    def busy(self, host_bus: CountingVirtualBus, host: BusCounters) -> bool:
+    def in_flight(self, host_bus: CountingVirtualBus, device_bus: CountingVirtualBus,
+                  host: BusCounters) -> bool:
         """Frames on their way between the client (on `host_bus`, `host` its counters)
-        and the device, or pulses of its burst still to come: the host's frames not yet
-        taken here, GateResults due, frames sent to the host that its client has not
-        handled yet (counters.frames counts every frame it handles)."""
-        return (host_bus.sent > self.from_host or self.pulses_due > 0
+        and the device (on `device_bus`): sent, and not yet taken here, or not yet
+        handled by the client (counters.frames counts every frame it handles)."""
+        return (host_bus.sent > self.from_host or device_bus.sent > self.from_device
                 or self.host_side.sent > host.frames)
 
     def _error_frame(self) -> None:
@@ -235,35 +237,39 @@ class FailingVirtualBus(CountingVirtualBus):
 
 
 class BusQuietClock:
-    """The digitizer client's watchdog clock in a test (`Digitizer(clock=)`). While the
-    bus is busy (`busy()`: frames on their way through the relay, pulses of the burst
-    still to come) it follows the emulated cell's modelled time (`modelled()`: a pulse
-    period per pulse, the time a real digitizer takes), not the wall clock: the
-    emulator's synthesis of a pulse and a loaded machine's delays add none. While the
-    bus is idle, real time. So a burst ends quiet only once nothing more can come (then
-    after the watchdog's time, as on an idle machine), and a watchdog that counted from
-    the burst's start would still see a long burst's modelled time. Only the loop calls
-    it. Held at most `hang_s` in a row: a miscount fails the test instead of hanging it.
-    """
+    """The digitizer client's watchdog clock in a test (`Digitizer(clock=)`). It stands
+    still while frames are on their way (`in_flight()`); while none is but the device is
+    still firing (`firing()`: pulses of the burst due), it follows the emulated cell's
+    modelled time (`modelled()`: a pulse period per pulse, as a real digitizer takes);
+    once the bus is quiet, real time. A loaded machine delays frames, so a burst ends
+    quiet only once nothing more can come, after the watchdog's time as on an idle
+    machine; and a watchdog counted from the burst's start still sees a long burst's
+    modelled time go by. Only the loop calls it. Held at most `hang_s` in a row: a
+    miscount fails the test instead of hanging it."""
 
-    def __init__(self, modelled: Callable[[], float], busy: Callable[[], bool] = lambda: False,
-                 hang_s: float = 30.0) -> None:
+    def __init__(self, modelled: Callable[[], float],
+                 in_flight: Callable[[], bool] = lambda: False,
+                 firing: Callable[[], bool] = lambda: False, hang_s: float = 30.0) -> None:
         self.modelled = modelled
-        self.busy = busy
+        self.in_flight = in_flight
+        self.firing = firing
         self.hang_s = hang_s
-        self.held_s = 0.0  # wall time not counted (busy), less the modelled time counted
+        self.held_s = 0.0  # wall time not counted, less the modelled time counted
         self._last = time.monotonic()
         self._last_modelled = modelled()
         self._since: float | None = None  # when the present busy spell began
 
     def __call__(self) -> float:
         t, m = time.monotonic(), self.modelled()
-        if self.busy():
-            # since the last reading, frames were on their way: the device's time counts
+        flying = self.in_flight()
+        if flying or self.firing():
             if self._since is None:
                 self._since = self._last
             if t - self._since < self.hang_s:
-                self.held_s += (t - self._last) - max(m - self._last_modelled, 0.0)
+                # since the last reading: nothing counts while frames are on their way,
+                # the device's own time while it fires
+                counted = 0.0 if flying else max(m - self._last_modelled, 0.0)
+                self.held_s += (t - self._last) - counted
         else:
             self._since = None
         self._last, self._last_modelled = t, m
@@ -271,10 +277,12 @@ class BusQuietClock:
 
 
 def relayed_digitizer(relay: FaultyCanRelay, settings: DigitizerSettings,
-                      bus: CountingVirtualBus, world: CellWorld) -> Digitizer:
-    """The client on the relay's host side (`bus`), its watchdog on a BusQuietClock that
-    the relay holds while frames are on their way, on `world`'s modelled time."""
+                      bus: CountingVirtualBus, world: CellWorld,
+                      device_bus: CountingVirtualBus) -> Digitizer:
+    """The client on the relay's host side (`bus`; the emulator on `device_bus`), its
+    watchdog on a BusQuietClock on `world`'s modelled time."""
     clock = BusQuietClock(lambda: world.clock.now())
     client = Digitizer(settings, bus=bus, clock=clock)
-    clock.busy = lambda: relay.busy(bus, client.counters)
+    clock.in_flight = lambda: relay.in_flight(bus, device_bus, client.counters)
+    clock.firing = lambda: relay.pulses_due > 0
     return client
