@@ -57,7 +57,7 @@ def test_status_page_follows_a_run_started_from_it(tmp_path: Path, daemons: list
     port = free_port()
     d = Daemon(ROOT / "config" / "emulated.toml", port,
                env={"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path),
-                    "USCALD_CALIBRATION__FINE_POSES": "20"},
+                    "USCALD_CALIBRATION__FINE_POSES": "6"},
                log=tmp_path / "serve.log")
     daemons.append(d)
     d.wait_ready()

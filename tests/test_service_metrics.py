@@ -53,7 +53,7 @@ async def test_each_app_has_its_own_registry(tmp_path: Path) -> None:
 
 def test_metrics_follow_a_run_and_an_apply(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    d = Daemon(write_config(tmp_path / "m.toml", tmp_path / "state", port), port)
+    d = Daemon(write_config(tmp_path / "m.toml", tmp_path / "state", port, fine_poses=6), port)
     daemons.append(d)
     d.wait_ready()
 

@@ -166,7 +166,7 @@ def test_report_of_a_failed_run_shows_why_and_what_was_measured(
         tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
     cell = strict_cell(tmp_path / "strict_cell.toml", max_residual_rms_mm=0.0001)
-    cfg = write_config(tmp_path / "strict.toml", tmp_path / "state", port)
+    cfg = write_config(tmp_path / "strict.toml", tmp_path / "state", port, fine_poses=6)
     with cfg.open("a") as fh:
         fh.write(f'[cell]\nconfig = "{cell}"\n')
     d = Daemon(cfg, port)

@@ -201,18 +201,18 @@ class Checker:
                                           sink=self._sink(run), progress=self._progress(run),
                                           offload=r.offload)
             except asyncio.CancelledError:
-                run.state = RunState.CANCELLED
+                outcome = RunState.CANCELLED
                 fields["failure"] = f"cancelled by {run.cancelled_by or 'the daemon'}"
             except CalibrationFailedError as exc:
-                run.state = RunState.FAILED
+                outcome = RunState.FAILED
                 fields["failure"] = str(exc)
                 log.error("zero check failed: %s", exc)
             except Exception as exc:
-                run.state = RunState.FAILED
+                outcome = RunState.FAILED
                 fields["failure"] = f"internal error: {type(exc).__name__}: {exc}"
                 log.exception("zero check failed with an internal error")
             else:
-                run.state = RunState.SUCCEEDED
+                outcome = RunState.SUCCEEDED
                 run.progress = 1.0
                 summary = checked.summary()
                 verdict = checked.result.verdict.value
@@ -222,8 +222,11 @@ class Checker:
                     else "none: the zero is the last calibration's")
                 fields.update(verdict=verdict, result=summary)
                 log.info("zero check: %s: %s", verdict, checked.result.reason)
-            fields.update(state=run.state.value, finished_at=time.time())
+            fields.update(state=outcome.value, finished_at=time.time())
+            # the record first: until it holds the outcome, a reader (get(), which lays the
+            # active check over its record) must not see the end state without its verdict
             await asyncio.shield(r.store.update_check(run.id, **fields))
+            run.state = outcome
         finally:
             if r.active is run:
                 r.active = None

@@ -467,8 +467,11 @@ class Runner:
         row = await self.store.get_run(run_id)
         if row is None:
             raise NotFoundError(f"run {run_id}: no such run")
-        if self.active is not None and self.active.id == run_id:
-            row.update(self.active.live())
+        a = self.active
+        # the live figures of a run going; once it has ended, its record (written before
+        # the slot frees) says how, with its result: never the end without its result
+        if a is not None and a.id == run_id and a.state in ACTIVE:
+            row.update(a.live())
         return row
 
     # ------------------------------------------------------------ offsets
