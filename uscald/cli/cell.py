@@ -209,6 +209,14 @@ def demo(args: argparse.Namespace) -> int:
     v = out["verification"]
     print(f"verification, {v['points']} poses 30 mm above the block: max deviation "
           f"{v['before_max_mm']:.3f} mm before, {v['after_max_mm']:.4f} mm after")
+    if v.get("deployed_after_max_mm") is not None:
+        # what the cell's own programs get: the controller's nominal kinematics with the
+        # correction written, beside today's identified offsets written the same way
+        today = v.get("identified_on_nominal_max_mm")
+        print(f"  as the cell's own kinematics reach them with the correction written: "
+              f"{v['deployed_after_max_mm']:.4f} mm"
+              + ("" if today is None else
+                 f" (the identified offsets written instead: {today:.4f} mm)"))
     if "check" in out:
         c = out["check"]
         print(f"zero check, {c['poses']} poses, {c['robot_time_s']:.1f} s of robot time: "
