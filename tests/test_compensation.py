@@ -12,9 +12,9 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from calibrated_results import calibrated
 from service_daemon import API, AUTH, TOKEN, Daemon, free_port, write_config
 
-from tests.test_deployment import calibrated
 from uscald.cli import main
 from uscald.cli.products import EXIT_TARGETS_FAILED
 from uscald.compensation import CalibratedCell, Target, compensate, pose_matrix, pose_values

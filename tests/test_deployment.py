@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from calibrated_results import calibrated
 
 from uscald.config import CellConfig, ScanVolumeConfig
 from uscald.deployment import (
@@ -13,18 +14,7 @@ from uscald.deployment import (
     deployable_offsets,
     sample_scan_poses,
 )
-from uscald.identification.observations import CalibrationResult, Parameter
 from uscald.verification import calibrated_robot
-
-
-def calibrated(seed: int, dh_mm: float, dh_deg: float) -> CalibrationResult:
-    """A result with offsets in +-5 deg and D-H deltas within the given sizes."""
-    rng = np.random.default_rng(seed)
-    params = [Parameter(f"dh_{k}_{i}", float(rng.uniform(-dh_mm, dh_mm)), 0.0, "mm")
-              for i in range(1, 7) for k in ("d", "a")]
-    params += [Parameter(f"dh_alpha_{i}", float(rng.uniform(-dh_deg, dh_deg)), 0.0, "deg")
-               for i in range(1, 7)]
-    return CalibrationResult("test", rng.uniform(-5.0, 5.0, 6), np.full(6, 1e-3), params)
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yourdfpy
+from calibrated_results import calibrated
 
-from tests.test_deployment import calibrated
 from uscald.compensation import CalibratedCell
 from uscald.config import load_dh_csv, load_robot
 from uscald.export import export
