@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable, Iterator
-from typing import Any
+from collections.abc import Awaitable, Callable, Iterable, Iterator
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -13,6 +13,8 @@ from uscald.config import CellConfig, load_cell, load_robot
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.kinematics import RobotModel
 from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
+
+T = TypeVar("T")
 
 
 @pytest.fixture(scope="session")
@@ -75,6 +77,23 @@ async def eventually(cond: Callable[[], bool], what: str, timeout_s: float = 30.
         if time.monotonic() > deadline:
             raise AssertionError(f"not within {timeout_s:g} s: {what}")
         await asyncio.sleep(0.005)
+
+
+async def each_concurrently(items: Iterable[T], fn: Callable[[T], Awaitable[None]],
+                            limit: int = 8) -> None:
+    """`await fn(item)` for every item, at most `limit` at a time: a sweep of independent
+    rigs (each its own emulator, proxy and ports) whose time is spent waiting on the links'
+    timeouts, not computing. The first failure is raised once all have ended."""
+    gate = asyncio.Semaphore(limit)
+
+    async def one(item: T) -> None:
+        async with gate:
+            await fn(item)
+
+    results = await asyncio.gather(*(one(i) for i in items), return_exceptions=True)
+    for r in results:
+        if isinstance(r, BaseException):
+            raise r
 
 
 def teach_poses(cell: CellConfig) -> list[tuple[np.ndarray, int]]:

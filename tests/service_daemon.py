@@ -44,8 +44,13 @@ def free_port() -> int:
     raise RuntimeError("no free port below the ephemeral range")
 
 
-# fine_poses: 6 is the shortest run that succeeds (tests whose daemon needs "a
-# succeeded run", not its accuracy, take it: each pose is seconds of the suite's CPU)
+# The fine round of a daemon's run for tests that need "a succeeded run", not its
+# accuracy (each pose is seconds of the suite's CPU). 6 poses, the procedure's shortest,
+# passed its checks on the embedded cell by a hair (the predicted verification error
+# 0.097-0.113 mm against 0.1 from one numpy release to the next): SHORT_RUN keeps a margin.
+SHORT_RUN = 10
+
+
 def write_config(path: Path, state: Path, port: int, *, fine_poses: int | None = 20,
                  devices: str = 'mode = "embedded"\n') -> Path:
     fine = "" if fine_poses is None else f"[calibration]\nfine_poses = {fine_poses}\n"

@@ -168,18 +168,27 @@ async def test_a_dry_run_writes_nothing_and_predicts_the_verification(robot, cel
 def _failing(robot: RobotModel, cell: CellConfig, seed: int, phase: Phase, words: str,
              *, mutate: Callable[[EmulatedCell], None] | None = None,
              during: Callable[[EmulatedCell, CellDevices, MeasuredObservation], None]
-             | None = None, **kw: Any) -> None:
+             | None = None, reconnect_budget_s: float | None = None,
+             digitizer_request_timeout_s: float | None = None, **kw: Any) -> None:
+    opt = SHORT(seed)
+    if reconnect_budget_s is not None:
+        opt = dataclasses.replace(opt, reconnect_budget_s=reconnect_budget_s)
+
     async def go() -> None:
         async with emulated(robot, cell, seed, **kw) as (emu, devices):
             if mutate is not None:
                 mutate(emu)
+            if digitizer_request_timeout_s is not None:
+                assert devices.digitizer is not None
+                devices.digitizer.settings = dataclasses.replace(
+                    devices.digitizer.settings, request_timeout_s=digitizer_request_timeout_s)
 
             def sink(m: MeasuredObservation) -> None:
                 if during is not None:
                     during(emu, devices, m)
 
             with pytest.raises(CalibrationFailedError) as err:
-                await run_calibration(robot, cell, devices, SHORT(seed), sink=sink)
+                await run_calibration(robot, cell, devices, opt, sink=sink)
             assert err.value.phase == phase, err.value
             assert words in str(err.value), err.value
             await asyncio.sleep(0.05)
@@ -244,7 +253,9 @@ def test_a_controller_lost_mid_run_fails_that_step(robot, cell, seed: int) -> No
         if m.index == 4 + seed % 5:  # inside the coarse round (observations 3-11)
             asyncio.get_running_loop().create_task(emu.controller.close())
 
-    _failing(robot, cell, seed, Phase.COARSE, "controller", during=cut)
+    # a link that stays lost: the run waits its reconnect budget, then fails the step
+    # (the budget's own length is tests/test_resilience_reconnect.py's)
+    _failing(robot, cell, seed, Phase.COARSE, "controller", during=cut, reconnect_budget_s=2.0)
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -254,7 +265,11 @@ def test_a_digitizer_lost_mid_run_fails_and_the_arm_is_stopped(robot, cell, seed
             assert emu.digitizer is not None
             asyncio.get_running_loop().create_task(emu.digitizer.close())
 
-    _failing(robot, cell, seed, Phase.COARSE, "digitizer", during=cut)
+    # A digitizer gone from the bus is silence (CAN has no link to lose): each pose's gate
+    # request times out, is retried, the pose measured again, until the run's re-measure
+    # budget is spent. A shorter request floor (0.2 s, not 0.5) shortens that wait only.
+    _failing(robot, cell, seed, Phase.COARSE, "digitizer", during=cut, reconnect_budget_s=2.0,
+             digitizer_request_timeout_s=0.2)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 from calibrated_results import calibrated
-from service_daemon import API, AUTH, TOKEN, Daemon, free_port, write_config
+from service_daemon import API, AUTH, SHORT_RUN, TOKEN, Daemon, free_port, write_config
 
 from uscald.cli import main
 from uscald.cli.products import EXIT_TARGETS_FAILED
@@ -163,7 +163,7 @@ def test_the_daemon_compensates_for_its_correction(robot, cal, poses, tmp_path, 
 
     asyncio.run(seed())
     port = free_port()
-    d = Daemon(write_config(tmp_path / "serve.toml", state, port, fine_poses=6), port)
+    d = Daemon(write_config(tmp_path / "serve.toml", state, port, fine_poses=SHORT_RUN), port)
     daemons.append(d)
     d.wait_ready()
     c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=60.0)

@@ -10,7 +10,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from conftest import eventually
+from conftest import each_concurrently, eventually
 from fakes.correction_faults import CorrectionTamperingProxy
 from fakes.tcp_proxy import FaultyTcpProxy
 
@@ -74,7 +74,8 @@ async def test_corruption_on_the_motion_link_never_gives_a_wrong_value(robot, ce
     """1 % of the bytes flipped, both ways, 20 seeds: every joint reading and every
     correction the client accepts is the controller's; every failure is typed."""
     tally: Counter[str] = Counter()
-    for seed in range(20):
+
+    async def one(seed: int) -> None:
         world, emu, client, pm, _ = await rig(robot, cell, seed=seed, connect=False,
                                               request_timeout_s=0.1)
         assert pm is not None
@@ -99,6 +100,8 @@ async def test_corruption_on_the_motion_link_never_gives_a_wrong_value(robot, ce
                     tally[f"untyped {type(exc).__name__}"] += 1
         finally:
             await teardown(emu, client, pm)
+
+    await each_concurrently(range(20), one)
     print("\n1 % per-byte corruption, 20 seeds x 12 requests:", dict(sorted(tally.items())))
     assert tally["joints WRONG"] == 0 and tally["corrections WRONG"] == 0
     assert not [k for k in tally if k.startswith("untyped")]
@@ -272,7 +275,8 @@ async def test_a_correction_write_cut_at_any_byte_is_decided_and_rolls_back(robo
     total = await _write_exchange_bytes(robot, cell, new)
     assert total > 300
     outcomes: Counter[str] = Counter()
-    for n in range(total + 1):
+
+    async def one(n: int) -> None:
         world, emu, client, pm, _ = await rig(robot, cell)
         assert pm is not None
         try:
@@ -294,6 +298,8 @@ async def test_a_correction_write_cut_at_any_byte_is_decided_and_rolls_back(robo
             assert back.values_deg == (0.0,) * 6 and tuple(emu.correction) == (0.0,) * 6
         finally:
             await teardown(emu, client, pm)
+
+    await each_concurrently(range(total + 1), one)
     print(f"\ncorrection write cut at each of {total + 1} byte positions:", dict(outcomes))
     assert outcomes["applied"] > 0 and outcomes["not applied"] > 0
     assert sum(outcomes.values()) == total + 1

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_daemon import API, AUTH, Daemon, events, free_port, write_config
+from service_daemon import API, AUTH, SHORT_RUN, Daemon, events, free_port, write_config
 
 _TAG = "USCALD_TEST_PROCESS_TAG"
 
@@ -55,8 +55,8 @@ def test_after_kill_9_of_the_daemon_no_child_of_it_is_left(tmp_path: Path, seed:
     tag = uuid.uuid4().hex
     port = free_port()
     # a short run: the kill moments, not the run, are under test
-    d = Daemon(write_config(tmp_path / "serve.toml", tmp_path / "state", port, fine_poses=6),
-               port, env={_TAG: tag})
+    d = Daemon(write_config(tmp_path / "serve.toml", tmp_path / "state", port,
+                            fine_poses=SHORT_RUN), port, env={_TAG: tag})
     try:
         if seed % 3 == 0:
             # at start-up: once the embedded cell's process has started (the tracker too)

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import httpx
-from service_daemon import API, AUTH, TOKEN, Daemon, events, free_port, write_config
+from service_daemon import API, AUTH, SHORT_RUN, TOKEN, Daemon, events, free_port, write_config
 
 
 def _uscald(*args: str, url: str) -> subprocess.CompletedProcess[str]:
@@ -25,7 +25,7 @@ def test_a_controller_restarted_without_its_data_is_an_alarm_and_restore_fixes_i
         tmp_path: Path) -> None:
     state = tmp_path / "state"
     port = free_port()
-    config = write_config(tmp_path / "serve.toml", state, port, fine_poses=6)
+    config = write_config(tmp_path / "serve.toml", state, port, fine_poses=SHORT_RUN)
     d = Daemon(config, port)
     try:
         d.wait_ready(timeout=120)

@@ -15,7 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
-from service_daemon import AUTH, ROOT, TOKEN, Daemon, artifacts_dir, free_port
+from service_daemon import AUTH, ROOT, SHORT_RUN, TOKEN, Daemon, artifacts_dir, free_port
 
 CHROMIUM = Path("/usr/bin/chromium")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -57,7 +57,7 @@ def test_status_page_follows_a_run_started_from_it(tmp_path: Path, daemons: list
     port = free_port()
     d = Daemon(ROOT / "config" / "emulated.toml", port,
                env={"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path),
-                    "USCALD_CALIBRATION__FINE_POSES": "6"},
+                    "USCALD_CALIBRATION__FINE_POSES": str(SHORT_RUN)},
                log=tmp_path / "serve.log")
     daemons.append(d)
     d.wait_ready()

@@ -10,13 +10,13 @@ import time
 from pathlib import Path
 
 import httpx
-from service_daemon import API, AUTH, Daemon, events, free_port, write_config
+from service_daemon import API, AUTH, SHORT_RUN, Daemon, events, free_port, write_config
 from test_service_metrics import samples, value
 
 
 def test_check_through_the_daemon_writes_nothing(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    d = Daemon(write_config(tmp_path / "c.toml", tmp_path / "state", port, fine_poses=6,
+    d = Daemon(write_config(tmp_path / "c.toml", tmp_path / "state", port, fine_poses=SHORT_RUN,
                             devices='mode = "embedded"\n[check]\nposes = 6\n'), port)
     daemons.append(d)
     d.wait_ready()

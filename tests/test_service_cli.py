@@ -24,7 +24,16 @@ from typing import Any, ClassVar
 import httpx
 import pytest
 from conftest import MOVING
-from service_daemon import API, AUTH, TOKEN, Daemon, free_port, running_daemon, write_config
+from service_daemon import (
+    API,
+    AUTH,
+    SHORT_RUN,
+    TOKEN,
+    Daemon,
+    free_port,
+    running_daemon,
+    write_config,
+)
 
 from uscald.calibration import Phase
 from uscald.cli import (
@@ -39,7 +48,7 @@ from uscald.cli import (
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    with running_daemon(tmp_path_factory.mktemp("cli"), fine_poses=20) as d:
+    with running_daemon(tmp_path_factory.mktemp("cli"), fine_poses=SHORT_RUN) as d:
         yield d
 
 

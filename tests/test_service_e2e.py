@@ -29,6 +29,7 @@ from service_daemon import (
     API,
     AUTH,
     ROOT,
+    SHORT_RUN,
     Daemon,
     events,
     free_port,
@@ -54,7 +55,7 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
     phases = {d["phase"] for n, d in seen if n == "progress"}
     # joined after the 202: on a loaded machine the stream may open once the short coarse
-    # round is over, never after the 45 fine poses
+    # round is over, never after the fine poses
     assert {"fine", "solve", "validate", "verify"} <= phases
     end = seen[-1][1]
     assert end["state"] == "succeeded", end["failure"]
@@ -64,7 +65,7 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     n_obs = end["observations"]
     assert indices == set(range(n_obs)) and n_obs == end["result"]["n_observations"]
     if full:
-        assert n_obs >= 45  # 3 taught + 9 coarse + 45 fine, a few may be skipped
+        assert n_obs >= 30  # 3 taught + 9 coarse + 20 fine, a few may be skipped
 
     run = c.get(f"/calibrations/{run_id}").json()
     res = run["result"]
@@ -107,10 +108,13 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
 
 
 def test_embedded_config_full_run_apply_rollback(tmp_path: Path, daemons: list[Daemon]) -> None:
-    """config/emulated.toml as shipped (the embedded cell), a whole run (45 fine poses)."""
+    """config/emulated.toml as shipped (the embedded cell) but for its fine round: 20
+    poses, not the 45 of the cell's plan (the whole 45-pose procedure is
+    tests/test_calibration.py's run through the wire; each pose is seconds of CPU)."""
     port = free_port()
     d = Daemon(ROOT / "config" / "emulated.toml", port,
-               env={"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path)},
+               env={"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path),
+                    "USCALD_CALIBRATION__FINE_POSES": "20"},
                log=tmp_path / "serve.log")
     daemons.append(d)
     d.wait_ready()
@@ -141,7 +145,7 @@ def test_embedded_config_full_run_apply_rollback(tmp_path: Path, daemons: list[D
     assert d.stop() == 0
     db = sqlite3.connect(tmp_path / "uscald.sqlite3")
     assert db.execute("SELECT state FROM runs").fetchall() == [("succeeded",)]
-    assert db.execute("SELECT COUNT(*) FROM observations").fetchone()[0] >= 45
+    assert db.execute("SELECT COUNT(*) FROM observations").fetchone()[0] >= 20
     audited = db.execute("SELECT method, path, status FROM audit ORDER BY id").fetchall()
     assert ("POST", f"{API}/offsets/rollback", 200) in audited
     assert [a for a in audited if a[1] == f"{API}/calibrations"] == [
@@ -179,7 +183,9 @@ def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daem
            "USCALD_DEVICES__CONTROLLER__MOTION_PORT": str(c["motion_port"]),
            "USCALD_DEVICES__CONTROLLER__STATE_PORT": str(c["state_port"]),
            "USCALD_DEVICES__PULSER__URL": pu["url"],
-           "USCALD_DEVICES__DIGITIZER__PORT": str(g["port"])}
+           "USCALD_DEVICES__DIGITIZER__PORT": str(g["port"]),
+           # the links, not the run's accuracy, under test: a short fine round
+           "USCALD_CALIBRATION__FINE_POSES": str(SHORT_RUN)}
     d = Daemon(ROOT / "config" / "emulated-external.toml", port, env=env,
                log=tmp_path / "serve.log")
     daemons.append(d)
@@ -378,7 +384,7 @@ def test_kill_9_mid_run_leaves_it_interrupted_with_its_observations(
 
 def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    cfg = write_config(tmp_path / "auto.toml", tmp_path / "state", port)
+    cfg = write_config(tmp_path / "auto.toml", tmp_path / "state", port, fine_poses=SHORT_RUN)
     with cfg.open("a") as fh:
         # the bounds, not the precision of a short run, under test
         fh.write("[apply]\nauto_max_offset_deg = 6.0\nauto_max_sigma_deg = 0.02\n")

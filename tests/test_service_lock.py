@@ -12,7 +12,17 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_daemon import API, AUTH, ROOT, TOKEN, Daemon, events, free_port, write_config
+from service_daemon import (
+    API,
+    AUTH,
+    ROOT,
+    SHORT_RUN,
+    TOKEN,
+    Daemon,
+    events,
+    free_port,
+    write_config,
+)
 
 from uscald.errors import UscaldError
 from uscald.service.lock import StateLockedError, state_lock
@@ -45,7 +55,7 @@ def test_a_second_daemon_on_the_state_directory_exits_2_and_the_first_run_succee
         tmp_path: Path) -> None:
     state = tmp_path / "state"
     port = free_port()
-    first = Daemon(write_config(tmp_path / "a.toml", state, port, fine_poses=6), port)
+    first = Daemon(write_config(tmp_path / "a.toml", state, port, fine_poses=SHORT_RUN), port)
     second = None
     try:
         first.wait_ready(timeout=120)
@@ -55,7 +65,7 @@ def test_a_second_daemon_on_the_state_directory_exits_2_and_the_first_run_succee
         port2 = free_port()
         second = subprocess.Popen(
             [sys.executable, "-c", _PRIMED, "serve", "--config",
-             str(write_config(tmp_path / "b.toml", state, port2, fine_poses=6))],
+             str(write_config(tmp_path / "b.toml", state, port2, fine_poses=SHORT_RUN))],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, env=env, cwd=ROOT)
         assert second.stdout is not None and second.stdin is not None

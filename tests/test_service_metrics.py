@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 from conftest import MOVING, arm_moving
 from prometheus_client.parser import text_string_to_metric_families
-from service_daemon import API, AUTH, Daemon, events, free_port, write_config
+from service_daemon import API, AUTH, SHORT_RUN, Daemon, events, free_port, write_config
 
 from uscald.service.app import create_app
 from uscald.service.settings import ServiceSettings
@@ -53,7 +53,8 @@ async def test_each_app_has_its_own_registry(tmp_path: Path) -> None:
 
 def test_metrics_follow_a_run_and_an_apply(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
-    d = Daemon(write_config(tmp_path / "m.toml", tmp_path / "state", port, fine_poses=6), port)
+    d = Daemon(write_config(tmp_path / "m.toml", tmp_path / "state", port,
+                            fine_poses=SHORT_RUN), port)
     daemons.append(d)
     d.wait_ready()
 

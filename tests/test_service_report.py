@@ -18,6 +18,7 @@ import pytest
 from service_daemon import (
     API,
     AUTH,
+    SHORT_RUN,
     Daemon,
     artifacts_dir,
     events,
@@ -51,7 +52,7 @@ def _run(d: Daemon, body: dict[str, Any]) -> tuple[httpx.Client, str, dict[str, 
 def test_report_of_a_succeeded_run(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
     state = tmp_path / "state"
-    d = Daemon(write_config(tmp_path / "ok.toml", state, port, fine_poses=6), port)
+    d = Daemon(write_config(tmp_path / "ok.toml", state, port, fine_poses=SHORT_RUN), port)
     daemons.append(d)
     d.wait_ready()
     c, run_id, end = _run(d, {"apply": "manual", "why": HOSTILE})
@@ -166,7 +167,7 @@ def test_report_of_a_failed_run_shows_why_and_what_was_measured(
         tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
     cell = strict_cell(tmp_path / "strict_cell.toml", max_residual_rms_mm=0.0001)
-    cfg = write_config(tmp_path / "strict.toml", tmp_path / "state", port, fine_poses=6)
+    cfg = write_config(tmp_path / "strict.toml", tmp_path / "state", port, fine_poses=SHORT_RUN)
     with cfg.open("a") as fh:
         fh.write(f'[cell]\nconfig = "{cell}"\n')
     d = Daemon(cfg, port)

@@ -21,7 +21,7 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
     status_code_conformance,
 )
-from service_daemon import API, AUTH, Daemon, running_daemon
+from service_daemon import API, AUTH, SHORT_RUN, Daemon, running_daemon
 
 # ~10 operations x up to this many examples each: a few hundred requests, < 60 s here
 EXAMPLES = 60
@@ -31,7 +31,7 @@ OPEN = {f"{API}/health"}
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     # runs as short as the procedure allows: a generated trigger starts a real one
-    with running_daemon(tmp_path_factory.mktemp("schemathesis"), fine_poses=20) as d:
+    with running_daemon(tmp_path_factory.mktemp("schemathesis"), fine_poses=SHORT_RUN) as d:
         yield d
 
 
