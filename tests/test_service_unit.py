@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import subprocess
 import sys
 import threading
 import time
@@ -259,6 +260,22 @@ async def test_the_routes_are_warmed_before_serving_without_being_counted(
         after = (await c.get("/metrics")).text
     assert "uscald_http_requests_total{" not in before  # the warm-up was not counted
     assert 'route="/api/v1/health",status="200"} 1.0' in after  # a real request is
+
+
+def test_anyio_s_backend_is_imported_before_serving() -> None:
+    """warm_anyio: the imports of anyio's asyncio backend (starlette's first streaming
+    response, a run's event stream: ~11-14 ms on the loop) done before the socket
+    listens. In a fresh interpreter: pytest's own plugins may have imported it here."""
+    script = ("import asyncio, sys\n"
+              "import uscald.service.daemon as d\n"
+              "backend = 'anyio._backends._asyncio'\n"
+              "print(backend in sys.modules)\n"
+              "asyncio.run(d.warm_anyio())\n"
+              "print(backend in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "True"]
 
 
 TOKEN = "s3cret-Token-of-the-daemon"

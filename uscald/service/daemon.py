@@ -17,6 +17,7 @@ import types
 from collections.abc import Callable
 from typing import Any
 
+import anyio
 import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
@@ -152,6 +153,16 @@ async def warm_routes(app: Any) -> None:
         log.warning("warming the routes: GET %s answered %s, not 404", path, status)
 
 
+async def warm_anyio() -> None:
+    """anyio imports its asyncio backend (and its sockets, streams and TLS modules) at
+    its first task group: starlette's first streaming response (a run's event stream)
+    took ~11-14 ms of computing on the loop for those imports, the longest stall of a
+    run under load (benchmarks/service_load.py). One empty task group here, before the
+    socket listens."""
+    async with anyio.create_task_group():
+        pass
+
+
 class _HeaderTimeout:
     """A connection that has not sent a request's headers `header_timeout_s` after it
     opened (or after its last response) is closed: uvicorn's keep-alive timeout ends an
@@ -267,6 +278,7 @@ class _Server(uvicorn.Server):
             self.app.state.loop_lag = monitor
             self.lag_task = asyncio.create_task(monitor.run(), name="loop-lag")
         await warm_routes(self.app)
+        await warm_anyio()
         # What the imports and the app made (numpy, scipy, pydantic, FastAPI's routes) out
         # of the cyclic collector's reach: a full collection walked it all, 63-87 ms on
         # the loop about once a minute (benchmarks/service_load.py; py-spy showed the loop
