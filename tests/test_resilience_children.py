@@ -16,7 +16,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_daemon import API, AUTH, SHORT_RUN, Daemon, events, free_port, write_config
+from service_daemon import API, AUTH, Daemon, events, free_port, write_config
 
 _TAG = "USCALD_TEST_PROCESS_TAG"
 
@@ -54,9 +54,10 @@ def test_after_kill_9_of_the_daemon_no_child_of_it_is_left(tmp_path: Path, seed:
     rng = random.Random(seed)
     tag = uuid.uuid4().hex
     port = free_port()
-    # a short run: the kill moments, not the run, are under test
+    # the shortest run (3 fine poses; it may fail its checks, its report renders either
+    # way): the kill moments, not the run, are under test
     d = Daemon(write_config(tmp_path / "serve.toml", tmp_path / "state", port,
-                            fine_poses=SHORT_RUN), port, env={_TAG: tag})
+                            fine_poses=3), port, env={_TAG: tag})
     try:
         if seed % 3 == 0:
             # at start-up: once the embedded cell's process has started (the tracker too)
