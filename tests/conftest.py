@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 from collections.abc import Awaitable, Callable, Iterable, Iterator
 from typing import Any, TypeVar
@@ -108,6 +109,14 @@ def daemons() -> Iterator[list[Daemon]]:
     yield started
     for d in started:
         d.stop()
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """`-n auto`: one worker more than the cores. About 40 % of the suite's time is spent
+    waiting (daemons starting, links timing out, runs paced by the emulated cell): with
+    one worker a core, a core idles while its worker waits (a run of the suite summed
+    908 s of test time on 2 workers for 567 s of CPU)."""
+    return (os.cpu_count() or 1) + 1
 
 
 # The files whose tests each take tens of seconds (daemons, whole runs): collected first,
