@@ -41,6 +41,7 @@ from uscald.geometry import CalibrationBlock
 from uscald.kinematics import RobotModel
 from uscald.service.children import Worker
 from uscald.sim.cell import EmulatedCell
+from uscald.verification import block_seen_with_tool, estimated_block, top_face, verify
 
 
 @asynccontextmanager
@@ -117,9 +118,52 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
                 < run.deployment.identified_residual.rms_mm)
         assert run.verification is not None and run.verification.measured
         assert run.verification.max_abs_height_error_mm < 0.05
+        # ... and as the cell's own programs reach the points (test below)
+        nominal = run.verification.nominal_height_error_mm
+        assert nominal is not None and nominal.shape == run.verification.height_error_mm.shape
         assert not emu.world.arm.moving
         # The moves the budget counts are the moves the controller made.
         assert run.budget.moves == emu.controller.moves
+
+
+async def test_the_verification_is_measured_as_the_cells_kinematics_reach_it(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """After a real apply the 20 points are measured twice through the devices: with the
+    calibrated model's joints (compensated), and as the cell's own programs reach them,
+    the controller's nominal kinematics with the correction it holds. A worn arm with its
+    identified offsets written (`correction = "identified"`: the D-H deltas' share stays
+    in the cell's own moves, larger than the deployable offsets leave it): the two differ
+    as the truth says. Both heights are against the block as the run estimated it, whose
+    error is common to both; the arm's repeatability (~0.0007 deg a joint at each settle)
+    and the echo's timing make ~12 um of noise a point."""
+    ident = cell.model_copy(update={"correction": "identified"})
+    async with emulated(robot, ident, 3, model="worn") as (emu, devices):
+        run = await run_calibration(robot, ident, devices,
+                                    RunOptions.for_cell(ident, seed=3, fine_poses=20))
+        ver = run.verification
+        assert ver is not None and ver.measured and ver.nominal_height_error_mm is not None
+        truth = emu.world.truth
+        mount, block = cell.transducer.to_mount(), cell.block.to_block()
+        figs = verify(robot, mount, block, run.result,
+                      np.array(cell.verification_reference_deg), emu.world.true_point,
+                      block_seen_with_tool(truth.block, truth.mount, mount),
+                      deployed_offsets_deg=run.correction_offsets_deg)
+    assert np.array_equal(run.correction_offsets_deg, run.result.offsets_deg)
+    est = estimated_block(block, run.result)
+    up = est.rotation.T @ est.face_normals[top_face(est)]  # the top face's normal, block frame
+    assert figs.deployed_block_mm is not None
+    truth_gap = (figs.deployed_block_mm - figs.after_block_mm) @ up
+    measured_gap = ver.nominal_height_error_mm - ver.height_error_mm
+    off = measured_gap - truth_gap
+    print(f"nominal - compensated heights: truth {np.round(truth_gap * 1e3, 1)} um; "
+          f"measured - truth: mean {off.mean() * 1e3:.1f}, RMS "
+          f"{np.sqrt(np.mean(off ** 2)) * 1e3:.1f} um")
+    # the worn arm's deltas in the cell's own moves, well beyond the noise ...
+    assert np.max(np.abs(truth_gap)) > 0.1
+    # ... measured as the truth has them, point by point, within the noise
+    assert abs(float(np.mean(off))) < 0.012
+    assert float(np.sqrt(np.mean(off ** 2))) < 0.035
+    assert ver.nominal_max_abs_height_error_mm == pytest.approx(
+        float(np.max(np.abs(ver.nominal_height_error_mm))))
 
 
 class _InTheWorker:

@@ -89,6 +89,14 @@ def test_demo_json_noise_free() -> None:
     assert len(out["offset_sigma_deg"]) == 6
     assert out["verification"]["before_max_mm"] > 10.0
     assert out["verification"]["after_max_mm"] < 5e-3
+    # the cell's own kinematics with the correction written: scored by the truth, and
+    # measured through the devices beside the compensated joints
+    v, mv = out["verification"], out["measured_verification"]
+    assert v["compensated_after_max_mm"] == v["after_max_mm"]
+    assert v["deployed_after_max_mm"] > 0
+    assert mv["measured"] and mv["compensated_max_abs_height_error_mm"] == (
+        mv["max_abs_height_error_mm"])
+    assert 0 < mv["deployed_max_abs_height_error_mm"] <= v["deployed_after_max_mm"] + 0.01
     for key in ("robot_time_s", "moves", "pulses", "wall_time_s"):
         assert out[key] > 0, key
     assert out["search_precision_deg"] >= 0

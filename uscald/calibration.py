@@ -273,6 +273,18 @@ class Verification:
     amplitude_ratio: Array  # (n,) echo amplitude / normal-incidence amplitude (measured)
     max_abs_height_error_mm: float
     passed: bool
+    # Measured after a real apply, beside the heights above (the calibrated model's joints,
+    # compensated: what the cell gets when it sends joints uscald computed): the same
+    # points as the cell's Cartesian programs reach them, the controller's own nominal
+    # inverse kinematics with the correction written and no sag compensated (issue 15).
+    # Not what the run's pass/fail is judged on: the deployable offsets cannot take out
+    # the D-H deltas, whose share over the scan volume is the deployment's residual.
+    nominal_height_error_mm: Array | None = None
+
+    @property
+    def nominal_max_abs_height_error_mm(self) -> float | None:
+        h = self.nominal_height_error_mm
+        return None if h is None else float(np.max(np.abs(h)))
 
 
 @dataclass
@@ -763,25 +775,38 @@ class _Run:
         nk, ck = est.face_normals[k], float(est.face_offsets_mm[k])
         values = {p.name: p.value for p in result.parameters}
         scale = values.get("sound_speed_scale", 1.0)
-        heights = np.empty(n)
-        ratios = np.empty(n)
         ref = self.search.reference_amplitude_pct or self.cell.pulser.expected_echo_pct
-        for i, (q, target) in enumerate(zip(plan.joints_deg - shift, plan.targets_mm,
-                                            strict=True)):
-            self.progress(f"verification point {i + 1} of {n}", 0.5 + 0.5 * i / n)
-            expected = (float(nk @ target) - ck) / scale
-            await self.search.set_gate(expected - 10.0, expected + 10.0)
-            await self.search.move(q, travel=True)
-            shot = await self.search.shoot(self.opt.verification_pulses)
-            if not shot.has_echo:
-                raise CalibrationFailedError(
-                    Phase.VERIFY, f"verification point {i + 1}: no echo from the top face "
-                    "with the correction applied")
-            heights[i] = shot.water_path_mm(self.search.temperature_c) - expected
-            ratios[i] = shot.amplitude_pct / ref
+
+        async def measure(joints_deg: Array, targets_mm: Array, what: str,
+                          share: tuple[float, float]) -> tuple[Array, Array]:
+            assert self.search is not None
+            heights, ratios = np.empty(len(targets_mm)), np.empty(len(targets_mm))
+            for i, (q, target) in enumerate(zip(joints_deg, targets_mm, strict=True)):
+                self.progress(f"verification point {i + 1} of {n}{what}",
+                              share[0] + share[1] * i / n)
+                expected = (float(nk @ target) - ck) / scale
+                await self.search.set_gate(expected - 10.0, expected + 10.0)
+                await self.search.move(q, travel=True)
+                shot = await self.search.shoot(self.opt.verification_pulses)
+                if not shot.has_echo:
+                    raise CalibrationFailedError(
+                        Phase.VERIFY, f"verification point {i + 1}{what}: no echo from the "
+                        "top face with the correction applied")
+                heights[i] = shot.water_path_mm(self.search.temperature_c) - expected
+                ratios[i] = shot.amplitude_pct / ref
+            return heights, ratios
+
+        heights, ratios = await measure(plan.joints_deg - shift, plan.targets_mm, "", (0.5, 0.25))
+        # The same points as the cell's own programs command them: the controller's
+        # nominal inverse kinematics, the correction it holds doing the rest.
+        nominal = await self.offload(verification_plan, self.robot, self.mount, est,
+                                     np.array(self.cell.verification_reference_deg))
+        nominal_heights, _ = await measure(nominal.joints_deg, nominal.targets_mm,
+                                           " (the controller's own kinematics)", (0.75, 0.25))
         m = float(np.max(np.abs(heights)))
         return Verification(True, n, heights, ratios, m,
-                            m <= self.cell.checks.max_verification_height_mm)
+                            m <= self.cell.checks.max_verification_height_mm,
+                            nominal_heights)
 
 
 async def run_calibration(

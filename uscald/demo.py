@@ -136,7 +136,13 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
                 **run.deployment.as_dict(), "correction": cell.correction},
             measured_verification=None if ver is None else {
                 "measured": ver.measured,
+                # through the devices (heights above the top face): the calibrated
+                # model's joints compensated, and the controller's own kinematics with
+                # the correction written (None: nothing written, predicted)
                 "max_abs_height_error_mm": ver.max_abs_height_error_mm,
+                "compensated_max_abs_height_error_mm": ver.max_abs_height_error_mm
+                if ver.measured else None,
+                "deployed_max_abs_height_error_mm": ver.nominal_max_abs_height_error_mm,
                 "min_amplitude_ratio": float(np.min(ver.amplitude_ratio)),
                 "passed": ver.passed},
         )
@@ -178,6 +184,9 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
                        block_seen_with_tool(truth.block, truth.mount, mount),
                        deployed_offsets_deg=result.offsets_deg).as_dict()
         ver_out["identified_on_nominal_max_mm"] = today["deployed_after_max_mm"]
+        # the truth's scores of what the run measured: compensated targets are the
+        # calibrated model's joints (the model's own figure, by construction)
+        ver_out["compensated_after_max_mm"] = ver_out["after_max_mm"]
     err = result.offsets_deg - truth.true_offsets_deg(robot)
     out: dict[str, Any] = {
         "true_offsets_deg": _floats(truth.true_offsets_deg(robot)),

@@ -217,6 +217,12 @@ def demo(args: argparse.Namespace) -> int:
               f"{v['deployed_after_max_mm']:.4f} mm"
               + ("" if today is None else
                  f" (the identified offsets written instead: {today:.4f} mm)"))
+    mv = out.get("measured_verification") or {}
+    if mv.get("deployed_max_abs_height_error_mm") is not None:
+        print(f"  measured through the devices, height above the top face: "
+              f"{mv['compensated_max_abs_height_error_mm']:.4f} mm with compensated joints, "
+              f"{mv['deployed_max_abs_height_error_mm']:.4f} mm as the cell's own "
+              "kinematics reach them")
     if "check" in out:
         c = out["check"]
         print(f"zero check, {c['poses']} poses, {c['robot_time_s']:.1f} s of robot time: "

@@ -173,6 +173,9 @@ def _print_run(run: RunOut) -> None:
                   f"{v['points']} points): max height error "
                   f"{v['max_abs_height_error_mm']:.4f} mm, "
                   f"{'passed' if v['passed'] else 'FAILED'}")
+            if v.get("nominal_max_abs_height_error_mm") is not None:
+                print(f"  as the cell's own kinematics reach them (measured): max height "
+                      f"error {v['nominal_max_abs_height_error_mm']:.4f} mm")
     if run.failure:
         print(f"failure: {run.failure}")
     applied = run.applied or {}

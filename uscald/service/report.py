@@ -484,6 +484,12 @@ def _verification_section(f: _Figures, ver: Mapping[str, Any] | None,
     out = (f"<p>{num(ver.get('points'), 'd')} points, height error {esc(kind)}: max "
            f"{num(ver.get('max_abs_height_error_mm'), '.4g', ' mm')}, {ok} the limit of "
            f"{num(ver.get('limit_mm'), 'g', ' mm')}.</p>")
+    if ver.get("nominal_max_abs_height_error_mm") is not None:
+        out += (f"<p>The same points as the cell's own programs reach them (the "
+                f"controller's nominal kinematics with the correction written), measured: "
+                f"max height error {num(ver['nominal_max_abs_height_error_mm'], '.4g', ' mm')}"
+                " (not judged: the correction holds joint offsets only, the D-H deltas' "
+                "share stays).</p>")
     out += _verification_figure(f, ver)
     t = ver.get("targets_mm") or []
     if t:

@@ -229,6 +229,11 @@ def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[
             "limit_mm": cell.checks.max_verification_height_mm,
             "height_error_mm": _floats(ver.height_error_mm),
             "amplitude_ratio": _floats(ver.amplitude_ratio),
+            # measured after a real apply: the points as the cell's own programs reach
+            # them (the controller's nominal kinematics with the correction it holds)
+            "nominal_max_abs_height_error_mm": ver.nominal_max_abs_height_error_mm,
+            "nominal_height_error_mm": None if ver.nominal_height_error_mm is None
+            else _floats(ver.nominal_height_error_mm),
             **verification_points(robot, cell, r.offsets_deg, ver.height_error_mm)},
         "correction_before": _correction(before),
         "proposed_correction_deg": _floats(new),
