@@ -51,6 +51,27 @@ async def test_each_app_has_its_own_registry(tmp_path: Path) -> None:
     assert not any(k[0].startswith(("uscald_device", "uscald_calibration")) for k in got[1])
 
 
+async def test_the_loop_s_tasks_are_counted(tmp_path: Path) -> None:
+    """uscald_asyncio_tasks follows the loop's tasks (the soak's leak figure)."""
+    import asyncio
+
+    app = create_app(ServiceSettings.model_validate(
+        {"state": {"directory": str(tmp_path)}}))
+    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                 base_url="http://127.0.0.1") as c:
+        async def tasks() -> float | None:
+            return value(samples((await c.get("/metrics")).text), "uscald_asyncio_tasks")
+
+        before = await tasks()
+        assert before is not None and before >= 1  # this test's own task at least
+        hold = asyncio.Event()
+        extra = [asyncio.create_task(hold.wait()) for _ in range(5)]
+        assert await tasks() == before + 5
+        hold.set()
+        await asyncio.gather(*extra)
+        assert await tasks() == before
+
+
 def test_metrics_follow_a_run_and_an_apply(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
     d = Daemon(write_config(tmp_path / "m.toml", tmp_path / "state", port,

@@ -26,6 +26,7 @@ Names (docs/deploy.md lists them for the fleet's Prometheus):
     uscald_zero_check_largest_change_degrees            its largest estimated change of a
                                                         joint's zero (0 when none was fitted)
     uscald_zero_check_last_end_timestamp_seconds        when it ended (Unix time)
+    uscald_asyncio_tasks                                the daemon's loop's tasks right now
     uscald_http_requests_total{method,route,status}
     uscald_http_request_duration_seconds{route}         to the response's start (an event
                                                         stream's duration is not its life)
@@ -34,6 +35,7 @@ Names (docs/deploy.md lists them for the fleet's Prometheus):
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
@@ -182,6 +184,20 @@ class _CheckCollector(Collector):
                                     value=float(last["finished_at"]))
 
 
+class _LoopCollector(Collector):
+    """The daemon's event loop: its tasks not yet done (a run's, a request's, the
+    watchdog's...), read where the scrape is served, on the loop: a count that grows run
+    after run is a task leaked (benchmarks/soak.py). No figure off a loop."""
+
+    def collect(self) -> Iterator[Metric]:
+        try:
+            tasks = asyncio.all_tasks()
+        except RuntimeError:  # no running loop in this thread
+            return
+        yield GaugeMetricFamily("uscald_asyncio_tasks", "Tasks of the daemon's event loop "
+                                "not yet done, at the scrape", value=float(len(tasks)))
+
+
 class Metrics:
     """The app's registry, the HTTP counters and the exposition."""
 
@@ -200,6 +216,7 @@ class Metrics:
                                  "Time to the response's start", ["route"],
                                  buckets=BUCKETS_S, registry=self.registry)
         self.registry.register(_RunnerCollector(runner_of))
+        self.registry.register(_LoopCollector())
         if checker_of is not None:
             self.registry.register(_CheckCollector(checker_of))
 
