@@ -25,6 +25,7 @@ from test_digitizer import at_normal
 from uscald.devices.digitizer import (
     Digitizer,
     DigitizerBusError,
+    DigitizerQuietError,
     DigitizerSettings,
 )
 from uscald.protocols.digitizer_can import GateConfig
@@ -114,6 +115,29 @@ async def test_a_lost_tail_is_counted_once_and_the_next_burst_keeps_all_its_fram
             assert len(burst.results) + burst.missing == 8
             assert burst.missing == r.relay.dropped - dropped0
             assert all((x.pulse_counter - first) & 0xFFFF < 8 for x in burst.results)
+
+
+async def test_a_burst_whose_acquire_is_lost_is_fired_again(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """An ACQUIRE lost on its way (1 % of the frames lost: one burst in a hundred) fires
+    nothing: the burst is fired again (the arm holds still, nothing of it was taken),
+    counted, and comes back whole; lost on every attempt, it fails as before, saying
+    how many attempts (issue 20's soak: such bursts used the run's re-measures up)."""
+    async with rig(robot, cell, 200) as r:
+        r.relay.lose_next_acquire = 1
+        pulses = r.emu.pulses
+        burst = await r.client.acquire(8)
+        assert r.relay.acquires_lost == 1  # the fault happened
+        assert len(burst.results) == 8 and burst.missing == 0
+        assert r.emu.pulses - pulses == 8  # fired once: the lost one never fired
+        assert r.client.retries.retries["burst"] == 1
+        attempts = r.client.settings.retry.attempts
+        r.relay.lose_next_acquire = attempts
+        with pytest.raises(DigitizerQuietError,
+                           match=f"0 of 8 gate results.*gave up after {attempts} attempts"):
+            await r.client.acquire(8)
+        assert r.client.retries.gave_up["burst"] == 1
+        assert len((await r.client.acquire(8)).results) == 8  # and the next one works
 
 
 async def error_frames(r: Rig, n: int) -> None:

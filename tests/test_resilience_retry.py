@@ -103,13 +103,15 @@ async def test_a_burst_gone_quiet_at_one_pose_is_measured_again_not_a_run_lost(
         robot: RobotModel, cell: CellConfig, seed: int) -> None:
     async with relayed(robot, cell, seed) as (emu, relay, devices):
         def sink(m: MeasuredObservation) -> None:
-            if m.index == 4 + seed:  # inside the coarse round: the next burst all lost
-                relay.lose_next_burst = True
+            if m.index == 4 + seed:  # inside the coarse round: the next burst all lost,
+                relay.lose_next_burst = 3  # each of its 3 attempts (the client's retries)
 
+        # 10 fine poses: the cell's checks with a margin (6 passed them by a hair, as
+        # service_daemon.SHORT_RUN says)
         run = await run_calibration(robot, cell, devices,
-                                    RunOptions.for_cell(cell, seed=seed, fine_poses=6,
+                                    RunOptions.for_cell(cell, seed=seed, fine_poses=10,
                                                         dry_run=True), sink=sink)
-        assert relay.bursts_lost == 1
+        assert relay.bursts_lost == 3
         again = [n for n in run.notes if "measured again after a transient fault" in n]
         assert len(again) == 1 and "bus quiet" in again[0], run.notes
         assert run.missed == 0  # the pose measured, not skipped

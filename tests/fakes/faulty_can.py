@@ -61,10 +61,14 @@ class FaultyCanRelay:
         # as a host too busy to read its socket (a late answer, not a lost one)
         self.hold_next_ack_s = 0.0
         self.acks_held = 0
-        # Once: every GateResult dropped from the next ACQUIRE to the STOP after it (a
-        # burst that goes quiet: the client's watchdog ends it and sends STOP)
-        self.lose_next_burst = False
+        # The next that many bursts (True: one): every GateResult dropped from an ACQUIRE
+        # to the STOP after it (a burst that goes quiet: the client's watchdog ends it and
+        # sends STOP)
+        self.lose_next_burst: int = 0
         self.bursts_lost = 0
+        # The next that many ACQUIREs dropped on their way to the device (it never fires)
+        self.lose_next_acquire = 0
+        self.acquires_lost = 0
         self._losing = False
         self.dropped = 0
         self.repeated = 0
@@ -130,8 +134,12 @@ class FaultyCanRelay:
             if msg.arbitration_id == _CONTROL_ID:
                 with self._lock:
                     ctl = Control.decode(bytes(msg.data))
+                    if ctl.command == Command.ACQUIRE and self.lose_next_acquire:
+                        self.lose_next_acquire -= 1
+                        self.acquires_lost += 1
+                        return  # (counted in from_host: taken, not relayed)
                     if ctl.command == Command.ACQUIRE and self.lose_next_burst:
-                        self.lose_next_burst, self._losing = False, True
+                        self.lose_next_burst, self._losing = self.lose_next_burst - 1, True
                         self.bursts_lost += 1
                     elif ctl.command == Command.STOP:
                         self._losing = False

@@ -177,6 +177,9 @@ class Digitizer:
         self.counters = BusCounters()
         self.last_ack: GateConfigAck | None = None
         self.latency = LinkLatency()
+        # a burst waits for its frames by the watchdog, not by a measured latency: its
+        # own (unused) record keeps whole bursts out of the requests' latency
+        self._burst_latency = LinkLatency()
         self.retries = RetryCounters()
         self._want: GateConfig | None = None  # the configuration an awaited ack must carry
         self._notifier: can.Notifier | None = None
@@ -422,6 +425,21 @@ class Digitizer:
             self._want = None
 
     async def acquire(self, count: int) -> Burst:
+        """Fire `count` pulses and collect their gate results (`_burst`). A burst from
+        which no frame at all came (DigitizerQuietError: its ACQUIRE lost on the way, or
+        the device not firing) is fired again by the retry policy (uscald.devices.retry,
+        counted as "burst"): nothing of it was taken and the arm holds still while it
+        fires, so a second one measures the same; at 1 % of the frames lost, one burst
+        in a hundred (issue 20's soak)."""
+        if not 0 < count <= 65535:
+            raise DigitizerError(f"{self.where}: pulse count {count}: must be 1..65535")
+        return await retried(
+            "burst", lambda _t: self._burst(count), where=self.where,
+            floor_s=self.settings.watchdog_s, policy=self.settings.retry,
+            latency=self._burst_latency, counters=self.retries,
+            transient=(DigitizerQuietError,))
+
+    async def _burst(self, count: int) -> Burst:
         """Fire `count` pulses and collect their gate results.
 
         The burst's pulses carry `count` consecutive counters from where the device's
@@ -433,8 +451,6 @@ class Digitizer:
         and the count then starts again. A burst failed midway is stopped, and its frames
         end at the device's answer to a request after the STOP (_close_stopped_burst).
         """
-        if not 0 < count <= 65535:
-            raise DigitizerError(f"{self.where}: pulse count {count}: must be 1..65535")
         await self._ready()
         if self._window is not None:  # one window at a time: frames could not be told apart
             raise DigitizerError(f"{self.where}: acquire({count}) while a burst of "
