@@ -21,6 +21,9 @@ class Faults:
     # cut every connection once this many bytes (both ways together) have passed since
     # it was set; the bytes beyond are not forwarded. One-shot: None again after the cut.
     cut_after_bytes: int | None = None
+    # garble one reply: the n-th chunk controller -> client from when it is set gets one
+    # byte flipped, not its last (a reply garbled, not cut short). One-shot: None after.
+    garble_chunk: int | None = None
 
 
 class FaultyTcpProxy:
@@ -33,6 +36,8 @@ class FaultyTcpProxy:
         self._pairs: list[tuple[asyncio.StreamWriter, asyncio.StreamWriter]] = []
         self.refuse = False  # the link is "down": new connections are closed at once
         self.forwarded = 0  # bytes forwarded, both ways (counts toward cut_after_bytes)
+        self.garbled = 0  # replies garbled (garble_chunk)
+        self.cuts = 0  # cut() with a connection to cut
 
     async def start(self) -> int:
         self._server = await asyncio.start_server(self._accept, "127.0.0.1", 0)
@@ -52,6 +57,8 @@ class FaultyTcpProxy:
 
     def cut(self) -> None:
         """Cut every connection now, both sides."""
+        if self._pairs:
+            self.cuts += 1
         for a, b in self._pairs:
             a.close()
             b.close()
@@ -83,6 +90,13 @@ class FaultyTcpProxy:
                     continue
                 if not upstream and f.drop_probability and self.rng.random() < f.drop_probability:
                     continue
+                if not upstream and f.garble_chunk is not None:
+                    f.garble_chunk -= 1
+                    if f.garble_chunk <= 0:
+                        f.garble_chunk = None
+                        self.garbled += 1
+                        i = self.rng.randrange(max(len(data) - 1, 1))
+                        data = data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:]
                 if f.corrupt_probability and (not upstream or f.corrupt_upstream):
                     data = bytes(b ^ 0xFF if self.rng.random() < f.corrupt_probability else b
                                  for b in data)
