@@ -220,11 +220,15 @@ async def test_split_frames_are_reassembled(robot, cell) -> None:  # type: ignor
 async def test_stale_state_stream_stops_motion(robot, cell) -> None:  # type: ignore[no-untyped-def]
     world, emu, client, _ = await make(robot, cell, time_scale=1.0)
     try:
-        assert client._state_writer is not None
-        client._state_writer.close()  # the stream goes quiet
         target = world.arm.encoders_deg + np.array([30.0, 0, 0, 0, 0, 0])
+        move = asyncio.create_task(client.move_joints(target, 10.0))
+        await eventually(lambda: world.arm.moving, "the move going")
+        # the stream goes quiet mid-move (closed before the move, the link is connected
+        # again first: a connect waits for the state link's first message)
+        assert client._state_writer is not None
+        client._state_writer.close()
         with pytest.raises(RobotStateStaleError, match="motion stopped"):
-            await client.move_joints(target, 10.0)
+            await move
         await eventually(lambda: not world.arm.moving, "the arm stopped")
         assert world.arm.encoders_deg[0] < target[0]
     finally:

@@ -186,6 +186,29 @@ async def test_a_lost_state_link_is_recovered(robot, cell) -> None:  # type: ign
         await teardown(emu, client, ps)
 
 
+@pytest.mark.parametrize("seed", range(10))
+async def test_callers_at_once_after_a_cut_share_one_reconnect(robot, cell, seed) -> None:  # type: ignore[no-untyped-def]
+    """The motion link cut, then three requests at once (a run's and the daemon's link
+    check, issue 20's soak): one reconnect serves them all. Formerly each caller
+    connected on its own, closing the others' links on its way (the controller takes
+    one client per port): the soak's run found no link for its whole 10 s budget, and
+    reader tasks were left pending."""
+    world, emu, client, pm, _ = await rig(robot, cell, seed=seed)
+    assert pm is not None
+    try:
+        pm.cut()
+        await eventually(lambda: not client.connected, "the cut seen by the client")
+        connects = client.counters.connects
+        await asyncio.gather(client.get_status(), client.read_joints(),
+                             client.read_correction())
+        assert client.counters.connects == connects + 1
+        assert client.connected and len(client._tasks) == 2
+        assert not [t for t in asyncio.all_tasks()
+                    if "_read_" in repr(t.get_coro()) and t not in client._tasks]
+    finally:
+        await teardown(emu, client, pm)
+
+
 @pytest.mark.parametrize("after_deg", [1.0, 5.0, 10.0])
 async def test_a_silent_link_mid_move_stops_the_arm(robot, cell, after_deg) -> None:  # type: ignore[no-untyped-def]
     """Blackhole both ways, no FIN, once the arm has gone `after_deg` of a 40 deg move

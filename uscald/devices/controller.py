@@ -144,6 +144,8 @@ class StaubliController:
         self.joints_deg: Array | None = None
         self.status: RobotStatus | None = None
         self._state_at = 0.0
+        # the connecting link's first state message (_connect_once), or its loss
+        self._first_state: asyncio.Future[None] | None = None
         self._motion_rx_at = 0.0
         self._ids = itertools.count(1)
         self._pending: dict[int, tuple[MsgType, asyncio.Future[Reply]]] = {}
@@ -151,6 +153,7 @@ class StaubliController:
         self._tasks: list[asyncio.Task[None]] = []
         self._state_writer: asyncio.StreamWriter | None = None
         self._lock = asyncio.Lock()
+        self._connecting = asyncio.Lock()  # _ensure's: one reconnect at a time
         # correction values per version as read or written here (version 0: factory)
         self._known: dict[int, tuple[float, ...]] = {0: (0.0,) * 6}
         self.latency = LinkLatency()
@@ -203,6 +206,7 @@ class StaubliController:
                 f"controller {s.host}:{s.state_port} (state port): cannot connect: {exc}"
             ) from None
         self._writer, self._state_writer = w, sw
+        first_state = self._first_state = asyncio.get_running_loop().create_future()
         self._tasks = [asyncio.create_task(self._read_motion(r, w)),
                        asyncio.create_task(self._read_state(sr, sw))]
         major, minor, build, n = (await self._request(MsgType.VERSION, CLIENT_PROTOCOL)).fields
@@ -211,10 +215,23 @@ class StaubliController:
             raise RobotProtocolError(
                 f"{self.where}: VERSION reply: protocol {major}.{minor} with {n} joints; "
                 f"this daemon speaks {CLIENT_PROTOCOL[0]}.x with 6")
+        # Connected once the state link has proved accepted too, by its first message: a
+        # controller still serving the previous state client closes the new one at once
+        # (one client per port), after the VERSION's reply may have come; taken for
+        # connected, the next request's reconnect failed the others' requests on a good
+        # motion link (issue 20's soak).
+        try:
+            await asyncio.wait_for(asyncio.shield(first_state), s.connect_timeout_s)
+        except TimeoutError:
+            raise RobotConnectionError(
+                f"controller {s.host}:{s.state_port} (state port): no state within "
+                f"{s.connect_timeout_s:g} s of connecting") from None
         self.counters.connects += 1
         log.info("%s: connected, protocol %s.%s build %s", self.where, major, minor, build)
 
     async def close(self) -> None:
+        if self._first_state is not None and not self._first_state.done():
+            self._first_state.cancel()  # (a connect given up: nobody waits for it)
         for t in self._tasks:
             t.cancel()
         for w in (self._writer, self._state_writer):
@@ -228,9 +245,16 @@ class StaubliController:
         self._tasks = []
 
     async def _ensure(self) -> None:
-        if not self.connected:
-            await self.close()
-            await self.connect()
+        """Connected, or connect: one caller at a time. Callers at once after a link is
+        lost (a run's request and the daemon's link check) share one reconnect: each
+        connecting on its own closed the others' new links on its way, and the controller
+        (one client per port) refused them in turn, for seconds (issue 20's soak)."""
+        if self.connected and not self._connecting.locked():  # (links up mid-handshake:
+            return  # not connected until the VERSION is agreed)
+        async with self._connecting:
+            if not self.connected:  # (another caller may have connected meanwhile)
+                await self.close()
+                await self.connect()
 
     def _fail_pending(self, exc: Exception) -> None:
         for _, fut in self._pending.values():
@@ -252,6 +276,11 @@ class StaubliController:
             log.warning("%s: state link lost: %s", self.where, why)
             writer.close()
             self._state_writer = None
+            f = self._first_state
+            if f is not None and not f.done():
+                f.set_exception(RobotConnectionError(
+                    f"controller {self.settings.host}:{self.settings.state_port} (state "
+                    f"port): state link lost: {why}"))
 
     async def _read_motion(self, reader: asyncio.StreamReader,
                            writer: asyncio.StreamWriter) -> None:
@@ -326,6 +355,9 @@ class StaubliController:
         self.joints_deg = self.conv.to_model(np.array(st.joints_deg, dtype=float))
         self.status = st.status
         self._state_at = time.monotonic()
+        f = self._first_state
+        if f is not None and not f.done():
+            f.set_result(None)
 
     @property
     def state_age_s(self) -> float:
