@@ -70,16 +70,17 @@ TOKEN = secrets.token_urlsafe(32)
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 CUT_AT_OBSERVATION = (1, 20)  # the controller's link cut at an observation drawn here
 GARBLE_REPLY = (1, 6)  # the pulser's n-th reply of the run garbled, n drawn here
-# the failures that name a persistent cause (any other counts as lost to a transient):
-# a link not back within its budget or lost too often, the controller's state (an
-# e-stop, the drives, its mode, an error), a refusal, no echo where one must be, the
-# identification or the verification's prediction over the cell's limits (the run's
-# accuracy, not a fault)
-PERSISTENT = ("not back within", "reconnects per run", "an emergency stop is active",
-              "drives are not powered", "not in remote", "the controller reports error",
-              "no motion is possible", "refused", "rejected", "no echo",
-              "did not settle on a peak", "the echo was lost", "outside the joint range",
-              "does not meet the cell's checks", "the predicted height error")
+# The failures that name a cause the soak's faults cannot make (any other counts as
+# lost to a transient): its faults are all transient, a cut link being back at once, so
+# a link "not back within" its budget or lost too often is the product's failure here;
+# the controller's state (an e-stop, the drives, its mode, an error), a refusal, no echo
+# where one must be, the identification or the verification's prediction over the
+# cell's limits (the run's accuracy, not a fault) are not.
+PERSISTENT = ("an emergency stop is active", "drives are not powered", "not in remote",
+              "the controller reports error", "no motion is possible", "refused",
+              "rejected", "no echo", "did not settle on a peak", "the echo was lost",
+              "outside the joint range", "does not meet the cell's checks",
+              "the predicted height error")
 
 
 def free_port() -> int:
