@@ -15,12 +15,13 @@ through its devices (uscald.demo's: calibrated, applied, verified):
 To keep it affordable, one calibration (one drawn cell: arm, block, noise) serves
 `--checks-per-calibration` checks of each scenario, each with its own plan seed and the
 emulated cell's noise drawing on (the truth is put back after each); so the N checks of a
-scenario are ceil(N / K) cells times K noise draws, not N independent cells. Robot time
+scenario are ceil(N / K) cells times K noise draws, not N independent cells (a cell
+whose calibration fails is replaced by the next seed's, and said). Robot time
 is the stopwatch's (uscald.demo): the emulated devices' clock plus the host's share (the
 wall time this loaded PC spent planning, fitting and talking), printed apart.
 
 Usage: python benchmarks/zero_check.py [--seeds N] [--physics ideal|realistic]
-       [--checks-per-calibration K]
+       [--checks-per-calibration K] [--poses 6..9] [--wall-budget-s S]
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class Outcome:
     robot_time_s: float
     device_time_s: float
     reason: str
+    moves: int
 
 
 async def one_cell(seed: int, k: int, args: argparse.Namespace) -> list[Outcome]:
@@ -102,12 +104,14 @@ async def one_cell(seed: int, k: int, args: argparse.Namespace) -> list[Outcome]
                     j = 0 if joint is None else joint
                     out.append(Outcome(scen, seed, r.verdict.value, list(r.moved_joints), joint,
                                        change, float(r.changes_deg[j]), float(r.sigma_deg[j]),
-                                       rt, emu.world.clock.now() - clock0, r.reason))
+                                       rt, emu.world.clock.now() - clock0, r.reason,
+                                       checked.budget.moves))
                     o = out[-1]
                     what = "" if joint is None else f" {JOINT_NAMES[joint]} {change:+.3f}"
                     print(f"cell {seed:3d} check {i:2d} {scen:5s}{what:13s} {o.verdict:12s} "
                           f"{','.join(o.moved) or '-':8s} est {o.estimate_deg:+.4f} "
-                          f"sigma {o.sigma_deg:.4f} robot {rt:5.1f} s", flush=True)
+                          f"sigma {o.sigma_deg:.4f} robot {rt:5.1f} s {o.moves:3d} moves",
+                          flush=True)
         finally:
             await close_devices(devices)
     finally:
@@ -129,23 +133,30 @@ def main() -> None:
     ap.add_argument("--change-deg", type=float, default=0.02)
     ap.add_argument("--block-shift-mm", type=float, default=0.1)
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--wall-budget-s", type=float, default=math.inf,
+                    help="no new cell after this much wall time (the figures say how many)")
     args = ap.parse_args()
     k = max(1, min(args.checks_per_calibration, args.seeds))
-    cells = math.ceil(args.seeds / k)
     t0 = time.perf_counter()
     rows: list[Outcome] = []
     failed: list[str] = []
-    for c in range(cells):
-        seed = args.first_seed + c
-        n = min(k, args.seeds - c * k)
+    seed, cells = args.first_seed, 0
+    # a cell whose calibration fails is replaced by the next seed's (it has nothing to
+    # check against), at most as many again as the checks need
+    while (done := len(rows) // len(SCENARIOS)) < args.seeds \
+            and seed < args.first_seed + 2 * math.ceil(args.seeds / k) \
+            and time.perf_counter() - t0 < args.wall_budget_s:
         try:
-            rows += asyncio.run(one_cell(seed, n, args))
+            rows += asyncio.run(one_cell(seed, min(k, args.seeds - done), args))
+            cells += 1
         except CalibrationFailedError as exc:
             failed.append(f"cell {seed}: {exc}")
             print(f"cell {seed}: FAILED: {exc}", flush=True)
+        seed += 1
     print(f"\nzero check, physics {args.physics}, {args.poses} poses, false-alarm rate "
-          f"{args.false_alarm_rate:g}: {cells} calibrated cells x up to {k} checks per "
-          f"scenario ({time.perf_counter() - t0:.0f} s wall)")
+          f"{args.false_alarm_rate:g}: {len(rows) // len(SCENARIOS)} checks per scenario of "
+          f"{args.seeds} asked, {cells} calibrated cells x up to {k} checks "
+          f"({time.perf_counter() - t0:.0f} s wall)")
     for f in failed:
         print(f"  calibration failed: {f}")
     none = [o for o in rows if o.scenario == "none"]
@@ -177,7 +188,8 @@ def main() -> None:
         dt = np.array([o.device_time_s for o in rows])
         print(f"robot time per check: median {np.median(rt):.1f} s (max {rt.max():.1f}; "
               f"requirement <= 60 s, moonshot 30 s), of which the devices' clock median "
-              f"{np.median(dt):.1f} s, the host's median {np.median(rt - dt):.1f} s")
+              f"{np.median(dt):.1f} s, the host's median {np.median(rt - dt):.1f} s; moves "
+              f"median {np.median([o.moves for o in rows]):.0f}")
     odd = [o for o in rows if (o.scenario == "none" and o.verdict != "unchanged")
            or (o.scenario == "joint" and o not in detected)
            or (o.scenario == "block" and o.verdict == "moved")]

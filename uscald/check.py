@@ -49,7 +49,9 @@ from uscald.errors import DeviceError, NoEchoError
 from uscald.identification.check import (
     CheckResult,
     ReferenceModel,
+    aim_parameters,
     evaluate_check,
+    normal_incidence_residuals,
     prediction_zero,
     reference_model,
 )
@@ -57,9 +59,10 @@ from uscald.identification.observations import Observation
 from uscald.identification.sequential import Prediction, ProvisionalZero, predict_normal_incidence
 from uscald.identification.weighting import identify_weighted
 from uscald.kinematics import Array, JointLimitError, RobotModel
+from uscald.motion_time import move_duration_s
 from uscald.offload import Offload, in_thread
 from uscald.planning import PlanSettings, plan_poses
-from uscald.search import Budget, EchoPeak, SearchSettings
+from uscald.search import Budget, EchoPeak, SearchSettings, tilt_targets
 
 MIN_POSES, MAX_POSES = 6, 9
 
@@ -70,12 +73,14 @@ class CheckSettings:
     the fewest echoes it tests with, the sigma (deg, per joint) of the change the
     searches allow for, and the plan's seed."""
 
-    poses: int = 8
+    poses: int = 7
     false_alarm_rate: float = 0.01
     min_echoes: int = 5
     change_sigma_deg: float = 0.5
     seed: int = 0
-    search: SearchSettings = field(default_factory=SearchSettings)
+    # the calibration's search, its travel an approach and no approach made twice
+    # (SearchSettings.reuse_approach): the same measurement in fewer moves
+    search: SearchSettings = field(default_factory=lambda: SearchSettings(reuse_approach=True))
 
     def __post_init__(self) -> None:
         if not MIN_POSES <= self.poses <= MAX_POSES:
@@ -128,18 +133,20 @@ class CheckRun:
 
 def reference_from_observations(robot: RobotModel, cell: CellConfig,
                                 observations: list[Observation],
-                                correction_deg: Array) -> ReferenceModel:
+                                correction_deg: Array,
+                                echo_amplitude_pct: float | None = None) -> ReferenceModel:
     """The reference of a check from a calibration's stored observations (the first
     three its taught poses): the calibration's own identification run again on them
     (identify_weighted with the cell's options: the same result, its sigmas and its
-    covariance, deterministically)."""
+    covariance, deterministically). `echo_amplitude_pct`: its first observation's (the
+    run's normal-incidence echo)."""
     from uscald.calibration import identification_options
 
     mount, block = cell.transducer.to_mount(), cell.block.to_block()
     result, weights = identify_weighted(robot, mount, block, observations,
                                         identification_options(cell))
     return reference_model(robot, mount, block, observations, weights, result, correction_deg,
-                           taught=len(cell.teach))
+                           taught=len(cell.teach), echo_amplitude_pct=echo_amplitude_pct)
 
 
 class _CheckRun(_Run):
@@ -172,9 +179,95 @@ def _aimed(ref: ReferenceModel, arm: RobotModel, correction_now_deg: Array,
            change_sigma_deg: float, observations: tuple[Observation, ...], q_deg: Array,
            face: int) -> tuple[ProvisionalZero, Prediction | None]:
     """The check's aim (`_CheckRun.aim`): the last model's zero updated by the check's
-    observations so far, and where it predicts normal incidence (one offloaded call)."""
+    observations so far, and where it predicts normal incidence (one offloaded call):
+    the provisional prediction, then moved to where the full model puts it."""
     z = prediction_zero(ref, correction_now_deg, change_sigma_deg, observations)[1]
-    return z, predict_normal_incidence(arm, ref.mount, ref.block, z, q_deg, face)
+    pred = predict_normal_incidence(arm, ref.mount, ref.block, z, q_deg, face)
+    return z, None if pred is None else on_normal(ref, arm, z, pred, face)
+
+
+# on_normal: the finite-difference tilt (deg) for the residuals' slope, and the largest
+# tilt (deg) it moves a prediction by (further, the provisional prediction is kept: the
+# two models cannot disagree by that much, so something else is wrong)
+AIM_STEP_DEG = 0.05
+AIM_MAX_TILT_DEG = 0.5
+
+
+def on_normal(ref: ReferenceModel, arm: RobotModel, zero: ProvisionalZero, pred: Prediction,
+              face: int, iterations: int = 3) -> Prediction:
+    """`pred` (predict_normal_incidence's: the nominal geometry, the offsets, the faces,
+    the squint in plane and the sound speed) moved by the tilt, about the face centre
+    and the search's axes, at which the last model in full (aim_parameters: the
+    compliance, the levelling and the rest it leaves out, a few hundredths of a degree
+    on a realistic arm) puts the beam normal to the face, with the water path it predicts
+    there. A start that good lets the search's refinement end after one round."""
+    x = aim_parameters(ref, zero)
+    s = float(x[ref.names.index("sound_speed_scale")]) if "sound_speed_scale" in ref.names \
+        else 1.0
+    zero_deg = zero.offsets_deg
+    h = AIM_STEP_DEG
+    q, ok = tilt_targets(arm, ref.block, pred, zero_deg, np.array([[0.0, 0.0], [h, 0.0],
+                                                                  [0.0, h]]))
+    if not ok.all():
+        return pred
+    r = normal_incidence_residuals(ref, x, q, face)
+    G = (r[1:, :2] - r[0, :2]).T / h  # d(tangential components)/d(tilt deg)
+    if abs(np.linalg.det(G)) < 1e-12:
+        return pred
+    t, qt, rt = np.zeros(2), q[:1], r[0]
+    for _ in range(iterations):
+        t = t - np.linalg.solve(G, rt[:2])
+        if float(np.hypot(*t)) > AIM_MAX_TILT_DEG:
+            return pred
+        qt, ok = tilt_targets(arm, ref.block, pred, zero_deg, t[None])
+        if not ok[0]:
+            return pred
+        rt = normal_incidence_residuals(ref, x, qt, face)[0]
+        if float(np.max(np.abs(rt[:2]))) < 1e-7:  # rad
+            break
+    F = arm.flange(np.radians(qt[0] + zero_deg))
+    beam = ref.mount.squinted_beam(zero.squint_in_plane_rad, 0.0)
+    return replace(pred, joints_deg=qt[0], water_path_mm=float(rt[2]) / s,
+                   beam=F[:3, :3] @ beam, face_point_mm=F[:3, 3] + F[:3, :3] @ ref.mount.face_mm)
+
+
+def travel_order(poses: list[tuple[Array, int, bool]], start_deg: Array | None,
+                 robot: RobotModel, speed_pct: float) -> list[tuple[Array, int, bool]]:
+    """`poses` in the order that takes the least travel from `start_deg` (the arm's
+    reading; the planned order where unknown), each leg timed by the motion model
+    (uscald.motion_time); an exact search over the orders (Held-Karp: 9 poses, 2^9 x 81
+    steps). The order changes nothing a pose measures: every search is aimed by the
+    model and approaches its points from one side wherever it comes from."""
+    n = len(poses)
+    if start_deg is None or n < 3:
+        return poses
+    vmax = np.array(robot.speed_max_deg_s)
+    pts = [np.asarray(start_deg, dtype=float)] + [np.asarray(q, dtype=float) for q, _, _ in poses]
+    T = np.array([[move_duration_s(b - a, vmax, speed_pct) for b in pts[1:]] for a in pts])
+    # best[mask][j]: the least time visiting the poses in mask, ending at j
+    best = np.full((1 << n, n), np.inf)
+    prev = np.full((1 << n, n), -1, dtype=int)
+    for j in range(n):
+        best[1 << j, j] = T[0, j]
+    for mask in range(1, 1 << n):
+        for j in range(n):
+            if not mask >> j & 1 or not np.isfinite(best[mask, j]):
+                continue
+            for k in range(n):
+                if mask >> k & 1:
+                    continue
+                m2 = mask | 1 << k
+                t = best[mask, j] + T[j + 1, k]
+                if t < best[m2, k]:
+                    best[m2, k], prev[m2, k] = t, j
+    full = (1 << n) - 1
+    j = int(np.argmin(best[full]))
+    order = []
+    mask = full
+    while j >= 0:
+        order.append(j)
+        mask, j = mask & ~(1 << j), int(prev[mask, j])
+    return [poses[i] for i in reversed(order)]
 
 
 def plan_check(arm: RobotModel, ref: ReferenceModel, correction_now_deg: Array,
@@ -214,9 +307,15 @@ async def run_check(
     try:
         temp, now = await run.preflight()
         run.correction_now = np.array(now.values_deg)
+        assert run.search is not None
+        # the calibration's normal-incidence echo: what a weak echo (a climb, a side lobe)
+        # is judged against from the first pose on, as at a calibration's later poses
+        run.search.reference_amplitude_pct = ref.echo_amplitude_pct
         run.phase = Phase.CHECK
         run.progress("planning the check's poses")
         poses = await offload(plan_check, run.robot, ref, run.correction_now, settings)
+        poses = await offload(travel_order, poses, devices.controller.joints_deg, run.robot,
+                              run.opt.search.speed_pct)
         for i, (q, face, taught) in enumerate(poses):
             run.progress(f"pose {i + 1} of {len(poses)}")
             await run.measure(q, face, required=False, taught=taught)

@@ -274,7 +274,8 @@ async def check_emulated(emu: EmulatedCell, robot: RobotModel, cell: CellConfig,
     and covariance), with the robot time a stopwatch beside the cell reads (_stopwatch)."""
     ref = reference_model(robot, cell.transducer.to_mount(), cell.block.to_block(),
                           run.observations, run.weights, run.result,
-                          np.array(run.correction_before.values_deg), taught=len(cell.teach))
+                          np.array(run.correction_before.values_deg), taught=len(cell.teach),
+                          echo_amplitude_pct=run.peaks[0].amplitude_pct if run.peaks else None)
     assert emu.digitizer is not None
     wall0, clock0, compute0 = time.perf_counter(), emu.world.clock.now(), emu.digitizer.compute_s
     checked = await run_check(ref, cell, devices, settings)

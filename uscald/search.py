@@ -81,6 +81,9 @@ PROFILE_SPAN = 1.2
 APPROACH_TORQUE_NM = 1.0
 # A measured width this far from the probe's expected one is worth a warning.
 BEAM_WIDTH_WARNING = 0.25
+# Targets this close (deg, every joint) are one (reuse_approach): the inverse kinematics'
+# own precision, far below the encoders' resolution.
+REUSE_TOLERANCE_DEG = 1e-6
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,12 @@ class SearchSettings:
     # less this much, then to the target, so that each gear sits on the same flank of
     # its lost motion at every reading; 0: straight to each target.
     approach_deg: float = 0.05
+    # True: the travel to a predicted pose approaches it from one side too, and a shot
+    # at a target the arm already stands at (approached there, not moved since) fires
+    # without moving again: the gears on the same flanks as a second approach would
+    # leave them, two moves fewer per search. The check's (uscald.check); the
+    # calibration's searches keep False until their figures are measured again.
+    reuse_approach: bool = False
     side_lobe_ratio: float = 0.3
     expected_echo_pct: float = 60.0  # at normal incidence, until the run measures it
     gate_margin_mm: float = 25.0
@@ -263,6 +272,8 @@ class EchoSearch:
         self._gate: GateConfig | None = None
         self._gain_now = gain_db
         self._here: Array | None = None
+        # the target of the last approach, while the arm stands there (reuse_approach)
+        self._approached: Array | None = None
 
     @property
     def gate(self) -> GateConfig | None:
@@ -311,19 +322,36 @@ class EchoSearch:
             d = np.where(np.abs(tau) > APPROACH_TORQUE_NM, -np.sign(tau), 1.0)
         return d
 
-    async def approach(self, q_deg: Array) -> Array:
+    async def approach(self, q_deg: Array, travel: bool = False) -> Array:
         """The move to `q_deg` from one side: through `approach_deg` short of it in every
         joint, on the side approach_direction says (left out where that lies outside a
-        travel range); the settled reading."""
-        a = self.settings.approach_deg
+        travel range); the settled reading. With `reuse_approach`, none where the arm
+        already stands at `q_deg`, approached and not moved since (a target the inverse
+        kinematics gave again, within REUSE_TOLERANCE_DEG). `travel`: the move to the
+        point short of it is counted as travel."""
         q = np.asarray(q_deg, dtype=float)
+        if (self.settings.reuse_approach and self._approached is not None
+                and self._here is not None
+                and float(np.max(np.abs(q - self._approached))) <= REUSE_TOLERANCE_DEG):
+            return self._here
+        a = self.settings.approach_deg
         pre = q - a * self.approach_direction(q)
         if a > 0 and bool(self.robot.within_limits(pre)):
-            await self.move(pre)
-        return await self.move(q_deg)
+            await self.move(pre, travel=travel)
+        reading = await self.move(q_deg)
+        self._approached = q.copy()
+        return reading
+
+    async def travel_to(self, q_deg: Array) -> Array:
+        """The travel to a predicted pose: a move, or with `reuse_approach` an approach
+        (the shot there then serves the search's first point too)."""
+        if self.settings.reuse_approach:
+            return await self.approach(q_deg, travel=True)
+        return await self.move(q_deg, travel=True)
 
     async def move(self, q_deg: Array, travel: bool = False) -> Array:
         """One joint move, counted; returns the settled reading."""
+        self._approached = None
         here = self._here if self._here is not None else self.controller.joints_deg
         if here is not None:
             t = move_duration_s(np.asarray(q_deg) - here, np.array(self.robot.speed_max_deg_s),
@@ -398,6 +426,7 @@ class EchoSearch:
         self.width_deg = self.beam_width_deg(centre.water_path_mm)
         s = self.settings = self.settings_at(centre.water_path_mm)
         moves0, pulses0 = self.budget.moves, self.budget.pulses
+        self._approached = None  # reused within one search only (not across a retry)
         name = self.block.face_name(face)
         self.robot.check_limits(centre.joints_deg)
         await self._set_gain(self.gain_db)
@@ -411,7 +440,7 @@ class EchoSearch:
         if first_look is not None:
             self.robot.check_limits(first_look)
             await self.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
-            await self.move(first_look, travel=True)
+            await self.travel_to(first_look)
             shot = await self.shoot(s.refine_pulses)
             if shot.has_echo:
                 L = shot.water_path_mm(self.temperature_c)
@@ -577,7 +606,7 @@ class EchoSearch:
                 tried.append(f"{centre.water_path_mm + back:.0f} mm (out of reach)")
                 continue
             tried.append(f"{at_pose.water_path_mm:.0f} mm")
-            await self.move(at_pose.joints_deg, travel=True)
+            await self.travel_to(at_pose.joints_deg)
             first = await self.shoot(s.refine_pulses)
             if first.has_echo:
                 return at_pose, (0.0, 0.0), first.water_path_mm(self.temperature_c)

@@ -18,10 +18,12 @@ calibration's own uncertainty propagated through the check's Jacobian J), so tha
     T = r^T V^-1 r  ~  chi-square with 3 m degrees of freedom
 
 for m observations. The check fails at false-alarm rate alpha when T exceeds the chi-square
-quantile 1 - alpha. When it fails, two small generalised least-squares fits on top of the
-last model say what moved: the six joints' zero (their change d with its covariance
-(A^T V^-1 A)^-1, A the offsets' columns) or the block (a translation of the block frame:
-the three faces' offsets). The joints' estimate is the change of the offset a new
+quantile 1 - alpha. When it fails, small generalised least-squares fits on top of the
+last model say what moved: the block (a translation of the block frame: the three faces'
+offsets) or the six joints' zero (their change d with its covariance (A^T V^-1 A)^-1, A
+the offsets' columns), with the block's translation as nuisance where that alone
+explains the residuals (a shift of the block changes only the water paths, which small
+turns of the joints mimic). The joints' estimate is the change of the offset a new
 calibration would find (true angle = reading + offset + change).
 
 A change of joint 1's zero and a turn of the block about the vertical are the same
@@ -83,6 +85,8 @@ class ReferenceModel:
     covariance: Array
     correction_deg: Array
     taught: tuple[Observation, ...]  # the calibration's taught observations (its frame)
+    # its normal-incidence echo (%FSH, its first observation's), None where not known
+    echo_amplitude_pct: float | None = None
 
     def layout(self) -> ParameterLayout:
         return ParameterLayout(list(self.faces), self.options)
@@ -112,6 +116,7 @@ def reference_model(
     result: CalibrationResult,
     correction_deg: Array,
     taught: int = 3,
+    echo_amplitude_pct: float | None = None,
 ) -> ReferenceModel:
     """The reference of a check from a calibration: its observations (the first `taught`
     of them the taught poses), the options with the sigmas it estimated
@@ -131,7 +136,33 @@ def reference_model(
         result.variance_factor)
     return ReferenceModel(robot, mount, block, opts, tuple(model.layout.faces), names, x,
                           cov, np.asarray(correction_deg, dtype=float),
-                          tuple(observations[:taught]))
+                          tuple(observations[:taught]), echo_amplitude_pct)
+
+
+def _aim_columns(ref: ReferenceModel) -> list[int]:
+    """The reference's parameters the check's aim re-estimates: all but the D-H deltas
+    and the compliance (held at the calibration's values)."""
+    return [i for i, n in enumerate(ref.names) if not n.startswith(("dh_", "compliance_"))]
+
+
+def aim_parameters(ref: ReferenceModel, zero: ProvisionalZero) -> Array:
+    """The last model in full (the reference's layout) with the aim's estimate
+    (prediction_zero's) in its place: the parameters normal_incidence_residuals takes."""
+    x = ref.x.copy()
+    x[_aim_columns(ref)] = zero.x
+    return x
+
+
+def normal_incidence_residuals(ref: ReferenceModel, x: Array, q_deg: Array,
+                               face: int) -> Array:
+    """(k, 3): at readings q_deg (k, 6) on `face`, the full model's (`x`, the reference's
+    layout) beam components along the face's tangents (rad; zero at normal incidence)
+    and the transducer face's distance to the plane (mm: the water path times the sound
+    speed's scale)."""
+    model = ref.model([Observation(q, face, 0.0) for q in np.atleast_2d(q_deg)])
+    r, _ = model.evaluate(x, want_jac=False)
+    out: Array = r.reshape(-1, 3) / model.w
+    return out
 
 
 def prediction_zero(ref: ReferenceModel, correction_now_deg: Array, change_sigma_deg: float,
@@ -141,8 +172,10 @@ def prediction_zero(ref: ReferenceModel, correction_now_deg: Array, change_sigma
     searches are aimed with, in the frame of the readings now: the last model, its
     covariance widened by `change_sigma_deg` on each offset (what a collision may have
     done), updated by the check's observations so far (a maximum a-posteriori estimate
-    with that prior), so that after a large change the later searches only refine."""
-    keep = [i for i, n in enumerate(ref.names) if not n.startswith(("dh_", "compliance_"))]
+    with that prior, through the full model: the D-H deltas and the compliance held at
+    the calibration's values), so that after a large change the later searches only
+    refine."""
+    keep = _aim_columns(ref)
     dh = {n: float(ref.x[i]) for i, n in enumerate(ref.names) if n.startswith("dh_")}
     arm = with_dh_deltas(ref.robot, dh)
     opts = replace(ref.options, dh_parameters=(), estimate_compliance=())
@@ -153,17 +186,22 @@ def prediction_zero(ref: ReferenceModel, correction_now_deg: Array, change_sigma
     P = ref.covariance[np.ix_(keep, keep)].copy()
     P[:6, :6] += np.eye(6) * np.radians(change_sigma_deg) ** 2
     if observations:
-        model = MeasurementModel(arm, ref.mount, ref.block, ObservationSet.of(list(observations)),
-                                 layout)
+        model = ref.model(list(observations))
+        full = ref.x.copy()
         L = np.linalg.cholesky(np.linalg.inv(P))  # prior rows: L^T (x - x0)
 
+        def at(x: Array) -> Array:
+            full[keep] = x
+            return full
+
         def fun(x: Array) -> Array:
-            return np.concatenate([model.evaluate(x, want_jac=False)[0], L.T @ (x - x0)])
+            return np.concatenate([model.evaluate(at(x), want_jac=False)[0],
+                                   L.T @ (x - x0)])
 
         def jac(x: Array) -> Array:
-            J = model.evaluate(x)[1]
+            J = model.evaluate(at(x))[1]
             assert J is not None
-            return np.vstack([J, L.T])
+            return np.vstack([J[:, keep], L.T])
 
         from scipy.optimize import least_squares  # (the daemon keeps scipy out: offload)
 
@@ -199,7 +237,9 @@ class CheckResult:
     dof: int
     false_alarm_rate: float
     n_observations: int
-    joints: JointFit | None = None  # the offsets' change (deg), when the test failed
+    # the offsets' change (deg), when the test failed; the block's shift fitted beside it
+    # (as nuisance) where that alone explains the residuals (`block.passed`)
+    joints: JointFit | None = None
     block: JointFit | None = None  # the faces' offsets' change (mm), when the test failed
     moved_joints: list[str] = field(default_factory=list)
     residuals: Array = field(default_factory=lambda: np.zeros((0, 3)))  # deg, deg, mm
@@ -296,11 +336,12 @@ def evaluate_check(
 
     - fewer than `min_observations` echoes: inconclusive (too few to test);
     - T <= chi2.ppf(1 - alpha, 3 m): unchanged;
-    - else: the joints' fit and the block's fit on top of the last model. The block
-      moved (inconclusive: the arm's zero cannot be judged against a block that moved)
-      when a shift of the block explains the residuals and explains them better than the
-      joints; moved when the joints' fit explains them and at least one joint's change
-      exceeds significance_k sigmas; otherwise inconclusive, saying which."""
+    - else: the block's fit and the joints' fit on top of the last model, the joints'
+      with the block's shift beside them where the block's alone explains the residuals.
+      Moved when the joints' fit explains them and at least one joint's change exceeds
+      significance_k sigmas; else the block moved (inconclusive: the arm's zero cannot
+      be judged against a block that moved) when a shift of the block explains them;
+      otherwise inconclusive, saying which."""
     alpha = false_alarm_rate
     m = len(observations)
     if m < min_observations:
@@ -329,9 +370,21 @@ def evaluate_check(
     # each fit is refused only for a clear misfit: its chi-square at FIT_ALPHA_SHARE of
     # the rate (the verdict's false alarm is the first test's, not theirs)
     fit_alpha = alpha * FIT_ALPHA_SHARE
-    joints = _gls(model, ref.x, list(range(6)), Vinv, deg, fit_alpha)
     faces = [model.layout.index[f"face_{k}_offset"] for k in ref.faces]
     block = _gls(model, ref.x, faces, Vinv, np.ones(len(faces)), fit_alpha)
+    if block.passed:
+        # A shift of the block explains what the test found. It changes only the water
+        # paths, which small turns of the joints mimic (0.1 mm at a metre is 0.006 deg of
+        # J1 or J2), so the joints' fit alone would often explain it too, with more
+        # parameters: a joint counts as moved beside it only where no shift of the block
+        # explains its change (the joints' fit with the block's shift as nuisance; the
+        # angles, which no shift changes, still see a real turn).
+        both = _gls(model, ref.x, list(range(6)) + faces, Vinv,
+                    np.concatenate([deg, np.ones(len(faces))]), fit_alpha)
+        joints = JointFit(both.change[:6], both.sigma[:6], both.statistic, both.limit,
+                          both.dof)
+    else:
+        joints = _gls(model, ref.x, list(range(6)), Vinv, deg, fit_alpha)
     k = significance_k(alpha)
     z = np.abs(joints.change) / joints.sigma
     moved = [JOINT_NAMES[j] for j in range(6) if z[j] > k]
@@ -339,18 +392,18 @@ def evaluate_check(
               f"rate {alpha:g})")
     out = CheckResult(Verdict.INCONCLUSIVE, "", stat, limit, dof, alpha, m, joints, block,
                       moved, res)
-    if block.passed and block.statistic < joints.statistic:
+    beside = " beside a shift of the block" if block.passed else ""
+    if joints.passed and moved:
+        out.verdict = Verdict.MOVED
+        out.reason = (f"{failed}; the zero moved{beside}: " + ", ".join(
+            f"{JOINT_NAMES[j]} {joints.change[j]:+.4f} deg (sigma {joints.sigma[j]:.4f})"
+            for j in range(6) if JOINT_NAMES[j] in moved) + "; calibrate again")
+    elif block.passed:
         shift_mm = np.linalg.norm(block.change)
         out.reason = (f"the block moved rather than the arm: {failed}, explained by a "
                       f"{shift_mm:.3f} mm shift of the block (chi-square {block.statistic:.1f}"
-                      f" <= {block.limit:.1f}) better than by the joints' zero "
-                      f"({joints.statistic:.1f}); check the block's fixture, then calibrate")
-        out.moved_joints = []
-    elif joints.passed and moved:
-        out.verdict = Verdict.MOVED
-        out.reason = (f"{failed}; the zero moved: " + ", ".join(
-            f"{JOINT_NAMES[j]} {joints.change[j]:+.4f} deg (sigma {joints.sigma[j]:.4f})"
-            for j in range(6) if JOINT_NAMES[j] in moved) + "; calibrate again")
+                      f" <= {block.limit:.1f}), no joint's change significant beside it; "
+                      "check the block's fixture, then calibrate")
     elif joints.passed:
         out.reason = (f"{failed}, but no joint's change is significant (each below "
                       f"{k:.2f} sigma); check again, or calibrate")
@@ -359,5 +412,6 @@ def evaluate_check(
                       f"{joints.statistic:.1f} > {joints.limit:.1f}) nor a shift of the block "
                       f"({block.statistic:.1f} > {block.limit:.1f}) explains it; check the "
                       "cell (water, transducer, block), then calibrate")
+    if out.verdict is not Verdict.MOVED:
         out.moved_joints = []
     return out

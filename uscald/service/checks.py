@@ -153,7 +153,8 @@ class Checker:
         before = run["result"]["correction_before"]["values_deg"]
         r = self.runner
         ref = await r.offload(reference_from_observations, r.robot, r.cell, obs,
-                                np.array(before, dtype=float))
+                              np.array(before, dtype=float),
+                              float(rows[0]["amplitude_pct"]) if rows else None)
         self._reference = (run["id"], ref)
         return ref
 

@@ -175,7 +175,7 @@ class CheckSettings(_Strict):
     what a `moved` verdict does: recommend a calibration, or start one (a run like any
     other: its correction is applied only as [apply] and the API say)."""
 
-    poses: Annotated[int, Field(ge=6, le=9)] = 8
+    poses: Annotated[int, Field(ge=6, le=9)] = 7
     false_alarm_rate: Annotated[float, Field(gt=0, lt=0.5)] = 0.01
     at_start: bool = False
     daily_at: str | None = None
