@@ -89,7 +89,7 @@ def test_no_change_is_unchanged_and_the_threshold_is_scipys(robot, calibrated) -
     for seed, twin, ref in calibrated:
         res = _check(robot, ref, twin, 1000 + seed, np.zeros(6))
         assert res.n_observations >= 6
-        assert res.dof == 3 * res.n_observations
+        assert res.dof == 3 * res.n_observations - 1  # the sound speed fitted again
         assert res.limit == pytest.approx(chi2.ppf(0.99, res.dof), rel=1e-12)
         assert res.verdict is Verdict.UNCHANGED, res.reason
         assert res.statistic <= res.limit
@@ -146,6 +146,23 @@ def test_a_block_shift_the_joints_mimic_is_not_a_moved_joint(robot, calibrated) 
         mimicked += bool(alone.passed and np.max(np.abs(alone.change) / alone.sigma) > k
                          and alone.statistic < res.block.statistic)
     assert mimicked >= 1  # the case the block's shift beside the joints is for
+
+
+def test_a_change_of_the_waters_sound_speed_is_not_a_change(robot, calibrated) -> None:  # type: ignore[no-untyped-def]
+    """The thermometer reads 0.5 K off since the calibration (five times its resolution):
+    every water path 0.1 % long, which the last calibration's sound speed does not
+    predict (its chi-square is twice the limit and more); the check fits the sound speed
+    again and finds nothing changed."""
+    seed, twin, ref = calibrated[1]
+    warmer = GeometricTwin(robot, replace(twin.truth, thermometer_error_k=twin.truth
+                                          .thermometer_error_k + 0.5), twin.noise, seed)
+    obs = _observed(robot, ref, warmer, 5000, np.zeros(6))
+    res = evaluate_check(ref, obs, np.zeros(6), false_alarm_rate=0.01)
+    assert res.verdict is Verdict.UNCHANGED, res.reason
+    model = ref.model(obs)
+    r, J = model.evaluate(ref.x)
+    Vinv = np.linalg.inv(np.eye(len(r)) + J @ ref.covariance @ J.T)
+    assert float(r @ Vinv @ r) > 2 * chi2_limit(0.01, len(r))  # at the calibration's
 
 
 def test_too_few_echoes_is_inconclusive(calibrated) -> None:  # type: ignore[no-untyped-def]

@@ -298,26 +298,35 @@ def significance_k(alpha: float, n: int = 6) -> float:
     return float(norm.ppf(1.0 - alpha / (2.0 * n)))
 
 
-def _gls(model: MeasurementModel, x: Array, cols: list[int], Vinv: Array, scale: Array,
-         alpha: float, iterations: int = 8) -> JointFit:
-    """The parameters `cols` changed from x to fit the check's residuals, weighted by
-    V^-1 (Gauss-Newton: a collision's change of a degree is not small for the
-    kinematics); reported in the layout's units times `scale`."""
+def _fitted(model: MeasurementModel, x: Array, cols: list[int], Vinv: Array,
+            iterations: int = 8) -> Array:
+    """x with the parameters `cols` fitted to the check's residuals, weighted by V^-1
+    (Gauss-Newton: a collision's change of a degree is not small for the kinematics)."""
     y = x.copy()
     for _ in range(iterations):
         r, J = model.evaluate(y)
         assert J is not None
         A = J[:, cols]
-        N = A.T @ Vinv @ A
-        step = -np.linalg.solve(N, A.T @ Vinv @ r)
+        step = -np.linalg.solve(A.T @ Vinv @ A, A.T @ Vinv @ r)
         y[cols] += step
-        if np.max(np.abs(step * scale)) < 1e-7:
+        if np.max(np.abs(step)) < 1e-9:  # rad, mm, 1
             break
+    return y
+
+
+def _gls(model: MeasurementModel, x: Array, cols: list[int], Vinv: Array, scale: Array,
+         alpha: float, nuisance: tuple[int, ...] = ()) -> JointFit:
+    """The parameters `cols` (and `nuisance`, fitted beside them, not reported) changed
+    from x to fit the check's residuals, weighted by V^-1; reported in the layout's units
+    times `scale`, with their sigma and the chi-square of what is left."""
+    every = list(cols) + list(nuisance)
+    y = _fitted(model, x, every, Vinv)
     r, J = model.evaluate(y)
     assert J is not None
-    A = J[:, cols]
-    cov = np.linalg.inv(A.T @ Vinv @ A)
-    dof = len(r) - len(cols)
+    A = J[:, every]
+    k = len(cols)
+    cov = np.linalg.inv(A.T @ Vinv @ A)[:k, :k]
+    dof = len(r) - len(every)
     stat = float(r @ Vinv @ r)
     return JointFit((y[cols] - x[cols]) * scale, np.sqrt(np.diag(cov)) * scale, stat,
                     chi2_limit(alpha, dof), dof)
@@ -357,10 +366,18 @@ def evaluate_check(
     assert J is not None
     V = np.eye(len(r)) + J @ ref.covariance @ J.T
     Vinv: Array = np.asarray(np.linalg.inv(V), dtype=np.float64)
+    # The sound speed is fitted again in every test and fit (a nuisance): the water's
+    # temperature is read to 0.1 K (0.02 % of the sound speed, 0.01-0.02 mm of water
+    # path, the size of a water path's noise, on every observation alike) and drifts
+    # between the calibration's reading and the check's.
+    water = tuple(model.layout.index[n] for n in ("sound_speed_scale",)
+                  if n in model.layout.index)
+    x = _fitted(model, ref.x, list(water), Vinv) if water else ref.x
+    r = model.evaluate(x, want_jac=False)[0]
     stat = float(r @ Vinv @ r)
-    dof = len(r)
+    dof = len(r) - len(water)
     limit = chi2_limit(alpha, dof)
-    res = model.physical_residuals(ref.x)
+    res = model.physical_residuals(x)
     if stat <= limit:
         return CheckResult(Verdict.UNCHANGED,
                            f"the {m} observations agree with the last calibration: chi-square "
@@ -371,7 +388,7 @@ def evaluate_check(
     # the rate (the verdict's false alarm is the first test's, not theirs)
     fit_alpha = alpha * FIT_ALPHA_SHARE
     faces = [model.layout.index[f"face_{k}_offset"] for k in ref.faces]
-    block = _gls(model, ref.x, faces, Vinv, np.ones(len(faces)), fit_alpha)
+    block = _gls(model, x, faces, Vinv, np.ones(len(faces)), fit_alpha, water)
     if block.passed:
         # A shift of the block explains what the test found. It changes only the water
         # paths, which small turns of the joints mimic (0.1 mm at a metre is 0.006 deg of
@@ -379,12 +396,12 @@ def evaluate_check(
         # parameters: a joint counts as moved beside it only where no shift of the block
         # explains its change (the joints' fit with the block's shift as nuisance; the
         # angles, which no shift changes, still see a real turn).
-        both = _gls(model, ref.x, list(range(6)) + faces, Vinv,
-                    np.concatenate([deg, np.ones(len(faces))]), fit_alpha)
+        both = _gls(model, x, list(range(6)) + faces, Vinv,
+                    np.concatenate([deg, np.ones(len(faces))]), fit_alpha, water)
         joints = JointFit(both.change[:6], both.sigma[:6], both.statistic, both.limit,
                           both.dof)
     else:
-        joints = _gls(model, ref.x, list(range(6)), Vinv, deg, fit_alpha)
+        joints = _gls(model, x, list(range(6)), Vinv, deg, fit_alpha, water)
     k = significance_k(alpha)
     z = np.abs(joints.change) / joints.sigma
     moved = [JOINT_NAMES[j] for j in range(6) if z[j] > k]
