@@ -176,7 +176,7 @@ def main() -> None:
         js = [o for o in joint if o.joint == j]
         if js:
             print(f"  {JOINT_NAMES[j]}: detected {sum(o in detected for o in js)}/{len(js)}, "
-                  f"median sigma {np.median([o.sigma_deg for o in js]):.4f} deg, median |error| "
+                  f"median sigma {np.nanmedian([o.sigma_deg for o in js]):.4f} deg, median |error| "
                   f"{np.median([abs(o.estimate_deg - o.change_deg) for o in js]):.4f} deg")
     verdicts = {v: sum(o.verdict == v for o in block) for v in ("unchanged", "inconclusive",
                                                                 "moved")}

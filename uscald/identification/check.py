@@ -13,9 +13,11 @@ zero-mean with covariance
     V = I + J C J^T
 
 (the measurement noise, whitened by the calibration's estimated sigmas, plus the
-calibration's own uncertainty propagated through the check's Jacobian J), so that
+calibration's own uncertainty propagated through the check's Jacobian J), so that, with
+the sound speed fitted again (the water's temperature, read to 0.1 K, drifts between the
+calibration and the check: a nuisance of every test and fit),
 
-    T = r^T V^-1 r  ~  chi-square with 3 m degrees of freedom
+    T = r^T V^-1 r  ~  chi-square with 3 m - 1 degrees of freedom
 
 for m observations. The check fails at false-alarm rate alpha when T exceeds the chi-square
 quantile 1 - alpha. When it fails, small generalised least-squares fits on top of the
@@ -344,7 +346,7 @@ def evaluate_check(
     """The verdict on the check's observations (readings with the correction held now).
 
     - fewer than `min_observations` echoes: inconclusive (too few to test);
-    - T <= chi2.ppf(1 - alpha, 3 m): unchanged;
+    - T <= chi2.ppf(1 - alpha, 3 m - 1), the sound speed fitted again: unchanged;
     - else: the block's fit and the joints' fit on top of the last model, the joints'
       with the block's shift beside them where the block's alone explains the residuals.
       Moved when the joints' fit explains them and at least one joint's change exceeds
