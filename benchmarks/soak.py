@@ -375,7 +375,7 @@ def main() -> int:
             cuts0 = garbled0 = 0
             cut_at: int | None = None
             if proxies is not None:
-                cuts0, garbled0 = proxies.motion.cuts, proxies.pulser.garbled
+                cuts0, garbled0 = proxies.motion.cuts, proxies.pulser.garbled_replies
                 cut_at = rng.randint(*CUT_AT_OBSERVATION)
                 proxies.garble_pulser_reply(rng.randint(*GARBLE_REPLY))
             t0 = time.monotonic()
@@ -407,7 +407,7 @@ def main() -> int:
                    "pulser_refused": sum("pulser-receiver" in line and "(attempt " in line
                                          for line in mine),
                    "cut": None if proxies is None else proxies.motion.cuts - cuts0,
-                   "garbled": None if proxies is None else proxies.pulser.garbled - garbled0,
+                   "garbled": None if proxies is None else proxies.pulser.garbled_replies - garbled0,
                    "failure": end.get("failure"), "tasks": tasks,
                    **proc_figures(daemon.pid)}
             rows.append(row)

@@ -36,7 +36,7 @@ class FaultyTcpProxy:
         self._pairs: list[tuple[asyncio.StreamWriter, asyncio.StreamWriter]] = []
         self.refuse = False  # the link is "down": new connections are closed at once
         self.forwarded = 0  # bytes forwarded, both ways (counts toward cut_after_bytes)
-        self.garbled = 0  # replies garbled (garble_chunk)
+        self.garbled_replies = 0  # replies garbled (garble_chunk)
         self.cuts = 0  # cut() with a connection to cut
 
     async def start(self) -> int:
@@ -94,7 +94,7 @@ class FaultyTcpProxy:
                     f.garble_chunk -= 1
                     if f.garble_chunk <= 0:
                         f.garble_chunk = None
-                        self.garbled += 1
+                        self.garbled_replies += 1
                         i = self.rng.randrange(max(len(data) - 1, 1))
                         data = data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:]
                 if f.corrupt_probability and (not upstream or f.corrupt_upstream):
