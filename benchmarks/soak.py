@@ -407,7 +407,8 @@ def main() -> int:
                    "pulser_refused": sum("pulser-receiver" in line and "(attempt " in line
                                          for line in mine),
                    "cut": None if proxies is None else proxies.motion.cuts - cuts0,
-                   "garbled": None if proxies is None else proxies.pulser.garbled_replies - garbled0,
+                   "garbled": None if proxies is None
+                   else proxies.pulser.garbled_replies - garbled0,
                    "failure": end.get("failure"), "tasks": tasks,
                    **proc_figures(daemon.pid)}
             rows.append(row)
