@@ -373,6 +373,30 @@ async def test_cancel_after_the_write_puts_the_old_correction_back(robot, cell) 
         assert np.all(emu.controller.correction == 0.0)
 
 
+@pytest.mark.parametrize("seed", [33, 34])
+@pytest.mark.parametrize("pass_", ["", "(the controller's own kinematics)"])
+async def test_an_echo_lost_at_verification_puts_the_old_correction_back(  # type: ignore[no-untyped-def]
+        robot, cell, pass_, seed) -> None:
+    """The echo goes at a verification point after the write (the receiver's gain taken
+    down to -20 dB behind the run's back, as a pulled probe cable would): the run fails at
+    VERIFY, and the correction no verification passed is not left on the controller."""
+    async with emulated(robot, cell, seed) as (emu, devices):
+        def progress(e: ProgressEvent) -> None:
+            if (e.phase == Phase.VERIFY and f"point {seed - 30} of" in e.message
+                    and e.message.endswith(pass_)):
+                emu.world.pulser["GN"] = "-20.0"
+
+        with pytest.raises(CalibrationFailedError) as err:
+            await run_calibration(robot, cell, devices, SHORT(seed), progress=progress)
+        assert err.value.phase == Phase.VERIFY, err.value
+        assert "no echo" in str(err.value), err.value
+        assert "version 0's values restored as version 2" in str(err.value), err.value
+        assert emu.controller.version == 2  # written, then the old one restored
+        np.testing.assert_array_equal(emu.controller.correction, np.zeros(6))
+        assert emu.controller.persisted_version == 0
+        assert not emu.world.arm.moving
+
+
 async def test_a_correction_not_stored_as_written_fails_the_run(robot, cell) -> None:  # type: ignore[no-untyped-def]
     """The controller stores J5 1e-4 deg off what the run wrote (tests/fakes/
     correction_faults.py, on the wire): the read-back refuses it, the run fails at APPLY

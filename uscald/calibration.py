@@ -875,18 +875,18 @@ async def run_calibration(
         if run.phase in (Phase.APPLY, Phase.VERIFY):
             await _restore(devices.controller, run)
         raise
-    except CalibrationFailedError:
+    except CalibrationFailedError as exc:
         await _leave_stopped(devices.controller)
+        restored = await _restore_unverified(devices.controller, run)
+        if restored:  # (a failed verification's rollback has already put it back)
+            raise CalibrationFailedError(exc.phase, f"{exc.reason}; {restored}") from None
         raise
     except (DeviceError, NoEchoError, JointLimitError) as exc:
         await _leave_stopped(devices.controller)
         why = f"{exc}"
-        if run.phase in (Phase.APPLY, Phase.VERIFY):
-            # a write that failed (its read-back, a link lost) may have left a correction
-            # on the controller that no check passed: the one found put back
-            restored = await _restore(devices.controller, run)
-            if restored:
-                why += f"; {restored}"
+        restored = await _restore_unverified(devices.controller, run)
+        if restored:
+            why += f"; {restored}"
         raise CalibrationFailedError(run.phase, why) from None
     assert run.search is not None
     if run.missed:
@@ -934,6 +934,15 @@ async def _persist(controller: StaubliController, before: Correction) -> Correct
         raise CalibrationFailedError(
             Phase.APPLY, f"the correction could not be saved on the controller ({exc}): "
             f"version {before.version}'s values restored as version {back.version}") from None
+
+
+async def _restore_unverified(controller: StaubliController, run: _Run) -> str | None:
+    """A run that failed once its correction may be on the controller (a write whose
+    read-back failed, a link lost, no echo at a verification point): a correction no
+    verification passed is not left there, the one found put back."""
+    if run.phase not in (Phase.APPLY, Phase.VERIFY):
+        return None
+    return await _restore(controller, run)
 
 
 async def _restore(controller: StaubliController, run: _Run) -> str | None:
