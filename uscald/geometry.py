@@ -99,6 +99,40 @@ class TransducerMount:
         )
 
 
+# The second holder orientations a run may measure in (a reversal, docs/method.md section
+# 13), each a rigid turn of the holder, transducer and all, by 180 deg in the flange:
+# "flange", the holder indexed 180 deg on the flange (about joint 6's axis, through the
+# flange's origin); "transducer", the transducer turned 180 deg in its holder about its
+# own axis (the nominal beam through the face centre).
+REVERSALS = ("flange", "transducer")
+
+
+def holder_turn(mount: TransducerMount, kind: str) -> tuple[Array, Array]:
+    """The rigid turn (R, c) of a reversal `kind` in the flange frame: a point x of the
+    holder goes to c + R (x - c), a direction v to R v. The squint turns with the holder
+    (it is the transducer's, in the holder's own frame): the turned beam is R times the
+    squinted one."""
+    if kind == "flange":
+        axis, centre = np.array([0.0, 0.0, 1.0]), np.zeros(3)
+    elif kind == "transducer":
+        axis, centre = mount.beam, mount.face_mm
+    else:
+        raise ValueError(f"reversal {kind!r}: expected one of {', '.join(REVERSALS)}")
+    R: Array = rotvec_to_matrix(np.pi * axis[None, :])[0]
+    return R, np.array(centre, dtype=float)
+
+
+def turned_mount(mount: TransducerMount, kind: str, nominal: TransducerMount | None = None
+                 ) -> TransducerMount:
+    """`mount` (a real one, squint and face error included) turned by the reversal
+    `kind` of the nominal holder `nominal` (default: `mount` itself): what the emulated
+    truth is once the operator has re-indexed the holder."""
+    R, c = holder_turn(nominal or mount, kind)
+    return TransducerMount(face_mm=c + R @ (mount.face_mm - c), beam=R @ mount.beam,
+                           water_path_min_mm=mount.water_path_min_mm,
+                           water_path_max_mm=mount.water_path_max_mm)
+
+
 def _frozen(a: Array) -> Array:
     a.setflags(write=False)  # a cached value: shared by every caller
     return a

@@ -39,6 +39,7 @@ from uscald.identification.model import (
     ParameterLayout,
 )
 from uscald.identification.observability import (
+    MIN_INFORMATION,
     ObservabilityReport,
     analyse,
     explain,
@@ -47,6 +48,7 @@ from uscald.identification.observability import (
     identifiable_set,
 )
 from uscald.identification.observations import (
+    BeamEstimate,
     CalibrationResult,
     GrossError,
     IdentificationError,
@@ -55,7 +57,7 @@ from uscald.identification.observations import (
     Parameter,
     UnobservableError,
 )
-from uscald.kinematics import Array, RobotModel
+from uscald.kinematics import Array, RobotModel, rotvec_to_matrix
 
 if TYPE_CHECKING:
     from scipy.optimize import OptimizeResult
@@ -141,9 +143,20 @@ def check_observability(model: MeasurementModel, x: Array) -> list[str]:
         )
     _, J = model.evaluate(x)
     assert J is not None
-    report = analyse(J, layout.names, layout.prior())
+    report = analyse(with_prior_rows(layout, J), layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
     return []
+
+
+def with_prior_rows(layout: ParameterLayout, J: Array) -> Array:
+    """J with the priors' whitened rows below it (one per parameter with a prior, 1 /
+    sigma in its column): the information the fit has, for the observability analysis."""
+    idx, sg = layout.prior_rows()
+    if idx.size == 0:
+        return J
+    P = np.zeros((idx.size, J.shape[1]))
+    P[np.arange(idx.size), idx] = 1.0 / sg
+    return np.vstack([J, P])
 
 
 def _raise_unobservable(groups: list[list[str]], n: int) -> None:
@@ -219,9 +232,19 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
         return r, J
 
     m3, n = 3 * len(model.obs), len(model.layout)
+    idx, sg = model.layout.prior_rows()
+    P = np.zeros((idx.size, n))
+    P[np.arange(idx.size), idx] = 1.0 / sg
+
+    def residuals(x: Array) -> Array:
+        # (copies to MINPACK: the kept arrays stay the model's); the priors' rows below
+        return np.concatenate([evaluate(x)[0], x[idx] / sg]) if idx.size else evaluate(x)[0].copy()
+
+    def jacobian(x: Array) -> Array:
+        return np.vstack([evaluate(x)[1], P]) if idx.size else evaluate(x)[1].copy()
+
     sol = least_squares(
-        # (copies to MINPACK: the kept arrays stay the model's)
-        lambda x: evaluate(x)[0].copy(), x0, jac=lambda x: evaluate(x)[1].copy(),
+        residuals, x0, jac=jacobian,
         method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=200 * n,
         x_scale="jac",
     )
@@ -395,7 +418,11 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
     """The identifiable set at x_full: offsets first, then the block, tool and water
     (faces, squint, sound speed, levelling), then the D-H deltas."""
     names = full.layout.names
-    stages = [names[:6], [n for n in names[6:] if not n.startswith("dh_")],
+    # a parameter with a prior is always estimated (its prior determines what the
+    # observations leave open): not pivoted, never fixed
+    with_prior = {full.layout.names[i] for i in full.layout.prior_rows()[0]}
+    stages = [names[:6], [n for n in names[6:] if not n.startswith("dh_")
+                          and n not in with_prior],
               [n for n in names if n.startswith("dh_")]]
     _, J = full.evaluate(x_full)
     assert J is not None
@@ -406,7 +433,8 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
         model.layout.options, extended=False,
         dh_parameters=tuple(n for n in ALL_DH if n in kept),
         estimate_block_tilt=tuple(a for a in o.estimate_block_tilt if f"block_tilt_{a}" in kept),
-        estimate_squint_in_plane=o.estimate_squint_in_plane and "squint_in_plane" in kept,
+        estimate_squint_in_plane=o.estimate_squint_in_plane and (
+            "squint_in_plane" in kept or "squint_in_plane" in with_prior),
         estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
         estimate_compliance=tuple(j for j in o.estimate_compliance
                                   if f"compliance_j{j}" in kept),
@@ -512,8 +540,9 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     warns = check_observability(model, x0)
     fit = _fit(model, x0) if fit is None else fit
     x, J, sol = fit.x, fit.J, fit.sol
-    # Observability where it matters: at the solution, with the prior ranges.
-    report = analyse(J, layout.names, layout.prior())
+    # Observability where it matters: at the solution, with the prior ranges (and the
+    # priors' information).
+    report = analyse(with_prior_rows(layout, J), layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
     unit_norm = analyse(J, layout.names)
     dof = fit.dof
@@ -529,10 +558,33 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
             f"degrees of freedom: the observations are better than the assumed sigmas "
             f"(angle {o.angle_sigma_deg:g} deg, distance {o.distance_sigma_mm:g} mm)"
         )
-    _, sv, Vt = np.linalg.svd(J, full_matrices=False)
-    cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
-    cov = cov_unit * s2
+    idx, sg = layout.prior_rows()
+    # With priors (the squints' tolerances): the information of the observations, at
+    # their variance factor, plus the priors' (known absolutely, not scaled by it):
+    # C = (J^T J / s^2 + P)^-1 (Koch, Parameter Estimation and Hypothesis Testing in
+    # Linear Models, 1999, section 3.4, prior information). Without: s^2 (J^T J)^-1.
+    Pd = np.zeros(n)
+    Pd[idx] = 1.0 / sg**2
+    N = J.T @ J
+    info: Array = N / s2 + np.diag(Pd)
+    if idx.size:
+        cov: Array = np.asarray(np.linalg.inv(info), dtype=float)
+        cov_ref: Array = np.asarray(np.linalg.inv(N / max(s2, 1.0) + np.diag(Pd)), dtype=float)
+    else:
+        _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+        cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
+        cov = cov_unit * s2
+        cov_ref = cov_unit * max(s2, 1.0)
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    # Prior-limited: a parameter the observations narrow less than MIN_INFORMATION-fold
+    # below its prior (the out-of-plane squint beside joint 6, without a reversal). The
+    # offsets' measured part is then their sigma with it held at its estimate (what the
+    # observations determine: the combination), the rest its prior's share.
+    limited = [int(i) for i, s_p in zip(idx, sg, strict=True)
+               if sigma[i] > s_p / MIN_INFORMATION]
+    sigma_measured, prior_effects = _prior_split(cov, info, limited, layout.names)
+    cond_ref = _conditional(cov_ref, np.asarray(np.linalg.inv(cov_ref), dtype=float)
+                            if limited else None, limited)
     # The systematic part: what is known only within a tolerance (the cell's stated
     # ones, the parameters the extended reduction fixed at nominal) moves the offsets by
     # the fit's sensitivity; added to the noise's sigma in quadrature.
@@ -544,10 +596,11 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     if fixed is not None:
         sources.update(fixed.priors)
     effects = _systematic(model, x, J, sources)
+    effects.update(prior_effects)
     sys_rad = np.sqrt(sum((e**2 for e in effects.values()), np.zeros(6)))
-    sigma_random = sigma[:6].copy()
-    sigma[:6] = np.hypot(sigma[:6], sys_rad)
-    _refuse_unknown_offsets(layout.names, cov_unit, s2, report, o.max_offset_sigma_deg)
+    sigma_random = sigma_measured
+    sigma[:6] = np.hypot(sigma_random, sys_rad)
+    _refuse_unknown_offsets(layout.names, cond_ref, report, o.max_offset_sigma_deg)
     for g, frac in zip(report.weak, report.weak_fraction, strict=True):
         warns.append(f"weakly observed (a-priori sigma {100 * frac:.0f} % of its prior "
                      "range): " + explain(g, coaxial_tool=False))
@@ -577,6 +630,17 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
                   float(sigma[i] * layout.report_scale(name)), layout.unit(name))
         for i, name in enumerate(layout.names)
     ]
+    beam = _beam_estimate(model, x, cov, sigma, limited)
+    beam_offsets = np.zeros(0)
+    beam_sigma = np.zeros(0)
+    if beam is not None:
+        beam_offsets = np.degrees(x[:6])
+        beam_offsets[5] = beam.j6_beam_deg
+        beam_sigma = np.degrees(sigma[:6])
+        # joint 6's: the combination's, with any other tolerance's share on joint 6
+        other = [e[5] for k, e in effects.items() if k not in prior_effects]
+        beam_sigma[5] = float(np.hypot(beam.j6_beam_sigma_deg,
+                                       np.degrees(np.sqrt(sum(v**2 for v in other)))))
     # a compliance the reduction fixed at its nominal value: reported at it, with its
     # prior's sigma (the sag the verification commands against is the fit's)
     nominal = np.asarray(o.compliance_nominal_deg_knm, dtype=float)
@@ -607,15 +671,69 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         systematic_sources_deg={k: [float(v) for v in np.degrees(e)]
                                 for k, e in effects.items()},
         identifiable=[] if fixed is None else list(layout.names),
-        not_identifiable=_tolerance_sentences(o, effects)
+        not_identifiable=_tolerance_sentences(o, effects, beam)
         + ([] if fixed is None else list(fixed.sentences)),
+        beam=beam,
+        beam_offsets_deg=beam_offsets,
+        beam_offset_sigma_deg=beam_sigma,
     )
 
 
-def _tolerance_sentences(o: IdentificationOptions, effects: dict[str, Array]) -> list[str]:
+def beam_azimuth_rad(mount: TransducerMount, in_plane_rad: float, out_of_plane_rad: float
+                     ) -> float:
+    """The squinted beam's azimuth about joint 6's axis (flange z) less the nominal
+    beam's: the turn of joint 6 that the squint amounts to (exactly the out-of-plane
+    squint for a beam at right angles to the axis)."""
+    u = mount.squinted_beam(in_plane_rad, out_of_plane_rad)
+    u0 = mount.beam
+    d = np.arctan2(u[1], u[0]) - np.arctan2(u0[1], u0[0])
+    return float(np.pi - np.mod(np.pi - d, 2 * np.pi))
+
+
+def _beam_estimate(model: MeasurementModel, x: Array, cov: Array, sigma: Array,
+                   limited: list[int]) -> BeamEstimate | None:
+    """The beam's direction with the zero (docs/method.md, section 13): joint 6's offset
+    for the beam, delta_6 + az(psi, chi), and its sigma g^T C g from the whole
+    covariance (g its gradient in delta_6, psi, chi: central differences of the
+    azimuth); None where the out-of-plane squint is not estimated."""
+    idx = model.layout.index
+    if "squint_out_of_plane" not in idx:
+        return None
+    i_chi = idx["squint_out_of_plane"]
+    i_psi = idx.get("squint_in_plane")
+    psi = float(x[i_psi]) if i_psi is not None else 0.0
+    chi = float(x[i_chi])
+    mount = model.mount
+    az = beam_azimuth_rad(mount, psi, chi)
+    h = 1e-7
+    g = np.zeros(len(x))
+    g[5] = 1.0
+    g[i_chi] = (beam_azimuth_rad(mount, psi, chi + h) - beam_azimuth_rad(mount, psi, chi - h)
+                ) / (2 * h)
+    if i_psi is not None:
+        g[i_psi] = (beam_azimuth_rad(mount, psi + h, chi)
+                    - beam_azimuth_rad(mount, psi - h, chi)) / (2 * h)
+    beam_sigma = float(np.sqrt(max(float(g @ cov @ g), 0.0)))
+    u = mount.squinted_beam(psi, chi)
+    tool = rotvec_to_matrix(np.array([0.0, 0.0, -az]))[0] @ u
+    deg = float(np.degrees(1.0))
+    return BeamEstimate(
+        in_plane_deg=psi * deg,
+        in_plane_sigma_deg=float(sigma[i_psi]) * deg if i_psi is not None else 0.0,
+        out_of_plane_deg=chi * deg, out_of_plane_sigma_deg=float(sigma[i_chi]) * deg,
+        j6_beam_deg=float(x[5] + az) * deg, j6_beam_sigma_deg=beam_sigma * deg,
+        j6_zero_deg=float(x[5]) * deg, j6_zero_sigma_deg=float(sigma[5]) * deg,
+        zero_determined=i_chi not in limited, beam_flange=u, tool_beam=tool,
+        reversal=model.layout.options.reversal if model.turned else None)
+
+
+def _tolerance_sentences(o: IdentificationOptions, effects: dict[str, Array],
+                         beam: BeamEstimate | None = None) -> list[str]:
     """What the stated tolerances stand for, in words, with their share of the sigmas."""
     out = []
-    if "squint_out_of_plane" in effects:
+    if beam is not None:
+        out.append(beam_sentence(beam))
+    elif "squint_out_of_plane" in effects:
         e = float(np.degrees(np.max(np.abs(effects["squint_out_of_plane"]))))
         out.append("the beam's out-of-plane squint is joint 6's offset to every reading: "
                    "joint 6 is found relative to the beam's azimuth; the holder's "
@@ -629,12 +747,63 @@ def _tolerance_sentences(o: IdentificationOptions, effects: dict[str, Array]) ->
     return out
 
 
-def _refuse_unknown_offsets(names: list[str], cov_unit: Array, s2: float,
+def _conditional(cov: Array, info: Array | None, fixed: list[int]) -> Array:
+    """The covariance with the parameters `fixed` held at their estimate: the inverse of
+    the information's block of the others (a zero row and column for the fixed ones)."""
+    if not fixed or info is None:
+        return cov
+    keep = np.setdiff1d(np.arange(cov.shape[0]), fixed)
+    out: Array = np.zeros_like(cov)
+    out[np.ix_(keep, keep)] = np.linalg.inv(info[np.ix_(keep, keep)])
+    return out
+
+
+def _prior_split(cov: Array, info: Array | None, limited: list[int], names: list[str]
+                 ) -> tuple[Array, dict[str, Array]]:
+    """The offsets' measured sigma (rad: with the prior-limited parameters held) and each
+    such parameter's share of their variance (rad, per joint: what it adds to the
+    measured part, the sigma with it alone held)."""
+    total = np.clip(np.diag(cov)[:6], 0.0, None)
+    if not limited or info is None:
+        return np.sqrt(total), {}
+    measured = np.clip(np.diag(_conditional(cov, info, limited))[:6], 0.0, None)
+    shares = {names[i]: np.sqrt(np.clip(
+        total - np.diag(_conditional(cov, info, [i]))[:6], 0.0, None)) for i in limited}
+    return np.sqrt(measured), shares
+
+
+def beam_sentence(beam: BeamEstimate) -> str:
+    """What the fit knows of the beam and of joint 6's zero, in words."""
+    head = (f"the beam's direction is determined: joint 6 for the beam (its offset with the "
+            f"out-of-plane squint, {beam.out_of_plane_deg:+.4f} deg) {beam.j6_beam_deg:+.4f} "
+            f"+- {beam.j6_beam_sigma_deg:.2g} deg; ")
+    if beam.zero_determined:
+        how = f" (the {beam.reversal} reversal separates them)" if beam.reversal else ""
+        return head + (f"joint 6's mechanical zero {beam.j6_zero_deg:+.4f} +- "
+                       f"{beam.j6_zero_sigma_deg:.2g} deg and the squint "
+                       f"{beam.out_of_plane_deg:+.4f} +- {beam.out_of_plane_sigma_deg:.2g} deg "
+                       f"each determined{how}")
+    if beam.reversal == "flange":
+        fix = ("the holder indexed 180 deg on the flange turns about joint 6's own axis and "
+               "cannot separate them: turn the transducer 180 deg in its holder instead "
+               "(reversal \"transducer\")")
+    else:
+        fix = ("to separate them, measure again with the transducer turned 180 deg in its "
+               "holder (a reversal: the squint reverses, joint 6 does not), or state a "
+               "tighter certificate (transducer.squint_out_of_plane_tol_deg)")
+    return head + (f"joint 6's mechanical zero alone is known to {beam.j6_zero_sigma_deg:.2g} "
+                   "deg only (1 sigma: the squint's certificate, which these observations "
+                   f"cannot tell from joint 6); {fix}")
+
+
+def _refuse_unknown_offsets(names: list[str], cov_ref: Array,
                             report: ObservabilityReport, limit_deg: float) -> None:
     """Refuse an offset whose sigma exceeds the limit. The sigma is taken at a variance
-    factor of at least 1: one below 1 may be luck of the draw, and must not pass an
-    offset the design cannot determine."""
-    sig = np.degrees(np.sqrt(np.clip(np.diag(cov_unit)[:6], 0, None) * max(s2, 1.0)))
+    factor of at least 1 (`cov_ref`): one below 1 may be luck of the draw, and must not
+    pass an offset the design cannot determine. With the prior-limited parameters held
+    (`cov_ref` conditional): joint 6's is then the beam's (its combination with the
+    out-of-plane squint), refused where that is undetermined."""
+    sig = np.degrees(np.sqrt(np.clip(np.diag(cov_ref)[:6], 0, None)))
     bad = [j for j in range(6) if not sig[j] <= limit_deg]
     if not bad:
         return

@@ -20,7 +20,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
+from uscald.geometry import (
+    CalibrationBlock,
+    TransducerMount,
+    holder_turn,
+    tilt_matrix,
+    tilt_rates,
+)
 from uscald.identification.observations import ObservationSet
 from uscald.kinematics import (
     CONTROLLER_CORRECTION_LIMIT_DEG,
@@ -85,9 +91,20 @@ class IdentificationOptions:
     # Known only within a tolerance (the holder's certificate, the block's fixture) and
     # invisible to these measurements: each enters the offsets' sigmas as a systematic
     # term, the fit's sensitivity times tolerance / sqrt(3) (CellConfig's
-    # transducer.squint_out_of_plane_tol_deg and block.yaw_tol_deg).
+    # transducer.squint_out_of_plane_tol_deg and block.yaw_tol_deg). A squint that is
+    # estimated (estimate_squint_*) takes its tolerance as its prior instead: a
+    # pseudo-observation squint = 0 with the sigma tolerance / sqrt(3) (uniform within
+    # it), which determines the direction the measurements leave open (joint 6 with the
+    # out-of-plane squint: docs/method.md, section 13) and nothing else; 0: no prior.
     squint_out_of_plane_tol_deg: float = 0.0
+    squint_in_plane_tol_deg: float = 0.0
     block_yaw_tol_deg: float = 0.0
+    # The holder's second orientation the observations with holder = 1 were measured in
+    # (geometry.REVERSALS): "transducer" (turned 180 deg in its holder about its axis:
+    # the squint reverses, which separates it from joint 6) or "flange" (the holder
+    # indexed 180 deg on the flange: it turns about joint 6's own axis and separates
+    # nothing, section 13).
+    reversal: str = "transducer"
     # Refusals (docs/method.md, section 10).
     max_offset_sigma_deg: float = 0.1  # an offset known worse than this is not returned
     min_beam_angle_deg: float = 5.0  # beam to joint 6's axis: below this joint 6 is blind
@@ -170,6 +187,17 @@ class ParameterLayout:
                 out.append(np.radians(o.block_tilt_prior_deg))
         return np.array(out, dtype=float)
 
+    def prior_rows(self) -> tuple[np.ndarray, Array]:
+        """The parameters with a prior (the squints estimated with a stated tolerance):
+        their columns and prior sigmas (rad); the prior's mean is nominal (0)."""
+        o = self.options
+        tol = {"squint_in_plane": o.squint_in_plane_tol_deg,
+               "squint_out_of_plane": o.squint_out_of_plane_tol_deg}
+        rows = [(self.index[n], float(np.radians(t) / np.sqrt(3.0))) for n, t in tol.items()
+                if n in self.index and t > 0]
+        return (np.array([i for i, _ in rows], dtype=int),
+                np.array([sg for _, sg in rows], dtype=float))
+
     def report_scale(self, name: str) -> float:
         """Factor from the internal unit (rad, mm, 1) to the reported one."""
         return float(np.degrees(1.0)) if self.unit(name).startswith("deg") else 1.0
@@ -243,6 +271,16 @@ class MeasurementModel:
                  for i, col, kind in self.dh if kind != "alpha"]
         self._rot, self._trans = _index_columns(rot), _index_columns(trans)
         self._squint = any(n.startswith("squint_") for n in layout.names)
+        # a second holder orientation (a reversal): each observation's holder turn in the
+        # flange, R_k and the face centre c_k + R_k (f - c_k) (geometry.holder_turn)
+        h = obs.holders
+        self.turned = bool(np.any(h))
+        self._Rk = np.repeat(np.eye(3)[None], len(obs), axis=0)
+        self._face_k = np.repeat(np.asarray(mount.face_mm, dtype=float)[None], len(obs), axis=0)
+        if self.turned:
+            R, c = holder_turn(mount, layout.options.reversal)
+            self._Rk[h == 1] = R
+            self._face_k[h == 1] = c + R @ (mount.face_mm - c)
         self._tilt = [(i, layout.index[f"block_tilt_{a}"]) for i, a in enumerate(BLOCK_TILT_AXES)
                       if f"block_tilt_{a}" in layout.index]
         o = layout.options
@@ -311,7 +349,7 @@ class MeasurementModel:
         """The nominal values with the faces fitted to the data."""
         x = self.nominal()
         F = self.robot.flange(self.q_rad)
-        p = F[:, :3, 3] + F[:, :3, :3] @ self.mount.face_mm
+        p = F[:, :3, 3] + np.einsum("mij,mj->mi", F[:, :3, :3], self._face_k)
         n = self.block.face_normals[self.obs.face]
         d = np.einsum("ij,ij->i", n, p) - self.obs.water_path_mm
         for k in self.layout.faces:
@@ -335,8 +373,13 @@ class MeasurementModel:
         F = self._frames(x, q)
         R6 = F[:, 6, :3, :3]
         beam_f = self.mount.squinted_beam(psi, chi)
-        u = R6 @ beam_f
-        p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
+        if self.turned:
+            R6 = R6 @ self._Rk  # the holder's frame: the squint turns with it
+            u = R6 @ beam_f
+            p = F[:, 6, :3, 3] + np.einsum("mij,mj->mi", F[:, 6, :3, :3], self._face_k)
+        else:
+            u = R6 @ beam_f
+            p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
         # nominal normals, tilted by the estimate
         N = self.block.normals @ tilt_matrix(tilt).T if self._tilt else self.block.normals
         B = N[self._faces3]  # (m, 3, 3): t1, t2, n

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -17,11 +17,14 @@ JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5", "J6")
 class Observation:
     """The arm at encoder reading `joints_deg`, the beam at normal incidence on block face
     `face` (index into the block's faces), `water_path_mm` along the beam (from the time of
-    flight at the sound speed the daemon assumes)."""
+    flight at the sound speed the daemon assumes). `holder` 1: measured with the holder
+    in its second orientation (a reversal, IdentificationOptions.reversal), 0: as
+    mounted."""
 
     joints_deg: Array
     face: int
     water_path_mm: float
+    holder: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints_deg", np.asarray(self.joints_deg, dtype=float))
@@ -34,6 +37,17 @@ class ObservationSet:
     joints_deg: Array  # (m, 6)
     face: np.ndarray  # (m,) int
     water_path_mm: Array  # (m,)
+    holder: np.ndarray | None = None  # (m,) int, 0 or 1 (None: all 0)
+
+    def __post_init__(self) -> None:
+        h = (np.zeros(len(self.face), dtype=int) if self.holder is None
+             else np.asarray(self.holder, dtype=int))
+        object.__setattr__(self, "holder", h)
+
+    @property
+    def holders(self) -> np.ndarray:
+        assert self.holder is not None
+        return self.holder
 
     @classmethod
     def of(cls, observations: list[Observation]) -> ObservationSet:
@@ -43,6 +57,7 @@ class ObservationSet:
             np.array([o.joints_deg for o in observations], dtype=float),
             np.array([o.face for o in observations], dtype=int),
             np.array([o.water_path_mm for o in observations], dtype=float),
+            np.array([o.holder for o in observations], dtype=int),
         )
 
     def __len__(self) -> int:
@@ -57,6 +72,46 @@ class Parameter:
     value: float
     sigma: float
     unit: str
+
+
+@dataclass(frozen=True)
+class BeamEstimate:
+    """The beam's direction calibrated with the zero (docs/method.md, section 13).
+
+    Joint 6's offset and the out-of-plane squint turn the beam about the same axis: the
+    observations determine their combination, the beam's azimuth, and each alone only to
+    the certificate's tolerance (their prior) unless a reversal separates them.
+    `j6_beam_deg` is joint 6's offset that makes the beam right with the configured tool
+    beam (`mount.beam`), the squint at its estimate: joint 6's offset plus the squinted
+    beam's azimuth about joint 6's axis; `tool_beam` is the beam in the flange frame that
+    goes with it (the in-plane squint only, which no joint offset takes up).
+    `j6_zero_*` is joint 6's mechanical zero (CalibrationResult.offsets_deg[5]) and its
+    honest sigma; `zero_determined` says whether the observations determine it (its
+    sigma at most a third of what the squint's tolerance alone leaves)."""
+
+    in_plane_deg: float
+    in_plane_sigma_deg: float
+    out_of_plane_deg: float
+    out_of_plane_sigma_deg: float
+    j6_beam_deg: float
+    j6_beam_sigma_deg: float
+    j6_zero_deg: float
+    j6_zero_sigma_deg: float
+    zero_determined: bool
+    beam_flange: Array  # the squinted beam in the flange frame (with j6_zero_deg)
+    tool_beam: Array  # ... turned onto j6_beam_deg: what the configured tool should say
+    reversal: str | None = None  # the reversal observed in, if any
+
+    def as_dict(self) -> dict[str, object]:
+        return {"in_plane_deg": self.in_plane_deg, "in_plane_sigma_deg": self.in_plane_sigma_deg,
+                "out_of_plane_deg": self.out_of_plane_deg,
+                "out_of_plane_sigma_deg": self.out_of_plane_sigma_deg,
+                "j6_beam_deg": self.j6_beam_deg, "j6_beam_sigma_deg": self.j6_beam_sigma_deg,
+                "j6_zero_deg": self.j6_zero_deg, "j6_zero_sigma_deg": self.j6_zero_sigma_deg,
+                "zero_determined": self.zero_determined,
+                "beam_flange": [float(v) for v in self.beam_flange],
+                "tool_beam": [float(v) for v in self.tool_beam],
+                "reversal": self.reversal}
 
 
 @dataclass
@@ -92,6 +147,25 @@ class CalibrationResult:
     # the extended identification: the parameters kept, and in words what was fixed
     identifiable: list[str] = field(default_factory=list)
     not_identifiable: list[str] = field(default_factory=list)
+    # The beam's direction with the zero (both squints estimated): None where the fit
+    # does not estimate the out-of-plane squint. `beam_offsets_deg` are the offsets with
+    # joint 6's the beam's (BeamEstimate.j6_beam_deg), `beam_offset_sigma_deg` their
+    # sigmas (joint 6's the combination's): what the deployment, the compensated targets
+    # and the correction use (for_beam); empty: the offsets themselves.
+    beam: BeamEstimate | None = None
+    beam_offsets_deg: Array = field(default_factory=lambda: np.zeros(0))
+    beam_offset_sigma_deg: Array = field(default_factory=lambda: np.zeros(0))
+
+    def for_beam(self) -> CalibrationResult:
+        """This result with the offsets the beam needs in place of the mechanical ones
+        (joint 6's the combination with the squint, its sigma the combination's): what
+        the cell's configured tool is driven with. Itself where there is no beam
+        estimate."""
+        if len(self.beam_offsets_deg) != 6:
+            return self
+        return replace(self, offsets_deg=np.array(self.beam_offsets_deg, dtype=float),
+                       offset_sigma_deg=np.array(self.beam_offset_sigma_deg, dtype=float))
+
     def parameter(self, name: str) -> Parameter:
         for p in self.parameters:
             if p.name == name:
@@ -119,6 +193,9 @@ class CalibrationResult:
             "systematic_sources_deg": dict(self.systematic_sources_deg),
             "identifiable": list(self.identifiable),
             "not_identifiable": list(self.not_identifiable),
+            "beam": None if self.beam is None else self.beam.as_dict(),
+            "beam_offsets_deg": [float(v) for v in self.beam_offsets_deg],
+            "beam_offset_sigma_deg": [float(v) for v in self.beam_offset_sigma_deg],
         }
 
 

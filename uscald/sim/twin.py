@@ -21,7 +21,7 @@ import numpy as np
 
 from uscald.acoustics import sound_speed_water_m_s
 from uscald.errors import NoEchoError
-from uscald.geometry import CalibrationBlock, FaceForm, TransducerMount
+from uscald.geometry import CalibrationBlock, FaceForm, TransducerMount, turned_mount
 from uscald.identification.observations import Observation
 from uscald.kinematics import Array, DHLink, RobotModel, aim_wrist, rotvec_to_matrix
 
@@ -184,6 +184,11 @@ class HiddenTruth:
              for a, b in zip(self.robot.links, nominal.links, strict=True)]
         out: Array = np.asarray(self.offsets_deg, dtype=float) + np.degrees(d)
         return out
+
+    def turned(self, kind: str, nominal: TransducerMount) -> HiddenTruth:
+        """The same cell with the real holder turned by the reversal `kind` of the
+        nominal holder (geometry.turned_mount): the squint turns with it."""
+        return replace(self, mount=turned_mount(self.mount, kind, nominal))
 
     @classmethod
     def draw(
