@@ -66,7 +66,7 @@ from uscald.devices.retry import (
 )
 from uscald.errors import DeviceError, NoEchoError, UscaldError
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.exact import identify, predicted_height_sigma_mm
+from uscald.identification.exact import beam_sentence, identify, predicted_height_sigma_mm
 from uscald.identification.first_order import taylor_step_offsets
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import (
@@ -150,13 +150,17 @@ EXTENDED_FINE_POSES = 66
 
 def identification_options(cell: CellConfig) -> IdentificationOptions:
     """The identification the cell config asks for (`[identification] model`), told the
-    tolerances the cell states for what it cannot see (the squint out of plane, the
-    block's yaw) and, when the block is levelled only within a tolerance, estimating the
-    levelling."""
+    tolerances the cell states: both squints estimated with the certificate's as their
+    priors (the beam's direction calibrated with the zero: docs/method.md, section 13),
+    the block's yaw as a systematic term and, when the block is levelled only within a
+    tolerance, the levelling estimated."""
+    t = cell.transducer
     return IdentificationOptions(
         extended=cell.identification.model == "extended",
         estimate_block_tilt=("x", "y") if cell.block.levelling_tol_deg > 0 else (),
-        squint_out_of_plane_tol_deg=cell.transducer.squint_out_of_plane_tol_deg,
+        estimate_squint_out_of_plane=t.squint_out_of_plane_tol_deg > 0,
+        squint_out_of_plane_tol_deg=t.squint_out_of_plane_tol_deg,
+        squint_in_plane_tol_deg=t.squint_in_plane_tol_deg,
         block_yaw_tol_deg=cell.block.yaw_tol_deg,
         offset_prior_deg=cell.checks.max_zero_error_deg,
         estimate_compliance=tuple(cell.identification.compliance_joints)
@@ -167,9 +171,11 @@ def identification_options(cell: CellConfig) -> IdentificationOptions:
 # What would observe a joint's zero that a stated tolerance hides from these
 # measurements, by the tolerance's source (identification.exact's systematic sources).
 _OBSERVED_BY = {
-    "squint_out_of_plane": "the beam's out-of-plane squint measured (the holder indexed "
-                           "180 deg on the flange and the faces measured again: a reversal) "
-                           "or a tighter certificate (transducer.squint_out_of_plane_tol_deg)",
+    "squint_out_of_plane": "the beam's out-of-plane squint measured (the transducer turned "
+                           "180 deg in its holder and the faces measured again: a reversal; "
+                           "the holder indexed on the flange turns about joint 6's own axis "
+                           "and cannot) or a tighter certificate "
+                           "(transducer.squint_out_of_plane_tol_deg)",
     "block_tilt_z": "the block's yaw measured against the base (a dial indicator along a "
                     "vertical face, the arm moved along base x) and a tighter "
                     "block.yaw_tol_deg, or the block pinned in a fixture that holds it",
@@ -709,8 +715,19 @@ class _Run:
             Check("condition number", result.condition_number, c.max_condition_number),
         ]
         limited = tolerance_limited_joints(result, c.max_offset_sigma_deg)
+        beam = result.beam
+        if beam is not None and not beam.zero_determined:
+            # Joint 6's zero alone is the squint's certificate's; what the deployment, the
+            # compensated targets and the correction use is joint 6 for the beam (the
+            # combination, CalibrationResult.for_beam): checked, and refused where the
+            # beam's direction itself is undetermined (docs/method.md, section 13).
+            limited[5] = beam_sentence(beam)
         for j, name in enumerate(JOINT_NAMES):
-            if j in limited:
+            if j == 5 and beam is not None and not beam.zero_determined:
+                checks.append(Check(f"{name} offset for the beam sigma (deg), with the "
+                                    "squint", float(result.for_beam().offset_sigma_deg[5]),
+                                    c.max_offset_sigma_deg))
+            elif j in limited:
                 checks.append(Check(f"{name} offset sigma (deg), measured",
                                     float(result.offset_sigma_random_deg[j]),
                                     c.max_offset_sigma_deg))
@@ -847,16 +864,19 @@ async def run_calibration(
         first_order = await offload(
             taylor_step_offsets, robot, run.mount, run.block, run.observations(), run.weights)
         assert run.scan_deg is not None
+        # the configured tool's beam driven right: joint 6's offset with the squint
+        # (the combination the observations determine), not its mechanical zero alone
+        for_beam = result.for_beam()
         deployment = await offload(functools.partial(
-            deployable_offsets, robot, result, run.mount, run.scan_deg,
+            deployable_offsets, robot, for_beam, run.mount, run.scan_deg,
             orientation_lever_mm=cell.scan_volume_of().orientation_lever_mm))
         # what the correction takes (the cell config's `correction`)
         to_write = (deployment.offsets_deg if cell.correction == "deployable"
-                    else np.asarray(result.offsets_deg, dtype=float))
+                    else np.asarray(for_beam.offsets_deg, dtype=float))
         checks = run.validate(result, before, to_write)
         if not opt.dry_run:
             written = await run.apply(to_write, before)
-        verification = await run.verify(result, applied=not opt.dry_run, held_deg=to_write)
+        verification = await run.verify(for_beam, applied=not opt.dry_run, held_deg=to_write)
         if not verification.passed and written is not None:
             back = await devices.controller.rollback_correction()
             raise CalibrationFailedError(

@@ -79,9 +79,13 @@ class CalibratedCell:
         correction the controller holds (model angles; None: the one the run proposed,
         as if it was written). Raises ValueError naming what a result lacks."""
         try:
-            names = list(result["offsets_deg"])
-            offsets = np.array([float(result["offsets_deg"][j]) for j in names])
-            sigmas = np.array([float(v) for v in result["offset_sigma_deg"].values()])
+            # the offsets the beam needs (joint 6's with the squint, docs/method.md
+            # section 13) where the run has them, else the identified ones
+            key = "beam_offsets_deg" if result.get("beam_offsets_deg") else "offsets_deg"
+            sig_key = "beam_offset_sigma_deg" if key == "beam_offsets_deg" else "offset_sigma_deg"
+            names = list(result[key])
+            offsets = np.array([float(result[key][j]) for j in names])
+            sigmas = np.array([float(v) for v in result[sig_key].values()])
             params = [Parameter(str(p["name"]), float(p["value"]), float(p["sigma"]),
                                 str(p["unit"])) for p in result["parameters"]]
             before = np.array(result["correction_before"]["values_deg"], dtype=float)

@@ -35,8 +35,10 @@ from uscald.calibration import (
 )
 from uscald.check import CheckRun, CheckSettings, run_check
 from uscald.config import CellConfig, load_cell, load_robot
+from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.check import reference_model
-from uscald.identification.observations import JOINT_NAMES
+from uscald.identification.exact import beam_azimuth_rad
+from uscald.identification.observations import JOINT_NAMES, CalibrationResult
 from uscald.kinematics import Array, RobotModel
 from uscald.search import EchoPeak
 from uscald.sim.cell import EmulatedCell
@@ -45,7 +47,14 @@ from uscald.sim.paper import run_paper_case
 from uscald.sim.physics import DEFAULT_PHYSICS, physics_profile, stated_cell
 from uscald.sim.twin import MOUNT_ERRORS, GeometricTwin, HiddenTruth, noise_profile
 from uscald.sim.world import CellWorld
-from uscald.verification import block_seen_with_tool, verify
+from uscald.verification import (
+    block_seen_with_tool,
+    calibrated_robot,
+    commanded,
+    estimated_block,
+    verification_plan,
+    verify,
+)
 
 METHODS = ("exact", "first-order")
 
@@ -66,6 +75,9 @@ class DemoRequest:
     # per joint: a collision's), then a zero check runs (uscald.check); None: no check
     then_check_deg: tuple[float, ...] | None = None
     fine_poses: int | None = None  # the fine round's poses (None: the cell's plan)
+    # both squints' tolerance, stated in the cell config and drawn within by the truth,
+    # whatever the physics profile (None: the profile's cell's)
+    squint_tol_deg: float | None = None
 
 
 # How close the emulated operator's jog gets to normal incidence and to the face's centre.
@@ -81,6 +93,10 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
         raise ValueError(f"method {req.method!r}: expected one of {', '.join(METHODS)}")
     # the cell as the profile states it (a clear error for an unknown one, before any work)
     cell = stated_cell(load_cell(req.cell), physics_profile(req.physics))
+    if req.squint_tol_deg is not None:
+        cell = cell.model_copy(update={"transducer": cell.transducer.model_copy(update={
+            "squint_in_plane_tol_deg": req.squint_tol_deg,
+            "squint_out_of_plane_tol_deg": req.squint_tol_deg})})
     robot = load_robot(req.robot or cell.robot)
     mount = cell.transducer.to_mount()
     block = cell.block.to_block()
@@ -174,15 +190,21 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
     # the controller's own kinematics with the offsets the correction took: what the
     # cell's Cartesian programs get
     written = dev.run.correction_offsets_deg if req.method == "exact" else None
-    figures = verify(robot, mount, ver_block, result, ver_ref, true_point,
+    # (the compensated targets and the correction drive the configured tool's beam:
+    # joint 6's offset with the squint, CalibrationResult.for_beam)
+    for_beam = result.for_beam()
+    figures = verify(robot, mount, ver_block, for_beam, ver_ref, true_point,
                      block_seen_with_tool(truth.block, truth.mount, mount),
                      deployed_offsets_deg=written)
     ver_out = figures.as_dict()
+    if result.beam is not None:
+        extra["beam"] = _beam_scores(robot, mount, block, result, truth, true_point,
+                                     np.array(cell.verification_reference_deg), written)
     if written is not None:
         # today's way beside it: the identified offsets written, the nominal kinematics
-        today = verify(robot, mount, ver_block, result, ver_ref, true_point,
+        today = verify(robot, mount, ver_block, for_beam, ver_ref, true_point,
                        block_seen_with_tool(truth.block, truth.mount, mount),
-                       deployed_offsets_deg=result.offsets_deg).as_dict()
+                       deployed_offsets_deg=for_beam.offsets_deg).as_dict()
         ver_out["identified_on_nominal_max_mm"] = today["deployed_after_max_mm"]
         # the truth's scores of what the run measured: compensated targets are the
         # calibrated model's joints (the model's own figure, by construction)
@@ -213,6 +235,49 @@ def run_demo(req: DemoRequest, progress: Callable[[str], None] | None = None,
     return out
 
 
+def _beam_scores(robot: RobotModel, mount: TransducerMount, block: CalibrationBlock,
+                 result: CalibrationResult, truth: HiddenTruth,
+                 true_point: Callable[[Array, Array], Array], reference_deg: Array,
+                 written: Array | None) -> dict[str, Any]:
+    """The beam's direction and joint 6 against the truth: the estimate of each with its
+    sigma and error; the beam's direction error (deg) at the verification points, the
+    real beam against the one the run says it is (the calibrated model, joint 6 for the
+    beam, BeamEstimate.tool_beam), compensated (the calibrated model's joints) and
+    deployed (the controller's kinematics with the correction written)."""
+    b = result.beam
+    assert b is not None
+    psi, chi = np.radians(truth.squint_deg)
+    true_zero = float(truth.true_offsets_deg(robot)[5])
+    true_beam = true_zero + float(np.degrees(beam_azimuth_rad(mount, psi, chi)))
+    for_beam = result.for_beam()
+    arm = calibrated_robot(robot, for_beam)
+    est = estimated_block(block, for_beam)
+
+    def errors(plan_arm: RobotModel, offsets: Array, res: CalibrationResult | None) -> float:
+        plan = verification_plan(plan_arm, mount, est, reference_deg)
+        q = commanded(robot, plan, offsets, res)
+        # the real beam: two points of it, the real face and 100 mm along the real beam
+        p0 = true_point(q, truth.mount.face_mm)
+        real = true_point(q, truth.mount.face_mm + 100.0 * truth.mount.beam) - p0
+        # where the model the joints were planned with (calibrated, or the controller's
+        # nominal one) says the beam is at the plan's joints
+        said = plan_arm.flange(np.radians(plan.joints_deg))[:, :3, :3] @ b.tool_beam
+        cos = np.einsum("ij,ij->i", real / np.linalg.norm(real, axis=1)[:, None], said)
+        return float(np.degrees(np.max(np.arccos(np.clip(cos, -1.0, 1.0)))))
+
+    out: dict[str, Any] = {
+        **b.as_dict(),
+        "true_in_plane_deg": float(truth.squint_deg[0]),
+        "true_out_of_plane_deg": float(truth.squint_deg[1]),
+        "true_j6_zero_deg": true_zero, "true_j6_beam_deg": true_beam,
+        "j6_zero_error_deg": b.j6_zero_deg - true_zero,
+        "j6_beam_error_deg": b.j6_beam_deg - true_beam,
+        "direction_error_compensated_deg": errors(arm, for_beam.offsets_deg, for_beam)}
+    if written is not None:
+        out["direction_error_deployed_deg"] = errors(robot, np.asarray(written), None)
+    return out
+
+
 @dataclass
 class _DeviceRun:
     run: CalibrationRun
@@ -232,7 +297,8 @@ async def _through_devices(req: DemoRequest, cell: CellConfig, robot: RobotModel
                            offsets: Array | None,
                            events: ProgressSink | None) -> _DeviceRun:
     emu = EmulatedCell(robot, cell, req.seed, offsets_deg=offsets, noise=req.noise,
-                       model=req.model_errors, physics=req.physics)
+                       model=req.model_errors, physics=req.physics,
+                       squint_tol_deg=req.squint_tol_deg)
     ends = await emu.start()
     wall0, clock0 = time.perf_counter(), emu.world.clock.now()
     if req.reteach:

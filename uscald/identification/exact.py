@@ -509,9 +509,12 @@ def _rebuild(model: MeasurementModel, options: IdentificationOptions) -> Measure
 
 def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, float]
                 ) -> dict[str, Array]:
-    """Each source's effect on the offsets (rad, per joint) when it sits at its
-    tolerance's standard deviation (uniform: tolerance / sqrt(3)): the fit's sensitivity
-    -(J^T J)^-1 J^T j_p, with j_p the source's column at the solution."""
+    """Each source's effect on the parameters (rad, mm, 1: all of the layout's; the
+    offsets are the first six) when it sits at its tolerance's standard deviation
+    (uniform: tolerance / sqrt(3)): the fit's sensitivity -(J^T J + P)^-1 J^T j_p, with
+    j_p the source's column at the solution and P the priors' information (the fit's
+    own response: without it a direction the priors alone determine, joint 6 with the
+    squint, would carry an arbitrary share)."""
     if not sources:
         return {}
     o = model.layout.options
@@ -526,7 +529,9 @@ def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, 
     _, Js = sup.evaluate(_transfer(model, x, sup))
     assert Js is not None
     cols = Js[:, [sup.layout.index[n] for n in names]]
-    sens = -np.linalg.lstsq(J, cols, rcond=None)[0][:6]  # d(offsets)/d(source)
+    Ja = with_prior_rows(model.layout, J)
+    cols = np.vstack([cols, np.zeros((Ja.shape[0] - J.shape[0], cols.shape[1]))])
+    sens = -np.linalg.lstsq(Ja, cols, rcond=None)[0]  # d(parameters)/d(source)
     return {n: sens[:, i] * sources[n] / np.sqrt(3.0) for i, n in enumerate(names)}
 
 
@@ -544,7 +549,6 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     # priors' information).
     report = analyse(with_prior_rows(layout, J), layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
-    unit_norm = analyse(J, layout.names)
     dof = fit.dof
     s2 = fit.variance_factor
     t = _tests(fit, o.gross_error_alpha)
@@ -583,6 +587,9 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     limited = [int(i) for i, s_p in zip(idx, sg, strict=True)
                if sigma[i] > s_p / MIN_INFORMATION]
     sigma_measured, prior_effects = _prior_split(cov, info, limited, layout.names)
+    # (the prior-limited columns held: the design's condition for what it determines)
+    free = [i for i in range(n) if i not in limited]
+    unit_norm = analyse(J[:, free], [layout.names[i] for i in free])
     cond_ref = _conditional(cov_ref, np.asarray(np.linalg.inv(cov_ref), dtype=float)
                             if limited else None, limited)
     # The systematic part: what is known only within a tolerance (the cell's stated
@@ -595,7 +602,8 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         sources["block_tilt_z"] = float(np.radians(o.block_yaw_tol_deg))
     if fixed is not None:
         sources.update(fixed.priors)
-    effects = _systematic(model, x, J, sources)
+    full_effects = _systematic(model, x, J, sources)
+    effects = {k: v[:6] for k, v in full_effects.items()}
     effects.update(prior_effects)
     sys_rad = np.sqrt(sum((e**2 for e in effects.values()), np.zeros(6)))
     sigma_random = sigma_measured
@@ -630,17 +638,14 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
                   float(sigma[i] * layout.report_scale(name)), layout.unit(name))
         for i, name in enumerate(layout.names)
     ]
-    beam = _beam_estimate(model, x, cov, sigma, limited)
+    beam = _beam_estimate(model, x, cov, sigma, limited, full_effects)
     beam_offsets = np.zeros(0)
     beam_sigma = np.zeros(0)
     if beam is not None:
         beam_offsets = np.degrees(x[:6])
         beam_offsets[5] = beam.j6_beam_deg
         beam_sigma = np.degrees(sigma[:6])
-        # joint 6's: the combination's, with any other tolerance's share on joint 6
-        other = [e[5] for k, e in effects.items() if k not in prior_effects]
-        beam_sigma[5] = float(np.hypot(beam.j6_beam_sigma_deg,
-                                       np.degrees(np.sqrt(sum(v**2 for v in other)))))
+        beam_sigma[5] = beam.j6_beam_sigma_deg
     # a compliance the reduction fixed at its nominal value: reported at it, with its
     # prior's sigma (the sag the verification commands against is the fit's)
     nominal = np.asarray(o.compliance_nominal_deg_knm, dtype=float)
@@ -691,11 +696,12 @@ def beam_azimuth_rad(mount: TransducerMount, in_plane_rad: float, out_of_plane_r
 
 
 def _beam_estimate(model: MeasurementModel, x: Array, cov: Array, sigma: Array,
-                   limited: list[int]) -> BeamEstimate | None:
+                   limited: list[int], effects: dict[str, Array]) -> BeamEstimate | None:
     """The beam's direction with the zero (docs/method.md, section 13): joint 6's offset
-    for the beam, delta_6 + az(psi, chi), and its sigma g^T C g from the whole
+    for the beam, delta_6 + az(psi, chi), and its sigma, g^T C g from the whole
     covariance (g its gradient in delta_6, psi, chi: central differences of the
-    azimuth); None where the out-of-plane squint is not estimated."""
+    azimuth) with the stated tolerances' effects on it (g . e, `effects` on all the
+    parameters) in quadrature; None where the out-of-plane squint is not estimated."""
     idx = model.layout.index
     if "squint_out_of_plane" not in idx:
         return None
@@ -713,9 +719,10 @@ def _beam_estimate(model: MeasurementModel, x: Array, cov: Array, sigma: Array,
     if i_psi is not None:
         g[i_psi] = (beam_azimuth_rad(mount, psi + h, chi)
                     - beam_azimuth_rad(mount, psi - h, chi)) / (2 * h)
-    beam_sigma = float(np.sqrt(max(float(g @ cov @ g), 0.0)))
+    beam_var = max(float(g @ cov @ g), 0.0) + sum(float(g @ e) ** 2 for e in effects.values())
+    beam_sigma = float(np.sqrt(beam_var))
     u = mount.squinted_beam(psi, chi)
-    tool = rotvec_to_matrix(np.array([0.0, 0.0, -az]))[0] @ u
+    tool = rotvec_to_matrix(np.array([[0.0, 0.0, -az]]))[0] @ u
     deg = float(np.degrees(1.0))
     return BeamEstimate(
         in_plane_deg=psi * deg,

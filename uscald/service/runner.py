@@ -184,10 +184,12 @@ def verification_points(robot: RobotModel, cell: CellConfig, offsets_deg: Any,
 def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[str, Any]:
     """The run's result as stored (runs.result) and served: everything the report draws."""
     r = run.result
+    beam = r.for_beam()  # joint 6's offset with the squint: what the configured tool needs
     res = r.residuals
     ver = run.verification
     before = run.correction_before
-    written = r.offsets_deg if run.correction_offsets_deg is None else run.correction_offsets_deg
+    written = (beam.offsets_deg if run.correction_offsets_deg is None
+               else run.correction_offsets_deg)
     new = np.array(before.values_deg) + written
     dep = run.deployment
     return {
@@ -200,6 +202,13 @@ def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[
             **dep.as_dict(), "correction": cell.correction,
             "scan_volume": _scan_volume(cell)},
         "offset_sigma_deg": dict(zip(JOINT_NAMES, _floats(r.offset_sigma_deg), strict=True)),
+        # the beam's direction with the zero (docs/method.md, section 13): the offsets the
+        # deployment and the compensated targets use (joint 6's with the squint), their
+        # sigmas, and what the fit knows of the squint and of joint 6's mechanical zero
+        "beam_offsets_deg": dict(zip(JOINT_NAMES, _floats(beam.offsets_deg), strict=True)),
+        "beam_offset_sigma_deg": dict(zip(JOINT_NAMES, _floats(beam.offset_sigma_deg),
+                                          strict=True)),
+        "beam": None if r.beam is None else r.beam.as_dict(),
         "n_observations": r.n_observations,
         "missed_poses": run.missed,
         "residuals": {
@@ -234,7 +243,7 @@ def summarize(run: CalibrationRun, robot: RobotModel, cell: CellConfig) -> dict[
             "nominal_max_abs_height_error_mm": ver.nominal_max_abs_height_error_mm,
             "nominal_height_error_mm": None if ver.nominal_height_error_mm is None
             else _floats(ver.nominal_height_error_mm),
-            **verification_points(robot, cell, r.offsets_deg, ver.height_error_mm)},
+            **verification_points(robot, cell, beam.offsets_deg, ver.height_error_mm)},
         "correction_before": _correction(before),
         "proposed_correction_deg": _floats(new),
         # what the controller's own zero adjustment takes for the correction to live in
@@ -503,7 +512,10 @@ class Runner:
         offsets = correction_offsets(result)  # as written: the deployable offsets
         if auto:
             a = self.settings.apply
-            sig = np.array(list(result["offset_sigma_deg"].values()))
+            # the sigmas of what is written: joint 6's for the beam (with the squint),
+            # not its mechanical zero's, which the squint's certificate limits
+            sig = np.array(list(result.get("beam_offset_sigma_deg",
+                                           result["offset_sigma_deg"]).values()))
             over = [f"{j} offset {o:+.4f} deg beyond +-{a.auto_max_offset_deg:g}"
                     for j, o in zip(JOINT_NAMES, offsets, strict=True)
                     if abs(o) > a.auto_max_offset_deg]

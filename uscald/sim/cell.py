@@ -31,14 +31,15 @@ class EmulatedCell:
                  can_node: int = 1,
                  controller_data: Path | None = None, model: str | None = None,
                  within_tolerances: bool = True, physics: str = DEFAULT_PHYSICS,
-                 beam: str | None = None) -> None:
+                 beam: str | None = None, squint_tol_deg: float | None = None) -> None:
         if can_interface not in ("virtual", "udp_multicast"):
             raise ValueError(f"can_interface {can_interface!r}: the emulated digitizer runs "
                              "on 'virtual' or 'udp_multicast'")
         # the truth: CellWorld.build's (D-H errors and the cell's tolerances by default)
         self.world = CellWorld.build(robot, cell, seed, offsets_deg=offsets_deg, noise=noise,
                                      time_scale=time_scale, model=model,
-                                     within_tolerances=within_tolerances, physics=physics)
+                                     within_tolerances=within_tolerances, physics=physics,
+                                     squint_tol_deg=squint_tol_deg)
         # controller_data: the file the emulated controller persists its correction in
         self.controller = ControllerEmulator(self.world, data_file=controller_data)
         self.pulser = PulserEmulator(self.world)

@@ -3,7 +3,7 @@ three emulators (controller, pulser-receiver, digitizer)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -108,6 +108,7 @@ class CellWorld:
         model: str | None = None,
         within_tolerances: bool = True,
         physics: str = DEFAULT_PHYSICS,
+        squint_tol_deg: float | None = None,
     ) -> CellWorld:
         """The truth differs from the model the daemon fits, as a real cell does: with
         realistic noise, by default, the arm has D-H errors (`model`, a twin.MODEL_ERRORS
@@ -122,7 +123,9 @@ class CellWorld:
         rest of the cell is the one `ideal` draws), the water's drift, the controller's
         motion time; and it says which tolerances the unseen errors are drawn within:
         `ideal` the former cell's tight ones (IDEAL_TOLERANCES), the others the cell's
-        stated ones (its [transducer] and [block] tolerances)."""
+        stated ones (its [transducer] and [block] tolerances). `squint_tol_deg` draws both
+        squints within it whatever the profile (a real probe's tenths of a degree on the
+        ideal profile's cell: benchmarks/device_accuracy.py --squint-tol)."""
         rng = np.random.default_rng(seed)
         prof = noise_profile(noise)
         phys = physics_profile(physics)
@@ -130,6 +133,9 @@ class CellWorld:
         errors = MOUNT_ERRORS["realistic" if realistic else "none"]
         if within_tolerances and realistic:
             tol = IDEAL_TOLERANCES if phys.tight_tolerances else cell_tolerances(cell)
+            if squint_tol_deg is not None:
+                tol = replace(tol, squint_in_plane_deg=squint_tol_deg,
+                              squint_out_of_plane_deg=squint_tol_deg)
             errors = errors.within(
                 squint_out_of_plane_tol_deg=tol.squint_out_of_plane_deg,
                 yaw_tol_deg=tol.block_yaw_deg,
