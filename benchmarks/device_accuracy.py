@@ -39,8 +39,16 @@ prints its summary after. Joints a stated tolerance hides (the run names them) a
 out of the "observable" error and scored apart; `robot s` is the stopwatch's (the
 devices' own time on the emulated clock and the host's wait while it computed).
 
+`--squint-tol DEG` states both squints' tolerance in the cell config and draws the
+truth's within it whatever the profile (a real probe's tenths of a degree); the run
+estimates both with it as their prior (docs/method.md, section 13). Beside each run's
+figures: `beam` the beam's direction error at the verification points (the real beam
+against the one the run says, compensated), `j6 beam` joint 6 for the beam (its offset
+with the squint, what is written) less the truth's, `j6 zero` its mechanical zero's
+error and sigma.
+
 Usage: python benchmarks/device_accuracy.py [--seeds N] [--no-paper] [--noise realistic|none]
-       [--model-errors none|factory|worn] [--physics P] [--beside P]
+       [--model-errors none|factory|worn] [--physics P] [--beside P] [--squint-tol DEG]
 """
 
 from __future__ import annotations
@@ -113,6 +121,11 @@ def line(tag: str, out: dict[str, Any]) -> str:
     oo = out["offsets_only"]
     oo_txt = ("refused" if "refused" in oo
               else f"{np.abs(oo['offset_error_deg']).max():8.4f}")
+    b = out.get("beam")
+    beam_txt = ("" if b is None else
+                f" {b['direction_error_compensated_deg']:7.4f} {b['j6_beam_error_deg']:+8.5f} "
+                f"{b['j6_beam_sigma_deg']:7.5f} {b['j6_zero_error_deg']:+7.4f} "
+                f"{b['j6_zero_sigma_deg']:6.4f}")
     return (f"{tag:>7} {e.max():9.5f} {s.max():8.5f} {int(np.sum(e <= 2 * s)):3d}/6 "
             f"{v['before_max_mm']:8.2f} {v['after_max_mm']:8.4f} {v['after_max_abs_mm']:7.4f} "
             f"{v.get('deployed_after_max_mm', np.nan):7.4f} "
@@ -122,17 +135,18 @@ def line(tag: str, out: dict[str, Any]) -> str:
             f"{out['moves_per_observation']['median_refine_only']:5.1f} "
             f"{out['search_error_deg']['max']:7.4f} {out['robot_time_s']:7.1f} "
             f"{out['wall_time_s']:6.1f} {oo_txt:>8} "
-            f"{out['first_order']['max_abs_error_deg']:8.4f}")
+            f"{out['first_order']['max_abs_error_deg']:8.4f}{beam_txt}")
 
 
 HEAD = (f"{'run':>7} {'max|err|':>9} {'max sig':>8} {'2sig':>5} {'before':>8} {'after':>8} "
         f"{'abs':>7} {'deploy':>7} {'nom+id':>7} {'height':>8} {'obs':>4} {'moves':>5} "
         f"{'med':>5} {'medR':>5} "
-        f"{'inc max':>7} {'robot s':>7} {'wall s':>6} {'off-only':>8} {'1st-ord':>8}\n"
+        f"{'inc max':>7} {'robot s':>7} {'wall s':>6} {'off-only':>8} {'1st-ord':>8} "
+        f"{'beam':>7} {'j6 beam':>8} {'sig':>7} {'j6 zero':>7} {'sig':>6}\n"
         f"{'':>7} {'deg':>9} {'deg':>8} {'':>5} {'mm':>8} {'mm':>8} {'mm':>7} {'mm':>7} "
         f"{'mm':>7} {'mm':>8} "
         f"{'':>4} {'':>5} {'/obs':>5} {'/obs':>5} {'deg':>7} {'':>7} {'':>6} {'deg':>8} "
-        f"{'deg':>8}")
+        f"{'deg':>8} {'deg':>7} {'deg':>8} {'deg':>7} {'deg':>7} {'deg':>6}")
 
 
 def summary(name: str, runs: list[dict[str, Any]], failures: list[str]) -> None:
@@ -154,7 +168,9 @@ def summary(name: str, runs: list[dict[str, Any]], failures: list[str]) -> None:
                        for r in runs])
     within = float(np.mean(np.abs(err) <= 2 * sig))
     # joints a stated tolerance hides: the run checks their measured sigma apart
-    hidden = np.array([[any(k["name"] == f"J{j + 1} offset sigma (deg), measured"
+    hidden = np.array([[any(k["name"] in (f"J{j + 1} offset sigma (deg), measured",
+                                          f"J{j + 1} offset for the beam sigma (deg), with "
+                                          "the squint")
                             for k in r["checks"]) for j in range(6)] for r in runs])
     z = err / sig
     seen = ~hidden
@@ -206,6 +222,36 @@ def summary(name: str, runs: list[dict[str, Any]], failures: list[str]) -> None:
           f"the deployable offsets written; the identified ones instead: max "
           f"{np.max(nom):.4f} mm (median {np.median(nom):.4f}); over the scan volume the "
           f"model predicts max {np.max(scan):.4f} mm")
+    comp = np.array([r["verification"]["after_max_mm"] for r in runs])
+    print(f"  compensated / deployed       median {np.median(comp):.4f} / {np.median(dep):.4f} "
+          f"mm, max {comp.max():.4f} / {dep.max():.4f} mm (20 poses, block frame: the "
+          "calibrated model's joints / the controller's kinematics with the correction)")
+    ident = np.array([[next((k["passed"] for k in r["checks"]
+                             if k["name"].startswith(f"J{j + 1} offset") and "sigma" in k["name"]
+                             and "tolerances" not in k["name"]), False) for j in range(6)]
+                      for r in runs])
+    print(f"  joints identified            {int(ident.sum())} of {ident.size} "
+          f"({100 * ident.mean():.1f} %: sigma within the run's 0.01 deg check; joint 6 for "
+          "the beam where its zero alone is prior-limited)")
+    beams = [r["beam"] for r in runs if r.get("beam")]
+    if beams:
+        def col(k: str) -> np.ndarray:
+            return np.array([b[k] for b in beams])
+        bd = col("direction_error_compensated_deg")
+        dd = np.array([b.get("direction_error_deployed_deg", np.nan) for b in beams])
+        jb, sb = col("j6_beam_error_deg"), col("j6_beam_sigma_deg")
+        jz, sz = col("j6_zero_error_deg"), col("j6_zero_sigma_deg")
+        det = col("zero_determined").astype(bool)
+        print(f"  beam direction error         median {np.median(bd):.4f}, max {bd.max():.4f} "
+              f"deg compensated; deployed median {np.nanmedian(dd):.4f}, max "
+              f"{np.nanmax(dd):.4f} deg (20 poses: the real beam against the run's)")
+        print(f"  joint 6 for the beam         |error| median {np.median(np.abs(jb)):.5f}, max "
+              f"{np.abs(jb).max():.5f} deg, sigma median {np.median(sb):.5f}; within 2 sigma "
+              f"{int(np.sum(np.abs(jb) <= 2 * sb))} of {len(jb)}")
+        print(f"  joint 6's mechanical zero    |error| median {np.median(np.abs(jz)):.4f}, max "
+              f"{np.abs(jz).max():.4f} deg, sigma median {np.median(sz):.4f} (prior-limited "
+              f"in {int(np.sum(~det))} of {len(det)}); within 2 sigma "
+              f"{int(np.sum(np.abs(jz) <= 2 * sz))} of {len(jz)}")
     print(f"  max measured height error    {height.max():.4f} mm    (through the devices)")
     print(f"  errors within 2 sigma        {100 * within:.1f} % of {err.size} "
           "(requirement >= 95 %)")
@@ -239,10 +285,15 @@ def main() -> None:
     ap.add_argument("--physics", default="realistic", choices=tuple(PHYSICS_PROFILES))
     ap.add_argument("--beside", default=None, choices=tuple(PHYSICS_PROFILES),
                     help="the same seeds again on this profile, its summary after")
+    ap.add_argument("--squint-tol", type=float, default=None,
+                    help="both squints' tolerance, deg: stated and drawn within")
     args = ap.parse_args()
     truth = args.model_errors or ("factory" if args.noise == "realistic" else "none")
-    print(f"truth: {truth} D-H errors, block levelled within the cell's tolerance, squint and "
-          f"yaw within the cell's tolerances; fit: {load_cell().identification.model}")
+    squint = ("the cell's tolerances" if args.squint_tol is None
+              else f"+-{args.squint_tol:g} deg (both, stated and drawn)")
+    print(f"truth: {truth} D-H errors, block levelled within the cell's tolerance, squint "
+          f"within {squint}, yaw within the cell's tolerance; fit: "
+          f"{load_cell().identification.model}")
     t0 = time.perf_counter()
     if not args.no_paper:
         t2 = paper_table("paper_table2_joint_space.csv")
@@ -258,7 +309,8 @@ def main() -> None:
         for i, a in enumerate(PAPER_OFFSETS_DEG):
             out = run(DemoRequest(offsets_deg=(float(a),) * 6, seed=100 + i, noise=args.noise,
                                   reteach=True, model_errors=args.model_errors,
-                                  physics=args.physics), paper_failed)
+                                  physics=args.physics, squint_tol_deg=args.squint_tol),
+                      paper_failed)
             if out is None:
                 continue
             paper_runs.append(out)
@@ -288,7 +340,7 @@ def main() -> None:
         failed: list[str] = []
         for seed in range(args.seeds):
             out = run(DemoRequest(seed=seed, noise=args.noise, model_errors=args.model_errors,
-                                  physics=physics), failed)
+                                  physics=physics, squint_tol_deg=args.squint_tol), failed)
             if out is None:
                 continue
             runs.append(out)
