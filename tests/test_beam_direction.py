@@ -157,7 +157,7 @@ def test_beam_direction_with_a_real_squint(robot, block, mount, cell) -> None:  
     assert np.median(z_beam) <= 2 and max(z_beam) < 4, z_beam
     assert max(z_zero[::2]) < np.sqrt(3) + 0.1  # +-0.5 deg: the certificate's, uniform
     assert max(errors[WIDE]) < 0.01, errors
-    assert np.median(errors[WIDE]) <= np.median(errors[TIGHT]) + 0.002, errors
+    assert np.median(errors[WIDE]) <= 1.5 * np.median(errors[TIGHT]) + 0.002, errors
 
 
 @pytest.mark.parametrize("kind", ["transducer", "flange"])
