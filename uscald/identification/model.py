@@ -49,8 +49,10 @@ class IdentificationOptions:
     """Which unknowns the exact method estimates, and the noise it weighs residuals by.
 
     The six joint offsets and the offsets of the observed faces are always estimated.
-    `estimate_squint_out_of_plane` and a block tilt about base z are offered so that
-    the solver can show why they cannot be estimated with the offsets (docs/method.md).
+    `estimate_squint_out_of_plane` with its tolerance (`squint_out_of_plane_tol_deg` > 0)
+    is estimated with it as its prior (docs/method.md, section 13); without one, it and
+    a block tilt about base z are offered so that the solver can show why they cannot be
+    estimated with the offsets (docs/method.md, section 6).
 
     `extended=True` is the paper's "other parameters" (section 5.2): the D-H deltas,
     the block's levelling, the squint and the sound speed with the offsets, reduced at
