@@ -186,7 +186,10 @@ def test_the_unobservable_stay_refused_in_the_extended_fit(  # type: ignore[no-u
         robot, block, mount, factory_runs) -> None:
     _, obs = factory_runs[2]
     ext = replace(OPTS, extended=True)
-    for opts, words in ((replace(ext, estimate_squint_out_of_plane=True), "squint"),
+    # (the squint estimated without a certificate: with one it is its prior, and the beam
+    # is determined, tests/test_beam_direction.py)
+    for opts, words in ((replace(ext, estimate_squint_out_of_plane=True,
+                                 squint_out_of_plane_tol_deg=0.0), "squint"),
                         (replace(ext, estimate_block_tilt=("x", "y", "z")), "about base z")):
         with pytest.raises(UnobservableError, match=words):
             identify(robot, mount, block, obs, opts)
