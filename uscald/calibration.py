@@ -165,6 +165,9 @@ def identification_options(cell: CellConfig) -> IdentificationOptions:
         offset_prior_deg=cell.checks.max_zero_error_deg,
         estimate_compliance=tuple(cell.identification.compliance_joints)
         if cell.identification.model == "extended" else (),
+        estimate_lost_motion=(1, 2, 3, 4, 5, 6)
+        if cell.identification.model == "extended" and cell.identification.lost_motion
+        else (),
     )
 
 
@@ -240,7 +243,7 @@ class RunOptions:
         offsets with the mount's and the block's unknowns, no chi-square test (the final
         identification runs them all)."""
         return replace(self.identification, extended=False, gross_error_alpha=0.0,
-                       estimate_compliance=())
+                       estimate_compliance=(), estimate_lost_motion=())
 
 
 @dataclass(frozen=True)

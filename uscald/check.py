@@ -280,7 +280,7 @@ def plan_check(arm: RobotModel, ref: ReferenceModel, correction_now_deg: Array,
     shift = ref.shift_deg(correction_now_deg)
     taught = [Observation(o.joints_deg + shift, o.face, o.water_path_mm) for o in ref.taught]
     opts = replace(ref.options, dh_parameters=(), estimate_compliance=(),
-                   estimate_block_tilt=(), extended=False)
+                   estimate_block_tilt=(), extended=False, estimate_lost_motion=())
     plan = plan_poses(arm, ref.mount, ref.block, taught,
                       replace(CHECK_PLAN, n_poses=settings.poses - len(taught),
                               seed=settings.seed),

@@ -24,6 +24,9 @@ import numpy as np
 from uscald.kinematics import Array, RobotModel
 
 GRAVITY_M_S2 = 9.81
+# Below this gravity torque (N m) a joint is approached upwards whatever its sign: the
+# robot model's masses cannot tell its sign reliably.
+APPROACH_TORQUE_NM = 1.0
 
 
 @dataclass(frozen=True)
@@ -87,3 +90,25 @@ class GravityModel:
             out.append(PointMass(pm.link, float(pm.mass_kg * factors[i]),
                                  (float(pos[0]), float(pos[1]), float(pos[2]))))
         return GravityModel(tuple(out), self.stiffness_nm_rad, self.stiffness_tol)
+
+
+def approach_direction(robot: RobotModel, q_rad: Array) -> Array:
+    """(..., 6): the direction (+1 / -1) each joint's last motion takes at q in a
+    unidirectional approach (metrology's, uscald.search): against its gravity torque where
+    the robot model's masses give one (the motor then leaves the gear on the flank
+    gravity holds it against, whatever the gear's friction: one flank, not two), else
+    upwards. Upwards everywhere for a robot model without masses."""
+    q = np.asarray(q_rad, dtype=float)
+    if robot.gravity is None:
+        return np.ones(q.shape)
+    tau = robot.gravity.torques_nm(robot, q)
+    out: Array = np.where(np.abs(tau) > APPROACH_TORQUE_NM, -np.sign(tau), 1.0)
+    return out
+
+
+def lost_motion_flank(robot: RobotModel, q_rad: Array) -> Array:
+    """(..., 6): the flank (+1 / -1) each joint's gear sits on after that approach: the
+    link trails its motor by half the lost motion, q_link = q_encoder + (b / 2) s with
+    s = -direction (the regressor of a joint's lost motion, identification.model)."""
+    out: Array = -approach_direction(robot, q_rad)
+    return out

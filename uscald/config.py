@@ -309,6 +309,11 @@ class IdentificationConfig(_Strict):
     # [] (the default) for a rigid arm's model; a robot model without masses has none.
     compliance_joints: Annotated[list[Annotated[int, Field(ge=1, le=6)]],
                                  Field(max_length=6)] = []
+    # With the extended model: each joint's lost motion (gear backlash), seen where the
+    # gravity torque puts the gear on the other flank at some poses (every search
+    # approaches from one side: uscald.compliance.lost_motion_flank); a robot model
+    # without masses has none.
+    lost_motion: bool = True
 
     @field_validator("compliance_joints")
     @classmethod

@@ -160,7 +160,8 @@ def plan_poses(
     larger perturbations: the coarse-then-fine scheme of the procedure.
     """
     settings = settings or PlanSettings()
-    options = replace(options or IdentificationOptions(), extended=False)
+    options = replace(options or IdentificationOptions(), extended=False,
+                      estimate_lost_motion=())  # (a step in the readings, not a slope)
     if settings.extended:
         options = replace(options, dh_parameters=PLAN_DH)
     faces = {o.face for o in taught}

@@ -47,6 +47,7 @@ import numpy as np
 
 from uscald.acoustics import sound_speed_water_m_s, water_path_mm
 from uscald.beam import ProbeSpec, tilt_width_6db_deg
+from uscald.compliance import approach_direction
 from uscald.devices.controller import StaubliController
 from uscald.devices.digitizer import Digitizer
 from uscald.devices.pulser import PulserReceiver
@@ -76,9 +77,6 @@ REFERENCE_BEAM_WIDTH_DEG = 0.94
 # The beam profile across a peak: shots over +-PROFILE_SPAN expected widths.
 PROFILE_POINTS = 13
 PROFILE_SPAN = 1.2
-# Below this gravity torque (N m) a joint is approached upwards whatever its sign: the
-# robot model's masses cannot tell its sign reliably.
-APPROACH_TORQUE_NM = 1.0
 # A measured width this far from the probe's expected one is worth a warning.
 BEAM_WIDTH_WARNING = 0.25
 # Targets this close (deg, every joint) are one (reuse_approach): the inverse kinematics'
@@ -312,15 +310,9 @@ class EchoSearch:
             self._gate = await self.digitizer.configure_gate(cfg)
 
     def approach_direction(self, q_deg: Array) -> Array:
-        """The direction (+1 / -1 per joint) each joint's last motion takes: against its
-        gravity torque where the robot model's masses give one (the motor then leaves the
-        gear on the flank gravity holds it against, whatever the gear's friction: one
-        flank, not two), else upwards."""
-        d = np.ones(6)
-        if self.robot.gravity is not None:
-            tau = self.robot.gravity.torques_nm(self.robot, np.radians(q_deg))
-            d = np.where(np.abs(tau) > APPROACH_TORQUE_NM, -np.sign(tau), 1.0)
-        return d
+        """The direction (+1 / -1 per joint) each joint's last motion takes
+        (uscald.compliance.approach_direction: against gravity's torque, else upwards)."""
+        return approach_direction(self.robot, np.radians(q_deg))
 
     async def approach(self, q_deg: Array, travel: bool = False) -> Array:
         """The move to `q_deg` from one side: through `approach_deg` short of it in every

@@ -142,9 +142,10 @@ def reference_model(
 
 
 def _aim_columns(ref: ReferenceModel) -> list[int]:
-    """The reference's parameters the check's aim re-estimates: all but the D-H deltas
-    and the compliance (held at the calibration's values)."""
-    return [i for i, n in enumerate(ref.names) if not n.startswith(("dh_", "compliance_"))]
+    """The reference's parameters the check's aim re-estimates: all but the D-H deltas,
+    the compliance and the lost motion (held at the calibration's values)."""
+    return [i for i, n in enumerate(ref.names)
+            if not n.startswith(("dh_", "compliance_", "lost_motion_"))]
 
 
 def aim_parameters(ref: ReferenceModel, zero: ProvisionalZero) -> Array:
@@ -180,7 +181,8 @@ def prediction_zero(ref: ReferenceModel, correction_now_deg: Array, change_sigma
     keep = _aim_columns(ref)
     dh = {n: float(ref.x[i]) for i, n in enumerate(ref.names) if n.startswith("dh_")}
     arm = with_dh_deltas(ref.robot, dh)
-    opts = replace(ref.options, dh_parameters=(), estimate_compliance=())
+    opts = replace(ref.options, dh_parameters=(), estimate_compliance=(),
+                   estimate_lost_motion=())
     layout = ParameterLayout(list(ref.faces), opts)
     assert list(layout.names) == [ref.names[i] for i in keep]
     x0 = ref.x[keep].copy()

@@ -438,6 +438,8 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
         estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
         estimate_compliance=tuple(j for j in o.estimate_compliance
                                   if f"compliance_j{j}" in kept),
+        estimate_lost_motion=tuple(j for j in o.estimate_lost_motion
+                                   if f"lost_motion_j{j}" in kept),
     )
     prior = dict(zip(names, full.layout.prior(), strict=True))
     top = int(np.argmax(model.block.normals[:, 2]))
@@ -461,7 +463,9 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
     full_opts = replace(o, extended=False, dh_parameters=ALL_DH,
                         estimate_block_tilt=o.estimate_block_tilt + tilt)
     full = _rebuild(model, full_opts)
-    plain = _rebuild(model, replace(o, extended=False))
+    # (the plain model without the lost motion: a joint approached on one flank
+    # throughout makes it the offset's, which only the reduction can tell)
+    plain = _rebuild(model, replace(o, extended=False, estimate_lost_motion=()))
     check_observability(plain, plain.initial_guess())
     x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
     src = plain
@@ -499,6 +503,8 @@ def fitted_options(options: IdentificationOptions, result: CalibrationResult
         estimate_sound_speed="sound_speed_scale" in kept,
         estimate_compliance=tuple(j for j in options.estimate_compliance
                                   if f"compliance_j{j}" in kept),
+        estimate_lost_motion=tuple(j for j in options.estimate_lost_motion
+                                   if f"lost_motion_j{j}" in kept),
     )
 
 
@@ -522,10 +528,12 @@ def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, 
     axes = tuple(a for a in BLOCK_TILT_AXES
                  if a in o.estimate_block_tilt or f"block_tilt_{a}" in names)
     joints = {int(n[len("compliance_j"):]) for n in names if n.startswith("compliance_j")}
+    lost = {int(n[len("lost_motion_j"):]) for n in names if n.startswith("lost_motion_j")}
     sup = _rebuild(model, replace(
         o, estimate_squint_out_of_plane=True, estimate_block_tilt=axes,
         dh_parameters=tuple(n for n in ALL_DH if n in o.dh_parameters or n in names),
-        estimate_compliance=tuple(sorted(set(o.estimate_compliance) | joints))))
+        estimate_compliance=tuple(sorted(set(o.estimate_compliance) | joints)),
+        estimate_lost_motion=tuple(sorted(set(o.estimate_lost_motion) | lost))))
     _, Js = sup.evaluate(_transfer(model, x, sup))
     assert Js is not None
     cols = Js[:, [sup.layout.index[n] for n in names]]

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from uscald.compliance import lost_motion_flank
 from uscald.geometry import (
     CalibrationBlock,
     TransducerMount,
@@ -76,6 +77,12 @@ class IdentificationOptions:
     # `compliance_tol` of it (compliance_prior_deg_knm where none is stated).
     compliance_nominal_deg_knm: tuple[float, ...] = ()
     compliance_tol: float = 0.5
+    # Joints (1-6) whose lost motion is estimated: after a unidirectional approach the
+    # gear sits on the flank s_j(q) = uscald.compliance.lost_motion_flank (gravity's where
+    # the robot model's torque gives one), the link at q + b_j s_j(q), b_j half the lost
+    # motion. Only a joint whose flank changes between the observations sees it (a
+    # constant flank is the offset's): the extended reduction drops the others.
+    estimate_lost_motion: tuple[int, ...] = ()
     angle_sigma_deg: float = 0.01
     distance_sigma_mm: float = 0.015
     # Prior ranges: how far each unknown may plausibly be from nominal. They scale the
@@ -90,6 +97,7 @@ class IdentificationOptions:
     # a joint's twist per kN m: 0.05 deg/kNm is a stiffness of 1.1e6 N m/rad (a TX90L-class
     # arm's joints 2 and 3 are stiffer)
     compliance_prior_deg_knm: float = 0.05
+    lost_motion_prior_deg: float = 0.01  # half a TX90L-class joint's lost motion
     # Known only within a tolerance (the holder's certificate, the block's fixture) and
     # invisible to these measurements: each enters the offsets' sigmas as a systematic
     # term, the fit's sensitivity times tolerance / sqrt(3) (CellConfig's
@@ -141,6 +149,10 @@ class ParameterLayout:
             if j not in range(1, 7):
                 raise ValueError(f"estimate_compliance: joint {j!r} is not one of 1 .. 6")
         names += [f"compliance_j{j}" for j in sorted(set(options.estimate_compliance))]
+        for j in options.estimate_lost_motion:
+            if j not in range(1, 7):
+                raise ValueError(f"estimate_lost_motion: joint {j!r} is not one of 1 .. 6")
+        names += [f"lost_motion_j{j}" for j in sorted(set(options.estimate_lost_motion))]
         self.names = names
         self.index = {n: i for i, n in enumerate(names)}
         self._prior: Array | None = None
@@ -181,6 +193,8 @@ class ParameterLayout:
                 out.append(np.radians(o.dh_angle_prior_deg))
             elif name.startswith("dh_"):
                 out.append(o.dh_length_prior_mm)
+            elif name.startswith("lost_motion_"):
+                out.append(np.radians(o.lost_motion_prior_deg))
             elif name.startswith("compliance_"):
                 c0 = _nominal_compliance(o)[int(name[len("compliance_j"):]) - 1]
                 out.append(np.radians(o.compliance_tol * c0 if c0 > 0
@@ -301,6 +315,11 @@ class MeasurementModel:
                 raise ValueError(f"estimate_compliance {o.estimate_compliance}: the robot "
                                  f"model {robot.name!r} has no masses ([[masses]])")
             self.tau_knm = robot.gravity.torques_nm(robot, self.q_rad) * 1e-3
+        # lost motion: (joint index, column) and the flank at each reading
+        self.lost_motion = [(j - 1, layout.index[f"lost_motion_j{j}"])
+                            for j in sorted(set(o.estimate_lost_motion))]
+        self.flank = (lost_motion_flank(robot, self.q_rad) if self.lost_motion
+                      else np.zeros((len(obs), 6)))
         self.w = np.array(
             [1.0 / np.radians(o.angle_sigma_deg), 1.0 / np.radians(o.angle_sigma_deg),
              1.0 / o.distance_sigma_mm]
@@ -372,6 +391,8 @@ class MeasurementModel:
         q = self.q_rad + dq + self.c0 * self.tau_knm
         for j, col in self.compliance:
             q[:, j] += x[col] * self.tau_knm[:, j]
+        for j, col in self.lost_motion:
+            q[:, j] += x[col] * self.flank[:, j]
         F = self._frames(x, q)
         R6 = F[:, 6, :3, :3]
         beam_f = self.mount.squinted_beam(psi, chi)
@@ -409,6 +430,8 @@ class MeasurementModel:
         J[self._rows, 2, self.face_col] = -w2
         for j, col in self.compliance:  # d(link angle)/dc_j = tau_j
             J[:, :, col] = J[:, :, j] * self.tau_knm[:, j, None]
+        for j, col in self.lost_motion:  # d(link angle)/db_j = s_j
+            J[:, :, col] = J[:, :, j] * self.flank[:, j, None]
         idx = self.layout.index
         if self._squint:
             # the beam turns about R6 w (squint_rates' exact axes), the face stays

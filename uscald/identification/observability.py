@@ -173,6 +173,8 @@ def nice(name: str) -> str:
     if name.startswith("dh_"):
         _, kind, link = name.split("_")
         return f"link {link}'s {kind}"
+    if name.startswith("lost_motion_j"):
+        return f"joint {name[-1]}'s lost motion"
     return _NICE.get(name, name)
 
 
@@ -201,6 +203,9 @@ def explain_dropped(name: str, info: float, partners: dict[str, float],
     elif name in ("dh_d_2", "dh_d_3") and g & {"dh_d_2", "dh_d_3"}:
         what = ("joints 2 and 3 are parallel: their d move the arm along the same axis, so "
                 "only their sum is seen")
+    elif name.startswith("lost_motion_j") and g == {f"offset_j{name[-1]}"}:
+        what = (f"{nice(name)} is one constant with its offset: every reading approached "
+                "the joint with its gear on the same flank")
     elif not g:
         what = f"{nice(name)} moves no reading"
     else:
