@@ -113,7 +113,9 @@ async def test_a_whole_run_through_the_wire_finds_the_hidden_zero(robot, cell) -
         assert run.deployment is not None and run.correction_offsets_deg is not None
         assert np.allclose(ctl.conv.delta_to_model(ctl.correction), run.deployment.offsets_deg)
         assert np.array_equal(run.correction_offsets_deg, run.deployment.offsets_deg)
-        assert np.array_equal(run.deployment.identified_offsets_deg, run.result.offsets_deg)
+        # (joint 6's for the beam: docs/method.md, section 13)
+        assert np.array_equal(run.deployment.identified_offsets_deg,
+                              run.result.for_beam().offsets_deg)
         assert (run.deployment.residual.rms_mm
                 < run.deployment.identified_residual.rms_mm)
         assert run.verification is not None and run.verification.measured
@@ -147,7 +149,7 @@ async def test_the_verification_is_measured_as_the_cells_kinematics_reach_it(rob
                       np.array(cell.verification_reference_deg), emu.world.true_point,
                       block_seen_with_tool(truth.block, truth.mount, mount),
                       deployed_offsets_deg=run.correction_offsets_deg)
-    assert np.array_equal(run.correction_offsets_deg, run.result.offsets_deg)
+    assert np.array_equal(run.correction_offsets_deg, run.result.for_beam().offsets_deg)
     est = estimated_block(block, run.result)
     up = est.rotation.T @ est.face_normals[top_face(est)]  # the top face's normal, block frame
     assert figs.deployed_block_mm is not None

@@ -136,7 +136,7 @@ def test_solve_round_trip_and_refusals(tmp_path: Path) -> None:
     few = dict(doc, observations=doc["observations"][:3])
     (tmp_path / "few.json").write_text(json.dumps(few))
     assert_clean_error(run("solve", str(tmp_path / "few.json")),
-                       "3 observations give 9 equations for 13 unknowns")
+                       "3 observations give 9 equations for 14 unknowns")
     same = dict(doc, observations=[doc["observations"][0]] * 20)
     (tmp_path / "same.json").write_text(json.dumps(same))
     assert_clean_error(run("solve", str(tmp_path / "same.json")), "degenerate pose set")
@@ -266,7 +266,7 @@ def test_solve_refuses_bad_observation_files(
     _solve_error(tmp_path, capsys, doc, "observation 2: water path 900 mm is outside the "
                  "transducer's range [20, 150] mm")
     doc = dict(obs_doc, observations=obs_doc["observations"][:5])
-    _solve_error(tmp_path, capsys, doc, "5 observations give 15 equations for 13 unknowns")
+    _solve_error(tmp_path, capsys, doc, "5 observations give 15 equations for 14 unknowns")
 
 
 def test_solve_names_a_mislabelled_face_and_an_outlier(

@@ -75,7 +75,8 @@ def test_the_extended_fit_finds_the_lost_motion_where_the_flank_changes(seed: in
     arm whose every joint has lost motion: where the regressor changes sign between the
     observations the fit finds each half-width within 3 sigma and the offsets within 3
     sigma; a joint on one flank throughout is the offset's (the reduction drops its lost
-    motion and says so)."""
+    motion and says so; where gravity holds it there, the zero is the one the arm works
+    at)."""
     rng = np.random.default_rng(100 + seed)
     mount, block = CELL.transducer.to_mount(), CELL.block.to_block()
     opts = IdentificationOptions(extended=True, estimate_lost_motion=(1, 2, 3, 4, 5, 6),
@@ -112,7 +113,15 @@ def test_the_extended_fit_finds_the_lost_motion_where_the_flank_changes(seed: in
         if name in kept:
             p = values[name]
             assert abs(p.value - half[j]) <= 3 * p.sigma + 1e-4, (name, p, half[j])
-    err = np.asarray(res.offsets_deg) - np.degrees(x[:6])
+    # a joint gravity holds on one flank at every pose: the zero found is the one the arm
+    # works at, half its lost motion from the middle, with no term for it in the sigma;
+    # one the approach holds there: its middle, the lost motion in its sigma
+    assert ROBOT.gravity is not None
+    tau = ROBOT.gravity.torques_nm(ROBOT, np.radians(obs.joints_deg))
+    held = np.all(np.abs(tau) > APPROACH_TORQUE_NM, axis=0) & (
+        np.all(tau > 0, axis=0) | np.all(tau < 0, axis=0))
+    as_worked = np.degrees(x[:6]) + np.where(held, half * flank[0], 0.0)
+    err = np.asarray(res.offsets_deg) - as_worked
     sig = np.asarray(res.offset_sigma_deg)
     assert np.all(np.abs(err) <= 3 * sig + 1e-4), (err, sig)
 

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from uscald.compliance import APPROACH_TORQUE_NM
 from uscald.geometry import CalibrationBlock, TransducerMount
 from uscald.identification.model import (
     ALL_DH,
@@ -447,9 +448,26 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
     for name, info, partners in ident.dropped:
         if name.startswith("face_"):
             continue  # never dropped in practice: a face is the only one seeing its plane
-        fixed.priors[name] = float(prior[name])
         fixed.sentences.append(explain_dropped(name, info, partners, top))
+        if name.startswith("lost_motion_j") and _gravity_held(model, int(name[-1]) - 1):
+            # gravity holds the gear on one flank at every reading: the zero found is the
+            # arm's under its own load, which the cell's own motions see too (no term)
+            fixed.sentences[-1] += ("; gravity holds the gear on that flank at every "
+                                    "pose: the zero found is the one the arm works at")
+            continue
+        fixed.priors[name] = float(prior[name])
     return opts, fixed
+
+
+def _gravity_held(model: MeasurementModel, j: int) -> bool:
+    """Whether the robot model's gravity torque holds joint j's gear on one flank at
+    every observation (uscald.compliance.APPROACH_TORQUE_NM and more, one sign)."""
+    g = model.robot.gravity
+    if g is None:
+        return False
+    tau = g.torques_nm(model.robot, model.q_rad)[:, j]
+    return bool(np.all(np.abs(tau) > APPROACH_TORQUE_NM)
+                and (np.all(tau > 0) or np.all(tau < 0)))
 
 
 def _identify_extended(model: MeasurementModel) -> CalibrationResult:
