@@ -45,7 +45,7 @@ import contextlib
 import functools
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
@@ -401,6 +401,8 @@ class _Run:
         self.scan_deg: Array | None = None  # the scan volume's poses (preflight)
         self.profile_first = True  # measure the beam across the first peak (_check_beam)
         self.reconnects = 0  # device links lost during a search and back in time
+        self.written: Correction | None = None  # the correction written (apply)
+        self.verification: Verification | None = None  # measured, as far as it got
         joints = options.identification.estimate_compliance
         if joints and robot.gravity is not None:
             # the arm's stated stiffness: the nominal sag of the joints estimated, their
@@ -435,10 +437,12 @@ class _Run:
         self.sink(MeasuredObservation(self.phase, len(self.peaks) - 1, peak))
 
     # ---------------------------------------------------------- phases
-    async def preflight(self) -> tuple[float, Correction]:
+    async def devices_ready(self) -> float:
+        """The pre-flight's device checks: every device answers, the robot may move, the
+        water is within range (returned, degC), the pulser settings written."""
         self.phase = Phase.PREFLIGHT
         self.progress("checking the devices")
-        ctl, pul, dig = self.dev.controller, self.dev.pulser, self.dev.digitizer
+        ctl, pul = self.dev.controller, self.dev.pulser
         await ctl.version()
         problems = _status_problems(await ctl.get_status())
         if problems:
@@ -452,6 +456,22 @@ class _Run:
                 f"range [{lo:g}, {hi:g}] degC this cell is calibrated in: let the tank "
                 "settle or check the probe")
         await pul.configure(self.cell.pulser.commands())
+        return temp
+
+    async def start_search(self, temp: float) -> None:
+        """The echo search over the devices, its gate over the transducer's range."""
+        self.search = EchoSearch(
+            self.robot, self.mount, self.block, self.dev.controller, self.dev.pulser,
+            self.dev.digitizer,
+            settings=replace(self.opt.search,
+                             expected_echo_pct=self.cell.pulser.expected_echo_pct),
+            water_temperature_c=temp, gain_db=self.cell.pulser.gain_db,
+            prf_hz=float(self.cell.pulser.prf_hz), probe=self.cell.transducer.probe.to_spec(),
+            offload=self.offload)
+        await self.search.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
+
+    async def preflight(self) -> tuple[float, Correction]:
+        temp = await self.devices_ready()
         for t in self.cell.teach:
             bad = self.robot.limit_violations(np.array(t.joints_deg))
             if bad:
@@ -474,15 +494,8 @@ class _Run:
                 sample_scan_poses, self.robot, self.mount, self.cell.scan_volume_of())
         except ScanVolumeError as exc:
             raise CalibrationFailedError(Phase.PREFLIGHT, str(exc)) from None
-        corr = await ctl.read_correction()
-        self.search = EchoSearch(
-            self.robot, self.mount, self.block, ctl, pul, dig,
-            settings=replace(self.opt.search,
-                             expected_echo_pct=self.cell.pulser.expected_echo_pct),
-            water_temperature_c=temp, gain_db=self.cell.pulser.gain_db,
-            prf_hz=float(self.cell.pulser.prf_hz), probe=self.cell.transducer.probe.to_spec(),
-            offload=self.offload)
-        await self.search.set_gate(self.mount.water_path_min_mm, self.mount.water_path_max_mm)
+        corr = await self.dev.controller.read_correction()
+        await self.start_search(temp)
         return temp, corr
 
     async def zero(self) -> ProvisionalZero:
@@ -680,7 +693,7 @@ class _Run:
 
     async def solve(self) -> CalibrationResult:
         self.phase = Phase.SOLVE
-        self.progress(f"identifying from {len(self.peaks)} observations")
+        self.progress(f"identifying from {len(self.observations())} observations")
         try:
             # The sigmas of the angles and the water paths estimated with the offsets:
             # the search's precision and the arm's repeatability, not assumed ones.
@@ -738,7 +751,27 @@ class _Run:
         self.progress("writing the correction", 0.4)
         new = np.array(before.values_deg) + offsets_deg
         written = await self.dev.controller.write_correction(new)
+        self.written = written.written
         return written.written
+
+    async def apply_verified(self, result: CalibrationResult, offsets_deg: Array,
+                             before: Correction) -> tuple[Correction, Verification]:
+        """Write the correction (`before` plus `offsets_deg`), measure the verification
+        through the devices, and save the correction on the controller once it passed;
+        one over the limit is rolled back (the version before restored as a new one) and
+        fails. The run's own last phases, and the daemon's apply (CorrectionApply)."""
+        await self.apply(offsets_deg, before)
+        verification = await self.verify(result, applied=True, held_deg=offsets_deg)
+        if not verification.passed:
+            back = await self.dev.controller.rollback_correction(to_version=before.version)
+            raise CalibrationFailedError(
+                Phase.VERIFY,
+                f"the height error at the verification points reached "
+                f"{verification.max_abs_height_error_mm:.3f} mm (limit "
+                f"{self.cell.checks.max_verification_height_mm} mm): the correction was "
+                f"rolled back to version {before.version}'s values as version {back.version}")
+        # verified on the block: saved on the controller, so that it survives a restart
+        return await _persist(self.dev.controller, before), verification
 
     async def verify(self, result: CalibrationResult, applied: bool,
                      held_deg: Array | None = None) -> Verification:
@@ -758,6 +791,7 @@ class _Run:
         # the identified ones: the calibrated model's joints, compensated
         sag = joint_sag_deg(self.robot, result, plan.joints_deg)
         shift = sag if held_deg is None else sag + (np.asarray(result.offsets_deg) - held_deg)
+        limit = self.cell.checks.max_verification_height_mm
         if not applied:
             # Predicted: 2 sigma of the tool point's height above the top face, from the
             # fit's whole covariance, at the readings the poses will have once the
@@ -768,19 +802,23 @@ class _Run:
                 plan.joints_deg - sag - result.offsets_deg, top_face(self.block))
             h = 2.0 * sig
             m = float(np.max(h))
-            return Verification(False, n, h, np.ones(n), m,
-                                m <= self.cell.checks.max_verification_height_mm)
+            return Verification(False, n, h, np.ones(n), m, m <= limit)
         assert self.search is not None
         k = top_face(est)
         nk, ck = est.face_normals[k], float(est.face_offsets_mm[k])
         values = {p.name: p.value for p in result.parameters}
         scale = values.get("sound_speed_scale", 1.0)
         ref = self.search.reference_amplitude_pct or self.cell.pulser.expected_echo_pct
+        # filled point by point (NaN: not measured yet), so that a verification that
+        # stops half-way (no echo, cancelled, a device lost) still shows what it measured
+        ver = Verification(True, n, np.full(n, np.nan), np.full(n, np.nan), math.nan, False,
+                           np.full(n, np.nan))
+        self.verification = ver
 
         async def measure(joints_deg: Array, targets_mm: Array, what: str,
-                          share: tuple[float, float]) -> tuple[Array, Array]:
+                          share: tuple[float, float], heights: Array,
+                          ratios: Array | None) -> None:
             assert self.search is not None
-            heights, ratios = np.empty(len(targets_mm)), np.empty(len(targets_mm))
             for i, (q, target) in enumerate(zip(joints_deg, targets_mm, strict=True)):
                 self.progress(f"verification point {i + 1} of {n}{what}",
                               share[0] + share[1] * i / n)
@@ -793,20 +831,22 @@ class _Run:
                         Phase.VERIFY, f"verification point {i + 1}{what}: no echo from the "
                         "top face with the correction applied")
                 heights[i] = shot.water_path_mm(self.search.temperature_c) - expected
-                ratios[i] = shot.amplitude_pct / ref
-            return heights, ratios
+                if ratios is not None:
+                    ratios[i] = shot.amplitude_pct / ref
 
-        heights, ratios = await measure(plan.joints_deg - shift, plan.targets_mm, "", (0.5, 0.25))
+        await measure(plan.joints_deg - shift, plan.targets_mm, "", (0.5, 0.25),
+                      ver.height_error_mm, ver.amplitude_ratio)
         # The same points as the cell's own programs command them: the controller's
         # nominal inverse kinematics, the correction it holds doing the rest.
         nominal = await self.offload(verification_plan, self.robot, self.mount, est,
                                      np.array(self.cell.verification_reference_deg))
-        nominal_heights, _ = await measure(nominal.joints_deg, nominal.targets_mm,
-                                           " (the controller's own kinematics)", (0.75, 0.25))
-        m = float(np.max(np.abs(heights)))
-        return Verification(True, n, heights, ratios, m,
-                            m <= self.cell.checks.max_verification_height_mm,
-                            nominal_heights)
+        assert ver.nominal_height_error_mm is not None
+        await measure(nominal.joints_deg, nominal.targets_mm,
+                      " (the controller's own kinematics)", (0.75, 0.25),
+                      ver.nominal_height_error_mm, None)
+        ver.max_abs_height_error_mm = float(np.max(np.abs(ver.height_error_mm)))
+        ver.passed = ver.max_abs_height_error_mm <= limit
+        return ver
 
 
 async def run_calibration(
@@ -828,8 +868,9 @@ async def run_calibration(
     opt = options or RunOptions.for_cell(cell)
     run = _Run(robot, cell, devices, opt, sink, progress, offload)
     written: Correction | None = None
+    verification: Verification | None = None
     sent_before = _sent_again(devices)
-    try:
+    async with _left_safe(run):
         temp, before = await run.preflight()
         run.correction_before = before
         taught = await run.teach()
@@ -854,40 +895,12 @@ async def run_calibration(
         to_write = (deployment.offsets_deg if cell.correction == "deployable"
                     else np.asarray(result.offsets_deg, dtype=float))
         checks = run.validate(result, before, to_write)
-        if not opt.dry_run:
-            written = await run.apply(to_write, before)
-        verification = await run.verify(result, applied=not opt.dry_run, held_deg=to_write)
-        if not verification.passed and written is not None:
-            back = await devices.controller.rollback_correction()
-            raise CalibrationFailedError(
-                Phase.VERIFY,
-                f"the height error at the verification points reached "
-                f"{verification.max_abs_height_error_mm:.3f} mm (limit "
-                f"{cell.checks.max_verification_height_mm} mm): the correction was rolled "
-                f"back to version {back.version}")
-        if written is not None:
-            # verified on the block: saved on the controller, so that it survives a restart
-            written = await _persist(devices.controller, before)
+        if opt.dry_run:
+            verification = await run.verify(result, applied=False, held_deg=to_write)
+        else:
+            written, verification = await run.apply_verified(result, to_write, before)
         run.phase = Phase.VERIFY
         run.progress("done", 1.0)
-    except asyncio.CancelledError:
-        await _leave_stopped(devices.controller)
-        if run.phase in (Phase.APPLY, Phase.VERIFY):
-            await _restore(devices.controller, run)
-        raise
-    except CalibrationFailedError as exc:
-        await _leave_stopped(devices.controller)
-        restored = await _restore_unverified(devices.controller, run)
-        if restored:  # (a failed verification's rollback has already put it back)
-            raise CalibrationFailedError(exc.phase, f"{exc.reason}; {restored}") from None
-        raise
-    except (DeviceError, NoEchoError, JointLimitError) as exc:
-        await _leave_stopped(devices.controller)
-        why = f"{exc}"
-        restored = await _restore_unverified(devices.controller, run)
-        if restored:
-            why += f"; {restored}"
-        raise CalibrationFailedError(run.phase, why) from None
     assert run.search is not None
     if run.missed:
         run.notes.append(f"{run.missed} planned poses found no echo and were skipped")
@@ -898,6 +911,128 @@ async def run_calibration(
     return CalibrationRun(result, run.peaks, checks, run.search.budget, before, written,
                           verification, temp, run.weights, run.missed, run.notes, first_order,
                           deployment, to_write)
+
+
+class _ApplyRun(_Run):
+    """The run machinery for a stored run's apply: its observations are the stored ones
+    (solved again, never measured), its progress the apply's own, 0..1."""
+
+    def __init__(self, robot: RobotModel, cell: CellConfig, devices: CellDevices,
+                 options: RunOptions, observations: list[Observation],
+                 progress: ProgressSink | None, offload: Offload) -> None:
+        super().__init__(robot, cell, devices, options, None, progress, offload)
+        self.stored = list(observations)
+        self.profile_first = False
+
+    def observations(self) -> list[Observation]:
+        return list(self.stored)
+
+    def progress(self, message: str, fraction_of_phase: float = 0.0) -> None:
+        f = {Phase.PREFLIGHT: 0.0, Phase.SOLVE: 0.1}.get(self.phase, fraction_of_phase)
+        self.say(ProgressEvent(self.phase, min(f, 1.0), message))
+
+
+class CorrectionApply:
+    """A stored run's correction written and verified through the devices: the daemon's
+    apply, the run's own last phases (`_Run.apply_verified`: write, read back, the 20
+    points measured twice, saved on the controller once passed, rolled back otherwise)
+    after the pre-flight's device checks and the run's result solved again from its
+    stored observations (the same identification of the same observations: the same
+    result, which `identified_offsets_deg`, the run's record, must match).
+
+    Calling it raises CalibrationFailedError (with the phase and the reason) on any
+    failure and re-raises cancellation, in either case after stopping the arm and putting
+    back the correction found where one was written (as a run does). What it got to is
+    kept: `written` (the version written, before any rollback), `verification` (what it
+    measured, NaN where it did not get to) and `water_temperature_c`."""
+
+    def __init__(self, robot: RobotModel, cell: CellConfig, devices: CellDevices,
+                 options: RunOptions, observations: list[Observation],
+                 correction_offsets_deg: Array, identified_offsets_deg: Array, *,
+                 reference_amplitude_pct: float | None = None,
+                 progress: ProgressSink | None = None, offload: Offload = in_thread) -> None:
+        self._run = _ApplyRun(robot, cell, devices, options, observations, progress, offload)
+        self.offsets_deg = np.asarray(correction_offsets_deg, dtype=float)
+        self.identified_deg = np.asarray(identified_offsets_deg, dtype=float)
+        self.reference_amplitude_pct = reference_amplitude_pct
+        self.water_temperature_c: float | None = None
+
+    @property
+    def phase(self) -> Phase:
+        return self._run.phase
+
+    @property
+    def written(self) -> Correction | None:
+        return self._run.written
+
+    @property
+    def verification(self) -> Verification | None:
+        return self._run.verification
+
+    async def __call__(self, measured_on: Correction) -> tuple[Correction, Verification]:
+        """Apply on top of `measured_on` (the correction the run measured on, which the
+        controller must still hold); returns the correction saved and its verification."""
+        run = self._run
+        ctl = run.dev.controller
+        async with _left_safe(run):
+            self.water_temperature_c = await run.devices_ready()
+            now = await ctl.read_correction()
+            if (now.version, now.values_deg) != (measured_on.version, measured_on.values_deg):
+                raise CalibrationFailedError(
+                    Phase.PREFLIGHT, f"the controller holds correction version {now.version} "
+                    f"{list(now.values_deg)}, the run measured on top of version "
+                    f"{measured_on.version} {list(measured_on.values_deg)}: run again")
+            run.correction_before = now
+            await run.start_search(self.water_temperature_c)
+            assert run.search is not None
+            # the run's normal-incidence echo: what the verification's amplitudes are
+            # judged against
+            run.search.reference_amplitude_pct = self.reference_amplitude_pct
+            result = await run.solve()
+            gap = float(np.max(np.abs(np.asarray(result.offsets_deg) - self.identified_deg)))
+            if not gap <= 1e-9:
+                raise CalibrationFailedError(
+                    Phase.SOLVE, f"the run's observations solved again give offsets "
+                    f"{gap:.3g} deg from the ones it recorded (another uscald since?): run "
+                    "again")
+            saved, verification = await run.apply_verified(result, self.offsets_deg, now)
+            run.progress("done", 1.0)
+            return saved, verification
+
+
+@contextlib.asynccontextmanager
+async def _left_safe(run: _Run) -> AsyncIterator[None]:
+    """Around a run's motion (a calibration, the daemon's apply): any failure, and
+    cancellation, stop the arm and leave it settled; one after the correction may have
+    been written puts back the one found (no correction no verification passed is left on
+    the controller). A device's failure is raised as CalibrationFailedError at the phase
+    it happened in; cancellation and internal errors are re-raised as they are."""
+    ctl = run.dev.controller
+    try:
+        yield
+    except asyncio.CancelledError:
+        await _leave_stopped(ctl)
+        if run.phase in (Phase.APPLY, Phase.VERIFY):
+            await _restore(ctl, run)
+        raise
+    except CalibrationFailedError as exc:
+        await _leave_stopped(ctl)
+        restored = await _restore_unverified(ctl, run)
+        if restored:  # (a failed verification's rollback has already put it back)
+            raise CalibrationFailedError(exc.phase, f"{exc.reason}; {restored}") from None
+        raise
+    except (DeviceError, NoEchoError, JointLimitError) as exc:
+        await _leave_stopped(ctl)
+        why = f"{exc}"
+        restored = await _restore_unverified(ctl, run)
+        if restored:
+            why += f"; {restored}"
+        raise CalibrationFailedError(run.phase, why) from None
+    except Exception:
+        # an internal error: the arm stopped and the correction put back all the same
+        await _leave_stopped(ctl)
+        await _restore_unverified(ctl, run)
+        raise
 
 
 def _status_problems(st: RobotStatus) -> list[str]:

@@ -184,8 +184,40 @@ def _print_run(run: RunOut) -> None:
               f"{[round(v, 6) for v in applied['values_deg']]}")
     elif "auto_refused" in applied:
         print(f"not applied automatically: {applied['auto_refused']}")
-    if run.state == "succeeded" and not opts.get("dry_run") and "version" not in applied:
+    elif applied.get("failed"):
+        print(f"apply by {applied.get('by')} {applied.get('state', 'failed')}: "
+              f"{applied['failed']}")
+    _print_apply_verification(applied)
+    if (run.state == "succeeded" and not opts.get("dry_run") and "version" not in applied
+            and applied.get("state") != "running"):
         print(f"to write it to the controller: uscald apply {run.id}")
+
+
+def _mm(v: float | None) -> str:
+    return "-" if v is None else f"{v:.4f} mm"
+
+
+def _print_apply_verification(applied: dict[str, object]) -> None:
+    """The verification an apply measured after its write, as recorded."""
+    v = applied.get("verification")
+    if not isinstance(v, dict):
+        return
+    h, hn = v["height_error_mm"], v.get("nominal_height_error_mm") or []
+    done = sum(x is not None for x in h) + sum(x is not None for x in hn)
+    print(f"verification measured after the write ({done} of {2 * v['points']} points): max "
+          f"height error {_mm(v['max_abs_height_error_mm'])} (limit {v['limit_mm']:g} mm), "
+          f"{'passed' if v['passed'] else 'FAILED'}; as the cell's own kinematics reach "
+          f"them {_mm(v.get('nominal_max_abs_height_error_mm'))} (not judged)")
+    print(f"{'point':>5} {'height error mm':>16} {'own kinematics mm':>18}")
+    for i in range(v["points"]):
+        a = h[i]
+        b = hn[i] if i < len(hn) else None
+        print(f"{i + 1:>5} {'-' if a is None else f'{a:+.4f}':>16} "
+              f"{'-' if b is None else f'{b:+.4f}':>18}")
+    if v.get("rolled_back"):
+        print(f"rolled back: the correction written as version {v.get('version_written')} "
+              f"did not pass; the controller holds version {v.get('version_after')} "
+              "(the previous values)")
 
 
 def _follow(client: DaemonClient, run_id: str) -> RunOut:
@@ -318,11 +350,17 @@ def runs(args: argparse.Namespace) -> int:
     return 0
 
 
-APPLY_HELP = "write a succeeded run's correction to the controller"
+APPLY_HELP = "write a succeeded run's correction to the controller and verify it"
 APPLY_DESCRIPTION = (
-    "Write the run's correction to the controller, read it back and record it (the previous "
-    "version is kept for rollback). Only a succeeded run, not a dry run, once, on the "
-    "correction it measured on top of.")
+    "Write the run's correction to the controller and read it back, then measure the "
+    "verification through the devices: THE ARM MOVES to the 20 points 30 mm above the "
+    "block's top face, twice (the calibrated model's joints, judged against the limit; the "
+    "controller's own kinematics, recorded). Passed: saved on the controller and recorded "
+    "(the previous version kept for rollback); over the limit or failed: the previous "
+    "correction put back. Follows its progress; Ctrl-C cancels it (the arm stops, the "
+    "previous correction is put back). Only a succeeded run, not a dry run, once, on the "
+    "correction it measured on top of. Exit 0 when verified and saved, 10 failed, 11 "
+    "cancelled.")
 
 
 def apply_arguments(ap: Parser) -> None:
@@ -332,14 +370,25 @@ def apply_arguments(ap: Parser) -> None:
 
 def apply(args: argparse.Namespace) -> int:
     with _client(args) as client:
-        run = client.apply(args.run_id, args.why)
+        client.apply(args.run_id, args.why)
+        print(f"uscald: applying run {args.run_id}: the arm moves to the verification points "
+              "(Ctrl-C cancels: the arm stops, the previous correction is put back)",
+              file=sys.stderr)
+        run = _follow(client, args.run_id)
+    a = run.applied or {}
+    code = (0 if "version" in a else EXIT_RUN_CANCELLED if a.get("state") == "cancelled"
+            else EXIT_RUN_FAILED)
     if args.json:
         print(run.model_dump_json())
-        return 0
-    a = run.applied or {}
-    print(f"run {run.id} applied: the controller holds correction version "
-          f"{a.get('version')} {[round(v, 6) for v in a.get('values_deg', [])]} (read back)")
-    return 0
+        return code
+    if "version" in a:
+        print(f"run {run.id} applied: the controller holds correction version "
+              f"{a.get('version')} {[round(v, 6) for v in a.get('values_deg', [])]} (read "
+              "back, verified, saved on the controller)")
+    else:
+        print(f"run {run.id} NOT applied: {a.get('failed') or run.failure or 'see its record'}")
+    _print_apply_verification(a)
+    return code
 
 
 ROLLBACK_HELP = "put a recorded earlier correction back"

@@ -422,17 +422,27 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         await runner.cancel(run_id, who)
         return _run_out(await runner.get(run_id))
 
-    @api.post("/calibrations/{run_id}/apply", response_model=RunOut, responses=posting)
-    async def apply(run_id: str, request: Request, who: Who, runner: R,
-                    body: ApplyRequest) -> RunOut:
+    @api.post("/calibrations/{run_id}/apply", status_code=202, response_model=Accepted,
+              responses={**posting, **described(
+                  (409, "not a succeeded run, a dry run, applied already, another run, "
+                        "check or apply active, the controller's correction changed since "
+                        "the run, or a correction alarm"))})
+    async def apply(run_id: str, request: Request, response: Response, who: Who, runner: R,
+                    body: ApplyRequest) -> Accepted:
+        """Start the apply: the run's correction written, then the verification measured
+        through the devices (the arm moves to the 20 points above the block), its
+        progress on the run's events; a verification over the limit rolls the correction
+        back. How it ended: the run's `applied` (GET /calibrations/{run_id})."""
         why = body.why or "applied through the API"
         request.state.audit = {"why": why}
         row = await runner.get(run_id)
         if row["options"].get("dry_run"):
             raise ConflictError(f"run {run_id} was a dry run: it is never applied",
                                 state="dry_run")
-        await runner.apply(run_id, who, why)
-        return _run_out(await runner.get(run_id))
+        job = await runner.apply(run_id, who, why)
+        loc = f"{API}/calibrations/{run_id}"
+        response.headers["Location"] = loc
+        return Accepted(id=job.id, state=job.state.value, location=loc)
 
     @api.get("/offsets", response_model=CorrectionOut)
     async def offsets(who: Who, runner: R) -> CorrectionOut:

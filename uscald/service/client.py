@@ -218,10 +218,12 @@ class DaemonClient:
         return self._model(RunOut, self._request("POST", f"/calibrations/{run_id}/cancel",
                                                  json={}))
 
-    def apply(self, run_id: str, why: str | None = None) -> RunOut:
+    def apply(self, run_id: str, why: str | None = None) -> Accepted:
+        """Start the run's apply (its progress on `events(run_id)`, its outcome in the
+        run's `applied`)."""
         body = ApplyRequest(why=why).model_dump(exclude_none=True)
-        return self._model(RunOut, self._request("POST", f"/calibrations/{run_id}/apply",
-                                                 json=body))
+        return self._model(Accepted, self._request("POST", f"/calibrations/{run_id}/apply",
+                                                   json=body))
 
     def offsets(self) -> CorrectionOut:
         return self._model(CorrectionOut, self._request("GET", "/offsets"))

@@ -8,8 +8,9 @@ never in a cookie, so no other site can make the browser use it) and sent as
 `Authorization: Bearer` (the daemon always has one).
 
 Start, the zero check, apply and roll back each ask first in a modal confirmation that
-says what will change: that the arm will move, or the correction's versions and each
-joint's value now and after.
+says what will change: that the arm will move (an apply's verification too: to the 20
+points above the block), and the correction's versions and each joint's value now and
+after. An apply's outcome and the verification it measured show in the run's row.
 
 Live progress comes from the run's server-sent events, read with fetch() (EventSource
 cannot send the Authorization header); a report opens from a fetched blob for the same
@@ -87,6 +88,7 @@ dialog::backdrop{background:rgba(0,0,0,.35)}
     <tr><th>now</th><td id="run-message">-</td></tr>
     <tr><th>observations</th><td id="run-observations">-</td></tr>
     <tr><th>failure</th><td id="run-failure">-</td></tr>
+    <tr><th>applied</th><td id="run-applied">-</td></tr>
   </tbody></table>
 </section>
 <section id="check-section"><h2>Zero check</h2>
@@ -218,7 +220,27 @@ function showRun(r) {
   $("run-message").textContent = r.message || "-";
   $("run-observations").textContent = String(r.observations || 0);
   $("run-failure").textContent = r.failure || "-";
+  if ("applied" in r) $("run-applied").textContent = appliedText(r.applied);
   $("cancel").disabled = !(r.state === "queued" || r.state === "running");
+}
+
+const mm = (v) => v === null || v === undefined ? "-" : v.toFixed(4) + " mm";
+
+// an apply's outcome and the verification it measured after its write
+function appliedText(a) {
+  if (!a) return "-";
+  let t = "version" in a ? "as correction version " + a.version :
+    a.auto_refused ? "not applied automatically: " + a.auto_refused :
+    a.state === "running" ? "applying" : "apply " + (a.state || "failed") + ": " + a.failed;
+  const v = a.verification;
+  if (v) {
+    t += "; verification measured after the write: max height error " +
+      mm(v.max_abs_height_error_mm) + " (limit " + v.limit_mm + " mm), " +
+      (v.passed ? "passed" : "FAILED") + "; " + mm(v.nominal_max_abs_height_error_mm) +
+      " as the controller's own kinematics reach the points";
+    if (v.rolled_back) t += "; rolled back: the controller holds version " + v.version_after;
+  }
+  return t;
 }
 
 function largest(r) {
@@ -257,9 +279,14 @@ async function runs() {
     const actions = cell(tr, "");
     actions.appendChild(b);
     const applied = r.applied && "version" in r.applied;
-    if (applied) {
-      actions.appendChild(document.createTextNode(" applied as version " + r.applied.version));
-    } else if (r.state === "succeeded" && !(r.options && r.options.dry_run) && r.result) {
+    if (r.applied) {
+      tr.dataset.applied = r.applied.state || "";
+      const span = document.createElement("span");
+      span.className = "applied";
+      span.textContent = " " + appliedText(r.applied);
+      actions.appendChild(span);
+    }
+    if (!applied && r.state === "succeeded" && !(r.options && r.options.dry_run) && r.result) {
       const a = document.createElement("button");
       a.type = "button"; a.textContent = "apply"; a.className = "apply";
       a.addEventListener("click", () => applyRun(r).catch((e) => {
@@ -402,20 +429,24 @@ async function applyRun(r) {
   const after = r.result.proposed_correction_deg;
   const ok = await confirmChange(
     "Apply run " + r.id + "?",
-    "This writes a new correction to the controller: version " + correction.version +
-    " becomes version " + (correction.version + 1) + ", read back, saved on the " +
-    "controller and recorded (version " + correction.version + " is kept for a roll " +
-    "back). The arm's zero changes by the offsets the run found:",
-    JOINTS.map((j, i) => [j, now[i], after[i]]), "Write the correction");
+    "This writes a new correction to the controller (version " + correction.version +
+    " becomes version " + (correction.version + 1) + ", read back), then verifies it: " +
+    "the arm will move to 20 points 30 mm above the calibration block's top face, twice " +
+    "(within the joint limits and the speed cap). Keep the cell clear. Verified within " +
+    "the limit: saved on the controller and recorded (version " + correction.version +
+    " is kept for a roll back); beyond it, or stopped: version " + correction.version +
+    "'s values are put back. The arm's zero changes by the offsets the run found:",
+    JOINTS.map((j, i) => [j, now[i], after[i]]), "Write, move the arm and verify");
   if (!ok) { say("not applied"); return; }
   const res = await api("/calibrations/" + encodeURIComponent(r.id) + "/apply", {
     method: "POST", headers: {"Content-Type": "application/json"},
     body: JSON.stringify({why: "applied from the status page"})});
-  if (!res.ok) { say(await message(res)); return; }
-  const run = await res.json();
-  say("run " + run.id + " applied: the controller holds correction version " +
-      run.applied.version + " (read back)");
-  refresh();
+  if (res.status !== 202) { say(await message(res)); return; }
+  say("applying run " + r.id + ": the arm moves to the verification points");
+  showRun({id: r.id, state: "running", progress: 0});
+  await follow(r.id);
+  const run = await (await api("/calibrations/" + encodeURIComponent(r.id))).json();
+  say("run " + run.id + ": " + appliedText(run.applied));
 }
 
 $("rollback").addEventListener("click", async () => {

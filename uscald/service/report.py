@@ -387,9 +387,42 @@ def _header(run: Mapping[str, Any]) -> str:
         if "version" in applied:
             rows.append(("applied", esc(f"as correction version {applied['version']} by "
                                         f"{applied.get('by')} at ") + when(applied.get("at"))))
+        elif applied.get("failed"):
+            rows.append(("applied", esc(f"apply by {applied.get('by')} "
+                                        f"{applied.get('state', 'failed')} at ")
+                         + when(applied.get("at")) + esc(f": {applied['failed']}")))
         else:
             rows.append(("applied", esc(f"not applied: {applied.get('auto_refused', applied)}")))
     return _table(("", ""), [(esc(k), v) for k, v in rows], "meta")
+
+
+def _applied_section(applied: Mapping[str, Any] | None) -> str:
+    """The verification an apply measured through the devices after its write: both
+    passes at each point, their maxima, passed or not, the versions written and after."""
+    ver = (applied or {}).get("verification")
+    if not ver:
+        return ""
+    ok = '<span class="pass">passed</span>' if ver.get("passed") else \
+        '<span class="fail">FAILED</span>'
+    out = ("<h2>Verification measured after the apply</h2><p>" + esc(
+        f"The correction written as version {ver.get('version_written')}, then the "
+        f"{ver.get('points')} points measured through the devices: the calibrated model's "
+        "joints, compensated (judged), max height error ")
+        + num(ver.get("max_abs_height_error_mm"), ".4g", " mm") + esc(
+        f" against the limit of {ver.get('limit_mm')} mm: ") + ok + esc(
+        "; as the cell's own programs reach them (the controller's nominal kinematics "
+        "with the correction it holds; not judged), max ")
+        + num(ver.get("nominal_max_abs_height_error_mm"), ".4g", " mm") + esc(
+        f". The controller holds version {ver.get('version_after')}"
+        + (" (the previous values put back)." if ver.get("rolled_back") else ".")) + "</p>")
+    hn = ver.get("nominal_height_error_mm") or []
+    amp = ver.get("amplitude_ratio") or []
+    rows = [(num(i + 1, "d"), num(h, "+.4g"), num(hn[i] if i < len(hn) else None, "+.4g"),
+             num(amp[i] if i < len(amp) else None, ".3f"))
+            for i, h in enumerate(ver.get("height_error_mm") or [])]
+    return out + _table(("point", "height error, compensated (mm)",
+                         "height error, controller's kinematics (mm)",
+                         "echo amplitude / normal incidence"), rows)
 
 
 def _offsets_section(result: Mapping[str, Any], applied: Mapping[str, Any] | None) -> str:
@@ -555,6 +588,7 @@ def _render(run: Mapping[str, Any], observations: Sequence[Mapping[str, Any]],
             parts.append(_residuals_figure(f, result, observations))
         parts.append("<h2>Verification</h2>" + _verification_section(
             f, result.get("verification"), run.get("options") or {}))
+        parts.append(_applied_section(run.get("applied")))
         parts.append("<h2>Observability</h2>" + _observability_section(f, result))
         notes = [*(result.get("warnings") or []), *(result.get("notes") or [])]
         if notes:

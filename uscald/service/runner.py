@@ -1,12 +1,17 @@
-"""One calibration at a time, as an asyncio task, and the safe write-back.
+"""One motion job at a time (a calibration, a zero check, an apply), as an asyncio task,
+and the safe write-back.
 
 A run is `run_calibration` with RunOptions.for_cell(cell, dry_run=True): it measures,
 solves, validates and predicts the verification, and writes nothing. The correction is
-written only by `apply` (POST .../apply, or apply="auto" within the configured bounds):
-the run must
-have succeeded (validated, predicted verification within the limit), the controller
-must still hold the correction the run measured on top of; then write, read back,
-compare, record; on any mismatch the previous version is restored and the apply fails.
+written only by `apply` (POST .../apply, or apply="auto" within the configured bounds): the
+run must have succeeded (validated, predicted verification within the limit), the
+controller must still hold the correction the run measured on top of. The apply is a job
+in the run slot that moves the arm (calibration.CorrectionApply, the run's own last
+phases): write, read back, the verification measured through the devices at the 20 points
+(twice: compensated joints, judged; the controller's own kinematics, recorded), saved on
+the controller once passed; a verification over the limit, a failure or a cancel stops
+the arm and puts the previous correction back. Its outcome is recorded with the write.
+Rollback and restore write, read back, compare and record (`_write_verified`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import collections
 import contextlib
 import contextvars
 import logging
+import math
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -28,16 +34,18 @@ from uscald.calibration import (
     CalibrationFailedError,
     CalibrationRun,
     CellDevices,
+    CorrectionApply,
     MeasuredObservation,
     Phase,
     ProgressEvent,
     RunOptions,
+    Verification,
     run_calibration,
 )
 from uscald.config import CellConfig
 from uscald.devices.controller import Correction, zero_adjustment_lines
 from uscald.errors import DeviceError, RobotRejectedError
-from uscald.identification.observations import JOINT_NAMES
+from uscald.identification.observations import JOINT_NAMES, Observation
 from uscald.kinematics import RobotModel
 from uscald.offload import Offload, in_thread
 from uscald.protocols.digitizer_can import GateConfig
@@ -156,6 +164,35 @@ def _number(text: str) -> float | str:
         return float(text)
     except ValueError:
         return text  # shown as the device said it
+
+
+def _measured(a: Any) -> list[float | None]:
+    """Heights as stored: None for a point not measured (a verification cut short)."""
+    return [float(v) if math.isfinite(v) else None for v in np.asarray(a, dtype=float)]
+
+
+def verification_record(v: Verification | None, limit_mm: float) -> dict[str, Any] | None:
+    """An apply's measured verification as recorded (the write's record, the run's
+    `applied`) and served: both passes' height errors at the 20 points (None where it did
+    not get to), their maxima over the points measured, and whether it passed."""
+    if v is None:
+        return None
+    h = _measured(v.height_error_mm)
+    hn = None if v.nominal_height_error_mm is None else _measured(v.nominal_height_error_mm)
+
+    def largest(xs: list[float | None] | None) -> float | None:
+        got = [abs(x) for x in xs or [] if x is not None]
+        return max(got) if got else None
+
+    return {"measured": True, "points": v.points, "limit_mm": limit_mm,
+            # the calibrated model's joints, compensated: what the pass is judged on
+            "height_error_mm": h, "max_abs_height_error_mm": largest(h),
+            # the controller's nominal kinematics with the correction it holds: what the
+            # cell's own Cartesian programs get (not judged)
+            "nominal_height_error_mm": hn, "nominal_max_abs_height_error_mm": largest(hn),
+            "amplitude_ratio": _measured(v.amplitude_ratio),
+            "complete": None not in h and hn is not None and None not in hn,
+            "passed": bool(v.passed)}
 
 
 def _correction(c: Correction) -> dict[str, Any]:
@@ -362,7 +399,9 @@ class Runner:
                                     "face": obs["face"], "joints_deg": obs["joints_deg"],
                                     "water_path_mm": obs["water_path_mm"]})
 
-    def _progress(self, run: ActiveRun) -> Any:
+    def _progress(self, run: ActiveRun, record: bool = True) -> Any:
+        """Progress events to the run's stream; with `record`, each new phase in its row
+        too (an apply's phases are not its run's)."""
         def progress(e: ProgressEvent) -> None:
             changed = e.phase.value != run.phase
             run.phase, run.progress, run.message = e.phase.value, e.fraction, e.message
@@ -370,6 +409,7 @@ class Runner:
                                      "message": run.message})
             if changed:
                 log.info("phase %s: %s", run.phase, e.message)
+            if changed and record:
                 self.store.submit(self.store._update_run, run.id,
                                   {"phase": run.phase, "progress": run.progress,
                                    "message": run.message})
@@ -489,7 +529,13 @@ class Runner:
         await self.watch.observe(c)
         return c
 
-    async def apply(self, run_id: str, who: str, why: str, auto: bool = False) -> dict[str, Any]:
+    async def apply(self, run_id: str, who: str, why: str, auto: bool = False) -> ActiveRun:
+        """Start the apply of succeeded run `run_id`, refused (ServiceError) before
+        anything moves when it may not be: a job in the run slot (one motion job at a
+        time) that writes the run's correction and measures the verification through the
+        devices (calibration.CorrectionApply), its progress on the run's event stream, its
+        outcome in the run's `applied` and in the write's record. With `auto` (the run's
+        own end, apply="auto"): in the run's own task and slot, returning once ended."""
         row = await self.store.get_run(run_id)
         if row is None:
             raise NotFoundError(f"run {run_id}: no such run")
@@ -515,30 +561,167 @@ class Runner:
                                + "; ".join(over) + "; apply it by hand if intended",
                                state="out_of_bounds")
         measured_on = result["correction_before"]
-        async with self._offsets_lock:
-            # (its own run, at its end, for apply="auto")
-            if self.active is not None and not (auto and self.active.id == run_id):
+        if auto:  # its own run, at its end, holds the slot
+            job = self.active
+            assert job is not None and job.id == run_id
+        else:
+            # the slot, reserved with no await between the test and the taking
+            if self.active is not None:
                 raise ConflictError(f"run {self.active.id} is {self.active.state.value}: no "
                                     "correction is written while a run measures",
-                                    state=self.active.state.value)
-            before = await self.read_correction()
-            if self.watch.alarm is not None:
-                raise ConflictError(f"not applied: {self.watch.alarm}",
-                                    state="correction_alarm")
-            if before.version != measured_on["version"]:
-                raise ConflictError(
-                    f"the controller holds correction version {before.version}; run {run_id} "
-                    f"measured on top of version {measured_on['version']}: run again",
-                    state="stale")
-            new = [float(v) for v in np.array(before.values_deg) + offsets]
-            after = await self._write_verified(before, new, kind="apply", run_id=run_id,
-                                               who=who, why=why)
-            applied = {"version": after.version, "values_deg": list(after.values_deg),
-                       "at": time.time(), "by": who}
-            await self.store.update_run(run_id, applied=applied)
-            log.info("run %s applied by %s: correction version %d %s", run_id, who,
-                     after.version, list(after.values_deg))
-            return applied
+                                    state=self.active.state.value, run_id=self.active.id)
+            if self._offsets_lock.locked():
+                raise ConflictError("a correction write (apply or rollback) is in progress: "
+                                    "try again when it has ended", state="writing")
+            job = ActiveRun(run_id, row["options"], who, time.time())
+            self.active = job
+        try:
+            async with self._offsets_lock:
+                before = await self.read_correction()
+                if self.watch.alarm is not None:
+                    raise ConflictError(f"not applied: {self.watch.alarm}",
+                                        state="correction_alarm")
+                if before.version != measured_on["version"]:
+                    raise ConflictError(
+                        f"the controller holds correction version {before.version}; run "
+                        f"{run_id} measured on top of version {measured_on['version']}: run "
+                        "again", state="stale")
+        except BaseException:
+            if not auto:
+                self.active = None
+            raise
+        if auto:
+            job.state = RunState.RUNNING  # (its record says succeeded: the run did)
+            try:
+                await self._applying(job, row, before, who, why)
+            finally:
+                job.state = RunState.SUCCEEDED
+            return job
+        self.recent[run_id] = job
+        job.task = asyncio.create_task(self._apply_job(job, row, before, who, why),
+                                       name=f"apply-{run_id}")
+        return job
+
+    async def _apply_job(self, job: ActiveRun, row: dict[str, Any], before: Correction,
+                         who: str, why: str) -> None:
+        current_run.set(job.id)
+        try:
+            job.state = RunState.RUNNING
+            job.publish("state", job.live())
+            job.state = await self._applying(job, row, before, who, why)
+        except asyncio.CancelledError:
+            job.state = RunState.CANCELLED
+            raise
+        finally:
+            if job.state in ACTIVE:
+                job.state = RunState.FAILED
+            if self.active is job:
+                self.active = None
+            for q in job.subscribers:
+                q.put_nowait(None)
+
+    async def _applying(self, job: ActiveRun, row: dict[str, Any], before: Correction,
+                        who: str, why: str) -> RunState:
+        """The apply itself (in the slot): the correction written and verified through
+        the devices, the outcome recorded with the write; the run's record says how it
+        ended before the slot frees. Re-raises cancellation once recorded."""
+        run_id, result = row["id"], row["result"]
+        async with self._offsets_lock:  # the link check reads no correction meanwhile
+            async with self._idle_devices:
+                pass  # a link check that began before the apply ends first
+            log.info("apply of run %s by %s: writing the correction, then measuring the "
+                     "verification at its points", run_id, who)
+            await self.store.update_run(run_id, applied={"state": "running", "by": who,
+                                                         "at": time.time()})
+            rows = await self.store.observations(run_id)
+            applier = CorrectionApply(
+                self.robot, self.cell, self.devices, self.run_options(),
+                [Observation(np.array(o["joints_deg"]), int(o["face"]),
+                             float(o["water_path_mm"])) for o in rows],
+                correction_offsets(result), np.array(list(result["offsets_deg"].values())),
+                reference_amplitude_pct=float(rows[0]["amplitude_pct"]) if rows else None,
+                progress=self._progress(job, record=False), offload=self.offload)
+            try:
+                saved, _ = await applier(before)
+            except asyncio.CancelledError:
+                await asyncio.shield(self._record_apply(
+                    row, before, applier, None, f"cancelled by {job.cancelled_by or 'the daemon'}",
+                    who, why))
+                raise
+            except CalibrationFailedError as exc:
+                failure = str(exc)
+            except Exception as exc:
+                log.exception("apply of run %s failed with an internal error", run_id)
+                failure = f"internal error: {type(exc).__name__}: {exc}"
+            else:
+                await asyncio.shield(self._record_apply(row, before, applier, saved, None,
+                                                        who, why))
+                return RunState.SUCCEEDED
+            await asyncio.shield(self._record_apply(row, before, applier, None, failure, who,
+                                                    why))
+            return RunState.FAILED
+
+    async def _record_apply(self, row: dict[str, Any], before: Correction,
+                            applier: CorrectionApply, saved: Correction | None,
+                            failure: str | None, who: str, why: str) -> None:
+        """The apply's outcome in the history: the write's record (what was written,
+        what the controller holds now, the measured verification) and the run's
+        `applied`; the correction watch told of the daemon's own writes."""
+        run_id = row["id"]
+        written = applier.written
+        ver = verification_record(applier.verification,
+                                  self.cell.checks.max_verification_height_mm)
+        now: Correction | None = saved
+        if now is None:
+            try:
+                now = await self.devices.controller.read_correction()
+            except (DeviceError, OSError) as exc:
+                log.error("apply of run %s: the controller's correction cannot be read after "
+                          "it: %s", run_id, exc)
+        if now is not None:
+            self.last_correction = now
+        if written is not None:
+            await self.watch.observe(written, written=True)
+        if now is not None:
+            # its own write, or its own rollback after it (a version before it: judged)
+            await self.watch.observe(now, written=written is not None
+                                     and now.version >= written.version)
+        if ver is not None:
+            ver.update(version_written=None if written is None else written.version,
+                       version_after=None if now is None else now.version,
+                       rolled_back=saved is None and written is not None and now is not None
+                       and now.version > written.version)
+        at = time.time()
+        if saved is not None:
+            applied = {"state": "succeeded", "version": saved.version,
+                       "values_deg": list(saved.values_deg), "at": at, "by": who,
+                       "verification": ver}
+        else:
+            applied = {"state": "cancelled" if failure and failure.startswith("cancelled")
+                       else "failed", "failed": failure, "at": at, "by": who,
+                       "version_written": None if written is None else written.version,
+                       "version_after": None if now is None else now.version,
+                       "verification": ver}
+        if written is not None or applier.phase in (Phase.APPLY, Phase.VERIFY):
+            after = written or (now if now is not None and now.version != before.version
+                                else None)
+            await self.store.offset_write(
+                kind="apply", run_id=run_id, before_version=before.version,
+                before_deg=list(before.values_deg),
+                after_version=None if after is None else after.version,
+                after_deg=None if after is None else list(after.values_deg),
+                ok=saved is not None, who=who,
+                why=why if saved is not None else f"{why}; FAILED: {failure}",
+                verification=ver)
+        await self.store.update_run(run_id, applied=applied)
+        if saved is not None:
+            log.info("run %s applied by %s: correction version %d %s, verified: max height "
+                     "error %.4f mm (%.4f mm as the controller's own kinematics reach the "
+                     "points)", run_id, who, saved.version, list(saved.values_deg),
+                     ver["max_abs_height_error_mm"] if ver else math.nan,
+                     (ver or {}).get("nominal_max_abs_height_error_mm") or math.nan)
+        else:
+            log.error("apply of run %s by %s failed: %s", run_id, who, failure)
 
     async def _write_verified(self, before: Correction, new: list[float], *, kind: str,
                               run_id: str | None, who: str, why: str,

@@ -27,7 +27,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 DB_NAME = "uscald.sqlite3"
 
 T = TypeVar("T")
@@ -119,7 +119,8 @@ CREATE TABLE offset_writes (
     after_deg TEXT,
     ok INTEGER NOT NULL,
     who TEXT NOT NULL,
-    why TEXT NOT NULL
+    why TEXT NOT NULL,
+    verification TEXT
 );
 CREATE TABLE audit (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -136,7 +137,9 @@ CREATE TABLE audit (
 # is refused. 2: the echo search's amplitude samples and whether it had to acquire, for
 # the run's report. 3: the corrections seen keyed by the daemon's own id (the table
 # keyed by the controller's version could be overwritten), the old ones kept as good.
-# 4: the zero checks (uscald.check) and their observations.
+# 4: the zero checks (uscald.check) and their observations. 5: an apply's measured
+# verification with its write (both passes' heights, their maxima, passed or not, the
+# version written and the one rolled back to).
 _MIGRATIONS: dict[int, tuple[str, ...]] = {
     1: ("ALTER TABLE observations ADD COLUMN acquired INTEGER",
         "ALTER TABLE observations ADD COLUMN offset_from_prediction_deg REAL",
@@ -149,6 +152,7 @@ _MIGRATIONS: dict[int, tuple[str, ...]] = {
         "ORDER BY seen_at, version",
         "DROP TABLE corrections"),
     3: tuple(t for t in _CHECK_TABLES.split(";") if t.strip()),
+    4: ("ALTER TABLE offset_writes ADD COLUMN verification TEXT",),
 }
 _LOG_COLUMNS = ("id", "version", "checksum", "values_deg", "seen_at", "good", "note")
 
@@ -165,6 +169,11 @@ _CHECK_COLUMNS = ("id", "seq", "state", "requested_by", "trigger", "reference_ru
                   "created_at", "finished_at", "verdict", "result", "failure")
 _CHECK_OBS_COLUMNS = ("idx", "face", "joints_deg", "water_path_mm", "water_path_sigma_mm",
                       "amplitude_pct", "precision_deg", "moves", "pulses", "taken_at")
+
+
+APPLY_INTERRUPTED = ("the daemon stopped during the apply (crash or kill): the controller may "
+                     "hold the correction unverified, not saved on it; check it (uscald "
+                     "status) and roll back if so")
 
 
 class StoreError(RuntimeError):
@@ -242,6 +251,15 @@ class Store:
             db.execute("UPDATE checks SET state='interrupted', finished_at=?, failure=? WHERE "
                        "state IN ('queued', 'running')",
                        (time.time(), "the daemon stopped during the check (crash or kill)"))
+        # An apply left running (its verification cut short): said in the run's record.
+        for run_id, applied in db.execute(
+                "SELECT id, applied FROM runs WHERE applied LIKE '%\"state\": \"running\"%'"
+                ).fetchall():
+            a = json.loads(applied)
+            if a.get("state") == "running":
+                a.update(state="interrupted", failed=APPLY_INTERRUPTED, finished_at=time.time())
+                with db:
+                    db.execute("UPDATE runs SET applied=? WHERE id=?", (json.dumps(a), run_id))
         return cut
 
     @classmethod
@@ -434,25 +452,30 @@ class Store:
         return await self._do(self._corrections)
 
     def _offset_write(self, w: dict[str, Any]) -> None:
+        ver = w.get("verification")
         with self.db:
             self.db.execute(
                 "INSERT INTO offset_writes (at, kind, run_id, before_version, before_deg, "
-                "after_version, after_deg, ok, who, why) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "after_version, after_deg, ok, who, why, verification) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (time.time(), w["kind"], w.get("run_id"), w["before_version"],
                  json.dumps(w["before_deg"]), w.get("after_version"),
                  None if w.get("after_deg") is None else json.dumps(w["after_deg"]),
-                 int(bool(w["ok"])), w["who"], w["why"]))
+                 int(bool(w["ok"])), w["who"], w["why"],
+                 None if ver is None else json.dumps(ver)))
 
     async def offset_write(self, **w: Any) -> None:
         await self._do(self._offset_write, w)
 
     def _offset_writes(self) -> list[dict[str, Any]]:
+        """Every write in order; an apply's `verification` is what it measured after
+        writing (None for the other kinds, and for an apply before schema 5)."""
         keys = ("id", "at", "kind", "run_id", "before_version", "before_deg",
-                "after_version", "after_deg", "ok", "who", "why")
+                "after_version", "after_deg", "ok", "who", "why", "verification")
         out = []
         for r in self.db.execute(f"SELECT {', '.join(keys)} FROM offset_writes ORDER BY id"):
             d = dict(zip(keys, r, strict=True))
-            for k in ("before_deg", "after_deg"):
+            for k in ("before_deg", "after_deg", "verification"):
                 d[k] = None if d[k] is None else json.loads(d[k])
             d["ok"] = bool(d["ok"])
             out.append(d)
