@@ -147,3 +147,15 @@ def running_daemon(tmp: Path, fine_poses: int | None) -> Iterator[Daemon]:
         yield d
     finally:
         d.stop()
+
+
+def apply_run(base: str, run_id: str, why: str | None = None, until: Any = None
+              ) -> list[tuple[str, Any]]:
+    """POST .../apply (202: a job that writes the run's correction and measures the
+    verification through the devices, the arm moving) and the run's events to the job's
+    end (or `until`); the last, `end`, is the run with its `applied`."""
+    r = httpx.post(f"{base}{API}/calibrations/{run_id}/apply",
+                   json={} if why is None else {"why": why}, headers=AUTH, timeout=30.0)
+    assert r.status_code == 202, r.text
+    assert r.headers["location"] == f"{API}/calibrations/{run_id}"
+    return events(base, run_id, until)

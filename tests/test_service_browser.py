@@ -178,6 +178,8 @@ def _apply_and_roll_back(page: Any, base: str, run_id: str, out: Path) -> None:
     page.wait_for_selector("#confirm[open]")
     what = page.locator("#confirm-what").inner_text()
     assert "version 0 becomes version 1" in what, what
+    # the verification after the write moves the arm: said before anything moves
+    assert "the arm will move to 20 points 30 mm above the calibration block" in what, what
     rows = _confirm_rows(page)
     assert [r[0] for r in rows] == ["J1", "J2", "J3", "J4", "J5", "J6"], rows
     assert all(float(r[1]) == 0.0 for r in rows)  # from the factory zeros ...
@@ -193,6 +195,10 @@ def _apply_and_roll_back(page: Any, base: str, run_id: str, out: Path) -> None:
     page.wait_for_function("() => document.getElementById('correction-version')"
                            ".textContent === '1'", timeout=60_000)
     page.wait_for_selector(f"#runs tr[data-run='{run_id}'] >> text=applied as version 1")
+    # the verification the apply measured after its write, in the run's row
+    shown = page.locator(f"#runs tr[data-run='{run_id}'] .applied").inner_text()
+    assert "verification measured after the write: max height error" in shown, shown
+    assert "passed" in shown, shown
     applied = [float(r[2]) for r in rows]
 
     # roll back to the factory zeros: version 1 -> version 2, with version 0's values

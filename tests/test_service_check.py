@@ -10,7 +10,16 @@ import time
 from pathlib import Path
 
 import httpx
-from service_daemon import API, AUTH, SHORT_RUN, Daemon, events, free_port, write_config
+from service_daemon import (
+    API,
+    AUTH,
+    SHORT_RUN,
+    Daemon,
+    apply_run,
+    events,
+    free_port,
+    write_config,
+)
 from test_service_metrics import samples, value
 
 
@@ -28,7 +37,8 @@ def test_check_through_the_daemon_writes_nothing(tmp_path: Path, daemons: list[D
     run_id = c.post("/calibrations", json={}).json()["id"]
     end = events(d.base, run_id, timeout=600.0)[-1][1]
     assert end["state"] == "succeeded", end["failure"]
-    assert c.post(f"/calibrations/{run_id}/apply", json={"why": "check test"}).status_code == 200
+    applied = apply_run(d.base, run_id, "check test")[-1][1]["applied"]
+    assert applied["state"] == "succeeded", applied
     before = c.get("/offsets").json()
 
     r = c.post("/checks", json={"why": "check test"})

@@ -142,9 +142,19 @@ def test_calibrate_follow_runs_apply_status_rollback(daemon: Daemon) -> None:
     r = uscald("apply", dry_id_s, url=url)
     assert r.returncode == EXIT_CONFLICT and "dry run" in one_line_error(r)
 
-    r = uscald("apply", run["id"], "--json", url=url)
+    # written, then the verification measured (the arm at the 20 points, twice), printed
+    r = uscald("apply", run["id"], url=url)
     assert r.returncode == 0, r.stderr
-    applied = json.loads(r.stdout)["applied"]
+    assert "the arm moves to the verification points" in r.stderr, r.stderr
+    assert f"run {run['id']} applied: the controller holds correction version" in r.stdout
+    assert "verification measured after the write (40 of 40 points)" in r.stdout, r.stdout
+    assert "passed" in r.stdout and "own kinematics" in r.stdout, r.stdout
+    applied = json.loads(uscald("runs", "--json", url=url).stdout)[0]["applied"]
+    v = applied["verification"]
+    assert f"max height error {v['max_abs_height_error_mm']:.4f} mm" in r.stdout, r.stdout
+    for i, (h, hn) in enumerate(zip(v["height_error_mm"], v["nominal_height_error_mm"],
+                                    strict=True)):
+        assert re.search(rf"^ +{i + 1} +{h:+.4f} +{hn:+.4f}$", r.stdout, re.M), r.stdout
     assert applied["version"] == before["version"] + 1
     want = [b + o for b, o in zip(before["values_deg"],
                                   run["result"]["correction_offsets_deg"].values(), strict=True)]

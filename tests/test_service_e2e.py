@@ -31,6 +31,7 @@ from service_daemon import (
     ROOT,
     SHORT_RUN,
     Daemon,
+    apply_run,
     events,
     free_port,
     write_config,
@@ -75,9 +76,8 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     # a dry run: nothing written yet
     assert c.get("/offsets").json()["version"] == before["version"]
 
-    r = c.post(f"/calibrations/{run_id}/apply", json={"why": "e2e"})
-    assert r.status_code == 200, r.text
-    applied = r.json()["applied"]
+    applied = apply_run(base, run_id, "e2e")[-1][1]["applied"]
+    assert applied["state"] == "succeeded" and applied["verification"]["passed"], applied
     after = c.get("/offsets").json()
     assert after["version"] == before["version"] + 1 == applied["version"]
     # what goes to the controller: the deployable offsets (the controller's nominal

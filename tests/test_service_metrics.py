@@ -10,7 +10,16 @@ from pathlib import Path
 import httpx
 from conftest import MOVING, arm_moving
 from prometheus_client.parser import text_string_to_metric_families
-from service_daemon import API, AUTH, SHORT_RUN, Daemon, events, free_port, write_config
+from service_daemon import (
+    API,
+    AUTH,
+    SHORT_RUN,
+    Daemon,
+    apply_run,
+    events,
+    free_port,
+    write_config,
+)
 
 from uscald.service.app import create_app
 from uscald.service.settings import ServiceSettings
@@ -122,8 +131,8 @@ def test_metrics_follow_a_run_and_an_apply(tmp_path: Path, daemons: list[Daemon]
     assert not any(run_id in v for k in s1 for _, v in k[1]
                    if k[0].startswith("uscald_http"))
 
-    r = c.post(f"/calibrations/{run_id}/apply", json={"why": "metrics test"})
-    assert r.status_code == 200, r.text
+    applied = apply_run(d.base, run_id, "metrics test")[-1][1]["applied"]
+    assert applied["state"] == "succeeded", applied
     s2 = scrape()
     assert value(s2, "uscald_offsets_version") == 1.0
     for j, off in end["result"]["correction_offsets_deg"].items():  # as written

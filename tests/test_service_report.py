@@ -20,6 +20,7 @@ from service_daemon import (
     AUTH,
     SHORT_RUN,
     Daemon,
+    apply_run,
     artifacts_dir,
     events,
     free_port,
@@ -114,14 +115,19 @@ def test_report_of_a_succeeded_run(tmp_path: Path, daemons: list[Daemon]) -> Non
     r = c.get("/calibrations/nope/report")
     assert r.status_code == 404 and r.json() == {"message": "run nope: no such run"}
 
-    # applied (written, read back, persisted): the report says the version it persisted as
-    r = c.post(f"/calibrations/{run_id}/apply", json={})
-    assert r.status_code == 200, r.text
-    version = r.json()["applied"]["version"]
+    # applied (written, read back, verified, persisted): the report says the version it
+    # persisted as, and the verification the apply measured after its write
+    applied = apply_run(d.base, run_id)[-1][1]["applied"]
+    version = applied["version"]
     assert c.get("/offsets").json()["persisted_version"] == version
     page = c.get(f"/calibrations/{run_id}/report").text
     assert f"(persisted on the controller as version {version})" in page
     assert "(persisted: version" not in page
+    v = applied["verification"]
+    assert "<h2>Verification measured after the apply</h2>" in page
+    assert f"max height error {v['max_abs_height_error_mm']:.4g} mm" in page
+    for h in (*v["height_error_mm"], *v["nominal_height_error_mm"]):
+        assert f"<td>{h:+.4g}</td>" in page
 
 
 def _succeeded(run_id: str, t: float, before: list[float], off: list[float]

@@ -9,7 +9,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from uscald.calibration import CellDevices
@@ -120,31 +119,65 @@ async def _runner(tmp_path: Path, ctl: _Controller, robot: RobotModel, cell: Cel
 @pytest.mark.parametrize("verify", [True, False], ids=["client-detects", "readback-detects"])
 async def test_a_write_that_does_not_read_back_is_restored_and_fails(
         tmp_path: Path, robot: RobotModel, cell: CellConfig, verify: bool) -> None:
+    """(An apply's write is the calibration's own, read back by the controller client:
+    tests/test_calibration.py; restore and rollback write through `_write_verified`.)"""
     ctl = _Controller(skew=1e-3, verify=verify)
-    runner, run_id = await _runner(tmp_path, ctl, robot, cell, [0.1, -0.2, 0.3, 0.0, 0.1, 0.2])
+    runner, _ = await _runner(tmp_path, ctl, robot, cell, [0.1, -0.2, 0.3, 0.0, 0.1, 0.2])
+    good = [0.1, -0.2, 0.3, 0.0, 0.1, 0.2]
+    await runner.store.saw_correction(4, good)  # the history's last good correction
     with pytest.raises(WriteBackError, match=r"previous correction \(version 0\) restored "
                        r"as version 2"):
-        await runner.apply(run_id, "test", "fault")
+        await runner.restore("test", "fault")
     assert ctl.versions[-1] == (0.0,) * 6  # the previous values hold again
     writes = await runner.store.offset_writes()
     assert len(writes) == 1 and writes[0]["ok"] is False and "FAILED" in writes[0]["why"]
-    assert (await runner.store.get_run(run_id))["applied"] is None  # type: ignore[index]
+    assert writes[0]["kind"] == "restore" and writes[0]["verification"] is None
     await runner.store.close()
 
 
-async def test_auto_apply_only_within_bounds(tmp_path: Path, robot: RobotModel,
-                                             cell: CellConfig) -> None:
+async def test_an_apply_is_refused_before_anything_moves(tmp_path: Path, robot: RobotModel,
+                                                         cell: CellConfig) -> None:
     ctl = _Controller()
     runner, run_id = await _runner(tmp_path, ctl, robot, cell, [0.1, -3.0, 0.3, 0.0, 0.1, 0.2])
     with pytest.raises(ConflictError, match=r"J2 offset -3\.0000 deg beyond \+-1"):
         await runner.apply(run_id, "auto", "auto", auto=True)
     assert len(ctl.versions) == 1  # nothing written
-    applied = await runner.apply(run_id, "test", "by hand")  # a person may
-    assert applied["version"] == 1
-    assert np.allclose(ctl.versions[1], [0.1, -3.0, 0.3, 0.0, 0.1, 0.2])
-    assert ctl.persisted == 1  # saved on the controller once read back
     # the controller moved on: a run measured on top of version 0 is stale now
-    await runner.store.update_run(run_id, applied=None)
+    await ctl.write_correction([0.0] * 5 + [0.5])
     with pytest.raises(ConflictError, match="measured on top of version 0"):
-        await runner.apply(run_id, "test", "again")
+        await runner.apply(run_id, "test", "by hand")
+    assert runner.active is None and len(ctl.versions) == 2  # the slot free, no write
+    assert await runner.store.offset_writes() == []
     await runner.store.close()
+
+
+async def test_schema_4_migrates_and_an_apply_cut_short_is_said_at_the_next_open(
+        tmp_path: Path) -> None:
+    s = Store(tmp_path)
+    await s.open()
+    await s.insert_run({"id": "r1", "state": "succeeded", "options": {}, "created_at": 1.0})
+    await s.update_run("r1", applied={"state": "running", "by": "test", "at": 2.0})
+    await s.close()
+    # as a schema 4 history left it: no verification with the writes
+    db = sqlite3.connect(tmp_path / "uscald.sqlite3")
+    db.execute("ALTER TABLE offset_writes DROP COLUMN verification")
+    db.execute("INSERT INTO offset_writes (at, kind, run_id, before_version, before_deg, "
+               "after_version, after_deg, ok, who, why) VALUES (1, 'apply', 'r0', 0, '[0]', "
+               "1, '[1]', 1, 'old', 'before schema 5')")
+    db.execute("UPDATE meta SET value='4' WHERE key='schema_version'")
+    db.commit()
+    db.close()
+    s = Store(tmp_path)
+    await s.open()
+    assert await s._do(s.schema_version) == SCHEMA_VERSION == 5
+    ver = {"measured": True, "height_error_mm": [0.01, None], "passed": False}
+    await s.offset_write(kind="apply", run_id="r1", before_version=1, before_deg=[1.0],
+                         after_version=2, after_deg=[2.0], ok=False, who="t", why="w",
+                         verification=ver)
+    old, new = await s.offset_writes()
+    assert old["why"] == "before schema 5" and old["verification"] is None
+    assert new["verification"] == ver
+    # the daemon stopped during r1's apply: its record says so (the controller to check)
+    applied = (await s.get_run("r1"))["applied"]  # type: ignore[index]
+    assert applied["state"] == "interrupted" and "check it" in applied["failed"], applied
+    await s.close()

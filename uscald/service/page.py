@@ -229,7 +229,7 @@ const mm = (v) => v === null || v === undefined ? "-" : v.toFixed(4) + " mm";
 // an apply's outcome and the verification it measured after its write
 function appliedText(a) {
   if (!a) return "-";
-  let t = "version" in a ? "as correction version " + a.version :
+  let t = "version" in a ? "applied as version " + a.version :
     a.auto_refused ? "not applied automatically: " + a.auto_refused :
     a.state === "running" ? "applying" : "apply " + (a.state || "failed") + ": " + a.failed;
   const v = a.verification;

@@ -574,6 +574,7 @@ class Runner:
                 raise ConflictError("a correction write (apply or rollback) is in progress: "
                                     "try again when it has ended", state="writing")
             job = ActiveRun(run_id, row["options"], who, time.time())
+            job.observations = row["observations"]  # (the run's, shown while it applies)
             self.active = job
         try:
             async with self._offsets_lock:
@@ -626,27 +627,28 @@ class Runner:
         the devices, the outcome recorded with the write; the run's record says how it
         ended before the slot frees. Re-raises cancellation once recorded."""
         run_id, result = row["id"], row["result"]
+        applier: CorrectionApply | None = None
         async with self._offsets_lock:  # the link check reads no correction meanwhile
-            async with self._idle_devices:
-                pass  # a link check that began before the apply ends first
-            log.info("apply of run %s by %s: writing the correction, then measuring the "
-                     "verification at its points", run_id, who)
-            await self.store.update_run(run_id, applied={"state": "running", "by": who,
-                                                         "at": time.time()})
-            rows = await self.store.observations(run_id)
-            applier = CorrectionApply(
-                self.robot, self.cell, self.devices, self.run_options(),
-                [Observation(np.array(o["joints_deg"]), int(o["face"]),
-                             float(o["water_path_mm"])) for o in rows],
-                correction_offsets(result), np.array(list(result["offsets_deg"].values())),
-                reference_amplitude_pct=float(rows[0]["amplitude_pct"]) if rows else None,
-                progress=self._progress(job, record=False), offload=self.offload)
             try:
+                async with self._idle_devices:
+                    pass  # a link check that began before the apply ends first
+                log.info("apply of run %s by %s: writing the correction, then measuring the "
+                         "verification at its points", run_id, who)
+                await self.store.update_run(run_id, applied={"state": "running", "by": who,
+                                                             "at": time.time()})
+                rows = await self.store.observations(run_id)
+                applier = CorrectionApply(
+                    self.robot, self.cell, self.devices, self.run_options(),
+                    [Observation(np.array(o["joints_deg"]), int(o["face"]),
+                                 float(o["water_path_mm"])) for o in rows],
+                    correction_offsets(result), np.array(list(result["offsets_deg"].values())),
+                    reference_amplitude_pct=float(rows[0]["amplitude_pct"]) if rows else None,
+                    progress=self._progress(job, record=False), offload=self.offload)
                 saved, _ = await applier(before)
             except asyncio.CancelledError:
                 await asyncio.shield(self._record_apply(
-                    row, before, applier, None, f"cancelled by {job.cancelled_by or 'the daemon'}",
-                    who, why))
+                    row, before, applier, None,
+                    f"cancelled by {job.cancelled_by or 'the daemon'}", who, why))
                 raise
             except CalibrationFailedError as exc:
                 failure = str(exc)
@@ -662,14 +664,14 @@ class Runner:
             return RunState.FAILED
 
     async def _record_apply(self, row: dict[str, Any], before: Correction,
-                            applier: CorrectionApply, saved: Correction | None,
+                            applier: CorrectionApply | None, saved: Correction | None,
                             failure: str | None, who: str, why: str) -> None:
         """The apply's outcome in the history: the write's record (what was written,
         what the controller holds now, the measured verification) and the run's
         `applied`; the correction watch told of the daemon's own writes."""
         run_id = row["id"]
-        written = applier.written
-        ver = verification_record(applier.verification,
+        written = None if applier is None else applier.written
+        ver = verification_record(None if applier is None else applier.verification,
                                   self.cell.checks.max_verification_height_mm)
         now: Correction | None = saved
         if now is None:
@@ -686,11 +688,20 @@ class Runner:
             # its own write, or its own rollback after it (a version before it: judged)
             await self.watch.observe(now, written=written is not None
                                      and now.version >= written.version)
+        rolled_back = (saved is None and written is not None and now is not None
+                       and now.version > written.version)
         if ver is not None:
             ver.update(version_written=None if written is None else written.version,
                        version_after=None if now is None else now.version,
-                       rolled_back=saved is None and written is not None and now is not None
-                       and now.version > written.version)
+                       rolled_back=rolled_back)
+        if saved is None and now is not None and "restored" not in (failure or ""):
+            # (a failure after the write says it already; a cancel does not)
+            if rolled_back:
+                failure = (f"{failure}; version {before.version}'s values restored as "
+                           f"version {now.version}")
+            elif written is not None and now.values_deg != before.values_deg:
+                failure = (f"{failure}; the controller holds the correction written "
+                           f"(version {now.version}), not verified: check it")
         at = time.time()
         if saved is not None:
             applied = {"state": "succeeded", "version": saved.version,
@@ -702,7 +713,8 @@ class Runner:
                        "version_written": None if written is None else written.version,
                        "version_after": None if now is None else now.version,
                        "verification": ver}
-        if written is not None or applier.phase in (Phase.APPLY, Phase.VERIFY):
+        if written is not None or (applier is not None
+                                   and applier.phase in (Phase.APPLY, Phase.VERIFY)):
             after = written or (now if now is not None and now.version != before.version
                                 else None)
             await self.store.offset_write(
