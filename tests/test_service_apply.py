@@ -2,12 +2,15 @@
 correction and then measures the verification through the devices (the arm at the 20
 points above the block, twice: the calibrated model's joints, judged; the controller's
 own kinematics, recorded), saved on the controller once passed and recorded with the
-write; a verification that fails (the receiver's gain taken down half-way, as a pulled
-probe cable would) puts the previous correction back; one motion job at a time.
+write; a verification beyond the limit (the arm's zero knocked after the calibration)
+puts the previous correction back; one motion job at a time, and a cancel half-way puts
+it back too.
 
 Each test starts its daemon on a copy of a state directory holding one succeeded
-SHORT_RUN calibration of its emulated seed, made once per seed for the session (shared
-by xdist's workers through a lock file): the apply, not the calibration, is under test."""
+SHORT_RUN calibration of its emulated cell (a seed, the arm's zero given), made once per
+seed for the session (shared by xdist's workers through a lock file): the apply, not the
+calibration, is under test. The emulated cell's truth is drawn from the seed and the
+zero given, so that a daemon started with another zero has the same cell but for it."""
 
 from __future__ import annotations
 
@@ -15,7 +18,6 @@ import contextlib
 import fcntl
 import json
 import shutil
-import socket
 import sqlite3
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -29,11 +31,19 @@ from service_daemon import API, AUTH, SHORT_RUN, Daemon, apply_run, events, free
 SEEDS = (0, 1, 2)
 
 
-def _config(tmp: Path, state: Path, seed: int) -> tuple[Path, int]:
+def zero_deg(seed: int) -> list[float]:
+    """The emulated arm's zero errors of the cell of `seed` (deg)."""
+    return [round(float(v), 4) for v in np.random.default_rng(seed).uniform(-5.0, 5.0, 6)]
+
+
+def _config(tmp: Path, state: Path, seed: int, knock_deg: tuple[float, ...] = (0.0,) * 6,
+            real_time: bool = False) -> tuple[Path, int]:
     port = free_port()
+    zero = [z + k for z, k in zip(zero_deg(seed), knock_deg, strict=True)]
+    emulated = (f"[devices.emulated]\nseed = {seed}\noffsets_deg = {zero}\n"
+                f"real_time = {str(real_time).lower()}\n")
     return write_config(tmp / f"serve-{seed}.toml", state, port, fine_poses=SHORT_RUN,
-                        devices=f'mode = "embedded"\n[devices.emulated]\nseed = {seed}\n'
-                        '[check]\nposes = 6\n'), port
+                        devices=f'mode = "embedded"\n{emulated}[check]\nposes = 6\n'), port
 
 
 @contextlib.contextmanager
@@ -80,11 +90,12 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory,
 
 
 def _daemon_on(calibrated: Callable[[int], Path], seed: int, tmp: Path,
-               daemons: list[Daemon]) -> tuple[Daemon, httpx.Client, str]:
-    """A daemon on a copy of `seed`'s calibrated state; its client and the run's id."""
+               daemons: list[Daemon], **cell: Any) -> tuple[Daemon, httpx.Client, str]:
+    """A daemon on a copy of `seed`'s calibrated state (its emulated cell as `_config`
+    makes it with `cell`); its client and the run's id."""
     src = calibrated(seed)
     shutil.copytree(src / "state", tmp / "state")
-    cfg, port = _config(tmp, tmp / "state", seed)
+    cfg, port = _config(tmp, tmp / "state", seed, **cell)
     d = Daemon(cfg, port)
     daemons.append(d)
     d.wait_ready()
@@ -93,15 +104,6 @@ def _daemon_on(calibrated: Callable[[int], Path], seed: int, tmp: Path,
     run = c.get(f"/calibrations/{run_id}").json()
     assert run["state"] == "succeeded" and run["applied"] is None, run
     return d, c, run_id
-
-
-def _pulser(c: httpx.Client) -> socket.socket:
-    """A second connection to the emulated pulser-receiver (its socket:// URL), as a
-    hand on its front panel."""
-    where = next(d["where"] for d in c.get("/devices").json()["devices"]
-                 if d["name"] == "pulser")
-    host, port = where.split("socket://")[1].rsplit(":", 1)
-    return socket.create_connection((host, int(port)), timeout=10.0)
 
 
 def _history(state: Path) -> list[tuple[Any, ...]]:
@@ -171,39 +173,38 @@ def test_an_apply_measures_the_verification_and_records_it_with_the_write(
     assert r.status_code == 409 and r.json()["state"] == "applied"  # once only
 
 
-@pytest.mark.parametrize(("seed", "point"), [(0, 1), (1, 7), (2, 13)])
-def test_a_verification_that_fails_puts_the_previous_correction_back(
-        tmp_path: Path, daemons: list[Daemon], calibrated: Callable[[int], Path], seed: int,
-        point: int) -> None:
-    """The echo goes at verification point `point` (the receiver's gain taken down to -20
-    dB behind the daemon's back): the apply fails, the correction it wrote is rolled
-    back, what it measured up to there is recorded with the write."""
-    d, c, run_id = _daemon_on(calibrated, seed, tmp_path, daemons)
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_verification_beyond_the_limit_puts_the_previous_correction_back(
+        tmp_path: Path, daemons: list[Daemon], calibrated: Callable[[int], Path],
+        seed: int) -> None:
+    """J2's zero knocked by 0.05 deg after the calibration (a collision; the emulated
+    cell otherwise the one calibrated): written, both passes measured, beyond the limit:
+    the correction rolled back, the failure and what was measured recorded with the
+    write, the apply answered as failed."""
+    d, c, run_id = _daemon_on(calibrated, seed, tmp_path, daemons,
+                              knock_deg=(0.0, 0.05, 0.0, 0.0, 0.0, 0.0))
     before = c.get("/offsets").json()
-    with _pulser(c) as pulser:
-        said: list[bytes] = []
-
-        def pull_the_cable(event: str, data: dict[str, Any]) -> bool:
-            if (not said and event == "progress"
-                    and data["message"] == f"verification point {point} of 20"):
-                pulser.sendall(b"GN -20.0\r")
-                said.append(pulser.recv(16))
-            return False
-
-        seen = apply_run(d.base, run_id, "apply test", until=pull_the_cable)
-    assert said == [b"OK\r"]
+    seen = apply_run(d.base, run_id, "apply test")
     end = seen[-1][1]
     assert end["state"] == "succeeded"  # the calibration did: its apply did not
     a = end["applied"]
     assert a["state"] == "failed" and "version" not in a, a
-    assert "no echo from the top face" in a["failed"], a["failed"]
     v0, n = before["version"], before["version"] + 2
-    assert f"version {v0}'s values restored as version {n}" in a["failed"], a["failed"]
     v = a["verification"]
-    assert not v["passed"] and not v["complete"] and v["rolled_back"]
+    h, hn = v["height_error_mm"], v["nominal_height_error_mm"]
+    assert v["complete"] and len(h) == len(hn) == 20
+    assert all(isinstance(x, float) for x in h + hn)
+    assert v["max_abs_height_error_mm"] == max(abs(x) for x in h) > v["limit_mm"] == 0.1
+    assert v["nominal_max_abs_height_error_mm"] == max(abs(x) for x in hn) > 0.1
+    assert not v["passed"] and v["rolled_back"]
     assert (v["version_written"], v["version_after"]) == (v0 + 1, n)
-    measured = [x for x in v["height_error_mm"] + v["nominal_height_error_mm"] if x is not None]
-    assert point - 1 <= len(measured) < 40 and all(abs(x) <= 0.1 for x in measured)
+    assert a["failed"] == (
+        f"verify: the height error at the verification points reached "
+        f"{v['max_abs_height_error_mm']:.3f} mm (limit 0.1 mm): the correction was rolled "
+        f"back to version {v0}'s values as version {n}")
+    print(f"seed {seed}, J2's zero knocked 0.05 deg: measured max height error "
+          f"{v['max_abs_height_error_mm']:.4f} mm (compensated), "
+          f"{v['nominal_max_abs_height_error_mm']:.4f} mm (own kinematics): rolled back")
 
     # the previous correction holds again, as saved; the write and its failure recorded
     now = c.get("/offsets").json()
@@ -211,7 +212,8 @@ def test_a_verification_that_fails_puts_the_previous_correction_back(
         n, before["values_deg"], before["persisted_version"])
     w = now["writes"][-1]
     assert (w["kind"], w["ok"], w["after_version"]) == ("apply", False, v0 + 1)
-    assert "FAILED" in w["why"] and w["verification"] == v
+    assert w["after_deg"] != before["values_deg"]  # what was written, and verified out
+    assert w["why"] == f"apply test; FAILED: {a['failed']}" and w["verification"] == v
     assert c.get(f"/calibrations/{run_id}").json()["applied"] == a
     kind, ok, after, stored = _history(tmp_path / "state")[-1]
     assert (kind, ok, after, json.loads(stored)) == ("apply", 0, v0 + 1, v)
@@ -224,7 +226,9 @@ def test_a_verification_that_fails_puts_the_previous_correction_back(
 
 def test_one_motion_job_at_a_time_and_a_cancelled_apply_puts_the_correction_back(
         tmp_path: Path, daemons: list[Daemon], calibrated: Callable[[int], Path]) -> None:
-    d, c, run_id = _daemon_on(calibrated, 0, tmp_path, daemons)
+    # in real time: the apply's 40 moves take as long as the arm's (tens of seconds),
+    # which the requests below are made within
+    d, c, run_id = _daemon_on(calibrated, 0, tmp_path, daemons, real_time=True)
     before = c.get("/offsets").json()
     # a run holds the slot: no apply (nothing moves, nothing is written)
     other = c.post("/calibrations", json={}).json()["id"]
@@ -262,5 +266,10 @@ def test_one_motion_job_at_a_time_and_a_cancelled_apply_puts_the_correction_back
     now = c.get("/offsets").json()
     assert now["values_deg"] == before["values_deg"]
     assert now["version"] == before["version"] + 2 and now["persisted_version"] == 0
-    assert now["writes"][-1]["verification"]["rolled_back"] is True
+    w = now["writes"][-1]
+    assert (w["kind"], w["ok"], w["after_version"]) == ("apply", False, before["version"] + 1)
+    v = w["verification"]  # as far as it got: None where it did not
+    assert v["rolled_back"] and not v["complete"] and not v["passed"]
+    assert v == a["verification"] and None in v["nominal_height_error_mm"]
+    assert all(x is None or abs(x) <= 0.1 for x in v["height_error_mm"])
     assert c.post("/calibrations", json={}).status_code == 202  # the slot is free again

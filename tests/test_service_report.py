@@ -256,7 +256,7 @@ async def test_a_schema_1_history_is_migrated_with_its_observations(tmp_path: Pa
         Store.read_only(tmp_path)  # the reader never migrates
     s = Store(tmp_path)
     await s.open()
-    assert await s._do(s.schema_version) == SCHEMA_VERSION == 4
+    assert await s._do(s.schema_version) == SCHEMA_VERSION == 5
     [o] = await s.observations("old")
     assert o["joints_deg"] == [1, 2, 3, 4, 5, 6] and o["water_path_mm"] == 61.5
     assert o["amplitude_map"] is None and o["acquired"] is None

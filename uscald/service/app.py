@@ -118,6 +118,7 @@ async def _start_devices(settings: ServiceSettings, app: FastAPI) -> tuple[Devic
             emulated_cell, robot, cell, e.seed, noise=e.noise, model=e.model_errors,
             physics=e.physics, can_node=d.digitizer.node,
             offsets_deg=None if e.offsets_deg is None else np.array(e.offsets_deg),
+            time_scale=1.0 if e.real_time else 0.0,
             # as the VAL3 application keeps its data on the controller's
             # disk: a persisted correction survives the daemon's restart
             controller_data=settings.state_directory() / "emulated-controller.json"))

@@ -648,7 +648,8 @@ class Runner:
             except asyncio.CancelledError:
                 await asyncio.shield(self._record_apply(
                     row, before, applier, None,
-                    f"cancelled by {job.cancelled_by or 'the daemon'}", who, why))
+                    f"cancelled by {job.cancelled_by or 'the daemon'}", who, why,
+                    cancelled=True))
                 raise
             except CalibrationFailedError as exc:
                 failure = str(exc)
@@ -665,7 +666,8 @@ class Runner:
 
     async def _record_apply(self, row: dict[str, Any], before: Correction,
                             applier: CorrectionApply | None, saved: Correction | None,
-                            failure: str | None, who: str, why: str) -> None:
+                            failure: str | None, who: str, why: str,
+                            cancelled: bool = False) -> None:
         """The apply's outcome in the history: the write's record (what was written,
         what the controller holds now, the measured verification) and the run's
         `applied`; the correction watch told of the daemon's own writes."""
@@ -708,8 +710,8 @@ class Runner:
                        "values_deg": list(saved.values_deg), "at": at, "by": who,
                        "verification": ver}
         else:
-            applied = {"state": "cancelled" if failure and failure.startswith("cancelled")
-                       else "failed", "failed": failure, "at": at, "by": who,
+            applied = {"state": "cancelled" if cancelled else "failed", "failed": failure,
+                       "at": at, "by": who,
                        "version_written": None if written is None else written.version,
                        "version_after": None if now is None else now.version,
                        "verification": ver}

@@ -119,6 +119,9 @@ class EmulatedSettings(_Strict):
     model_errors: Literal["none", "factory", "worn"] | None = None
     # how hard the emulated cell is (uscald.sim.physics: ideal, realistic, harsh)
     physics: Literal["ideal", "realistic", "harsh"] = "ideal"
+    # its moves and pulses in real time (as `uscald sim --real-time`), not as fast as it
+    # computes them: a run or an apply that takes as long as on a real arm
+    real_time: bool = False
 
 
 class ControllerEndpoint(_Strict):
