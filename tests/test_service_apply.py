@@ -41,7 +41,7 @@ def _config(tmp: Path, state: Path, seed: int, knock_deg: tuple[float, ...] = (0
     port = free_port()
     zero = [z + k for z, k in zip(zero_deg(seed), knock_deg, strict=True)]
     emulated = (f"[devices.emulated]\nseed = {seed}\noffsets_deg = {zero}\n"
-                f"real_time = {str(real_time).lower()}\n")
+                + ("real_time = true\n" if real_time else ""))
     return write_config(tmp / f"serve-{seed}.toml", state, port, fine_poses=SHORT_RUN,
                         devices=f'mode = "embedded"\n{emulated}[check]\nposes = 6\n'), port
 

@@ -154,7 +154,8 @@ def test_calibrate_follow_runs_apply_status_rollback(daemon: Daemon) -> None:
     assert f"max height error {v['max_abs_height_error_mm']:.4f} mm" in r.stdout, r.stdout
     for i, (h, hn) in enumerate(zip(v["height_error_mm"], v["nominal_height_error_mm"],
                                     strict=True)):
-        assert re.search(rf"^ +{i + 1} +{h:+.4f} +{hn:+.4f}$", r.stdout, re.M), r.stdout
+        row = rf"^ +{i + 1} +{re.escape(f'{h:+.4f}')} +{re.escape(f'{hn:+.4f}')}$"
+        assert re.search(row, r.stdout, re.M), (row, r.stdout)
     assert applied["version"] == before["version"] + 1
     want = [b + o for b, o in zip(before["values_deg"],
                                   run["result"]["correction_offsets_deg"].values(), strict=True)]

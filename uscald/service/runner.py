@@ -696,8 +696,8 @@ class Runner:
             ver.update(version_written=None if written is None else written.version,
                        version_after=None if now is None else now.version,
                        rolled_back=rolled_back)
-        if saved is None and now is not None and "restored" not in (failure or ""):
-            # (a failure after the write says it already; a cancel does not)
+        if cancelled and now is not None:
+            # (a failure's reason says what was put back already; a cancel's does not)
             if rolled_back:
                 failure = (f"{failure}; version {before.version}'s values restored as "
                            f"version {now.version}")
