@@ -130,6 +130,7 @@ async def test_schema_2_corrections_are_kept_in_the_new_history(tmp_path: Path) 
     db.execute("DROP TABLE correction_log")
     for later in ("check_observations", "checks"):  # (schema 4's)
         db.execute(f"DROP TABLE {later}")
+    db.execute("ALTER TABLE offset_writes DROP COLUMN verification")  # (schema 5's)
     db.execute("CREATE TABLE corrections (version INTEGER PRIMARY KEY, values_deg TEXT NOT "
                "NULL, seen_at REAL NOT NULL)")
     db.execute("INSERT INTO corrections VALUES (0, '[0,0,0,0,0,0]', 1.0), "
