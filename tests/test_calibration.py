@@ -389,7 +389,10 @@ async def test_an_echo_lost_at_verification_puts_the_old_correction_back(  # typ
                 emu.world.pulser["GN"] = "-20.0"
 
         with pytest.raises(CalibrationFailedError) as err:
-            await run_calibration(robot, cell, devices, SHORT(seed), progress=progress)
+            # (10 fine poses: a run that passes validation, so that it gets to write)
+            await run_calibration(robot, cell, devices,
+                                  RunOptions.for_cell(load_cell(), seed=seed, fine_poses=10),
+                                  progress=progress)
         assert err.value.phase == Phase.VERIFY, err.value
         assert "no echo" in str(err.value), err.value
         assert "version 0's values restored as version 2" in str(err.value), err.value
