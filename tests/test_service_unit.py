@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import signal
 import subprocess
 import sys
 import threading
@@ -17,6 +18,7 @@ from typing import Any
 import httpx
 import pytest
 
+from uscald.cli.common import ctrl_c_raises
 from uscald.config import ConfigError
 from uscald.service.app import create_app
 from uscald.service.client import (
@@ -175,6 +177,18 @@ def test_the_event_stream_is_read_to_its_end() -> None:
     with _client(lambda req: httpx.Response(404, json={"message": "run r9: no such run"})
                  ) as c, pytest.raises(DaemonError, match="run r9: no such run"):
         list(c.events("r9"))
+
+
+def test_ctrl_c_raises_in_a_cli_started_with_sigint_ignored_and_is_put_back() -> None:
+    # a shell without job control starts `cmd &` with SIGINT ignored, and Python keeps that:
+    # `uscald calibrate` started so never saw the operator's Ctrl-C (issue 21)
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with pytest.raises(KeyboardInterrupt), ctrl_c_raises():
+            signal.raise_signal(signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_loop_lag_monitor_measures_a_blocked_loop_and_what_blocked_it() -> None:

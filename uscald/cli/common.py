@@ -4,10 +4,13 @@ raises instead of exiting, the argument types, and the `Command` entry of the ta
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
@@ -157,6 +160,24 @@ def check_writable(name: str, option: str) -> Path:
     if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise ConfigError(f"{option} {name}: not writable")
     return path
+
+
+@contextlib.contextmanager
+def ctrl_c_raises() -> Iterator[None]:
+    """Inside, Ctrl-C (SIGINT) raises KeyboardInterrupt however the command was started: a
+    shell without job control starts a background command (`uscald calibrate ... &` in a
+    script, a test runner started so) with SIGINT ignored, which Python then keeps, and
+    the operator's Ctrl-C would not cancel the run. The handler before is put back after
+    (the CLI called in-process, by a test); outside the main thread, nothing to do."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if before is not None:  # (None: a handler set outside Python, not restorable)
+            signal.signal(signal.SIGINT, before)
 
 
 def progress_bar() -> tqdm[NoReturn]:

@@ -20,6 +20,7 @@ from uscald.cli.common import (
     EXIT_UNREACHABLE,
     Parser,
     check_writable,
+    ctrl_c_raises,
     limit,
     port,
     progress_bar,
@@ -277,7 +278,7 @@ def calibrate_arguments(cal: Parser) -> None:
 def calibrate(args: argparse.Namespace) -> int:
     from uscald.service.models import CalibrationRequest
 
-    with _client(args) as client:
+    with ctrl_c_raises(), _client(args) as client:
         acc = client.trigger(CalibrationRequest(apply=args.apply, dry_run=args.dry_run,
                                                 why=args.why))
         if args.no_follow:
