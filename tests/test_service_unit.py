@@ -18,7 +18,9 @@ from typing import Any
 import httpx
 import pytest
 
+from uscald.cli import EXIT_UNREACHABLE
 from uscald.cli.common import ctrl_c_raises
+from uscald.cli.daemon import CANCEL_WAIT_S, LOOK_S, _follow, client_exit
 from uscald.config import ConfigError
 from uscald.service.app import create_app
 from uscald.service.client import (
@@ -189,6 +191,63 @@ def test_ctrl_c_raises_in_a_cli_started_with_sigint_ignored_and_is_put_back() ->
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+class _CtrlC(httpx.SyncByteStream):
+    """A run's event stream on which the operator presses Ctrl-C after the first event."""
+
+    def __iter__(self) -> Any:
+        yield (b'event: progress\ndata: {"phase": "fine", "progress": 0.5, '
+               b'"message": "pose 1 of 200"}\n\n')
+        raise KeyboardInterrupt
+
+
+def _ctrl_c_daemon(cancel: Any, state: str = "running") -> tuple[DaemonClient,
+                                                                   list[httpx.Request]]:
+    seen: list[httpx.Request] = []
+
+    def handler(req: httpx.Request) -> httpx.Response:
+        seen.append(req)
+        if req.url.path.endswith("/events"):
+            return httpx.Response(200, stream=_CtrlC(),
+                                  headers={"content-type": "text/event-stream"})
+        if req.url.path.endswith("/cancel"):
+            return cancel(req)  # type: ignore[no-any-return]
+        return httpx.Response(200, json=_run(state=state, phase="fine"))
+
+    return _client(handler), seen
+
+
+def test_ctrl_c_cancels_the_run_and_waits_for_the_daemon_to_end_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    c, seen = _ctrl_c_daemon(lambda req: httpx.Response(200, json=_run(state="cancelled")))
+    with c:
+        assert _follow(c, "r1").state == "cancelled"
+    assert "uscald: interrupted: cancelling run r1 (the arm stops)" in capsys.readouterr().err
+    post = [r for r in seen if r.method == "POST"]
+    assert [r.url.path for r in post] == [f"{API}/calibrations/r1/cancel"]
+    # the CLI's bound on the wait (docs/deploy.md), the request's own timeout
+    assert post[0].extensions["timeout"]["read"] == CANCEL_WAIT_S
+
+
+@pytest.mark.parametrize("state", ["running", "cancelled"])
+def test_a_cancel_not_confirmed_in_time_says_where_the_run_stands(state: str) -> None:
+    def slow(req: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("slow", request=req)
+
+    c, seen = _ctrl_c_daemon(slow, state)
+    with c:
+        if state == "cancelled":  # ended meanwhile: said as the daemon records it
+            assert _follow(c, "r1").state == "cancelled"
+            return
+        with pytest.raises(DaemonUnreachableError) as e:
+            _follow(c, "r1")
+    msg = str(e.value)
+    assert "did not answer in time" in msg and client_exit(e.value) == EXIT_UNREACHABLE
+    assert (f"the cancel of run r1 is not confirmed after {CANCEL_WAIT_S:g} s; it is running "
+            "(phase fine); `uscald status` says when it has ended") in msg
+    look = seen[-1]
+    assert look.method == "GET" and look.extensions["timeout"]["read"] == LOOK_S
 
 
 def test_loop_lag_monitor_measures_a_blocked_loop_and_what_blocked_it() -> None:

@@ -221,10 +221,18 @@ def _print_apply_verification(applied: dict[str, object]) -> None:
               "(the previous values)")
 
 
-def _follow(client: DaemonClient, run_id: str) -> RunOut:
+# How long the CLI waits, after Ctrl-C, for the daemon to confirm the run's end (the arm
+# stopped, the end recorded: about a second on a loaded 2-core machine, issue 21's
+# busy_suite); past it, one look at where the run stands (LOOK_S at most), and the CLI
+# returns (docs/deploy.md).
+CANCEL_WAIT_S = 30.0
+LOOK_S = 5.0
+
+
+def _follow(client: DaemonClient, run_id: str, cancel_wait_s: float = CANCEL_WAIT_S
+            ) -> RunOut:
     """The run's events to its end, a bar on standard error (a line per phase when it is
-    not a terminal); Ctrl-C cancels the run and waits for it to end."""
-    from uscald.service.client import DaemonError
+    not a terminal); Ctrl-C cancels the run and waits for its end (`_cancel`)."""
     from uscald.service.models import RunOut
 
     bar = progress_bar()
@@ -247,14 +255,40 @@ def _follow(client: DaemonClient, run_id: str) -> RunOut:
         except KeyboardInterrupt:
             bar.write(f"uscald: interrupted: cancelling run {run_id} (the arm stops)",
                       file=sys.stderr)
-            try:
-                end = client.cancel(run_id)  # returns once the run has ended
-            except DaemonError as exc:
-                if exc.status != 409:  # 409: it had ended by itself meanwhile
-                    raise
+            end = _cancel(client, run_id, cancel_wait_s) or end
     finally:
         bar.close()
     return end if end is not None else client.run(run_id)
+
+
+def _cancel(client: DaemonClient, run_id: str, wait_s: float) -> RunOut | None:
+    """POST .../cancel: the run once the daemon has ended it (the arm stopped); None when it
+    had ended by itself meanwhile (409). Not confirmed within `wait_s`: the run as the
+    daemon then tells it if it has ended, else a ClientError saying where it stands (never
+    "cancelled" before the daemon says so)."""
+    from uscald.service.client import ClientError, DaemonError
+
+    try:
+        return client.cancel(run_id, timeout_s=wait_s)
+    except DaemonError as exc:
+        if exc.status == 409:
+            return None
+        raise
+    except ClientError as exc:
+        problem = exc
+    try:
+        run = client.run(run_id, timeout_s=LOOK_S)
+    except ClientError:
+        where = "where it stands is unknown"
+    else:
+        applying = (run.applied or {}).get("state") == "running"  # (an apply's job)
+        if run.state not in ("queued", "running") and not applying:
+            return run
+        where = (f"it is {run.state}" + (", its apply running" if applying else "")
+                 + (f" (phase {run.phase})" if run.phase else ""))
+    raise type(problem)(f"{problem}: the cancel of run {run_id} is not confirmed after "
+                        f"{wait_s:g} s; {where}; `uscald status` says when it has ended"
+                        ) from None
 
 
 CALIBRATE_HELP = "trigger a calibration on the daemon and follow it"

@@ -211,12 +211,17 @@ class DaemonClient:
             raise ClientError(f"{self.url}{API}/calibrations: not a uscald answer "
                               f"({exc.error_count()} fields at fault)") from None
 
-    def run(self, run_id: str) -> RunOut:
-        return self._model(RunOut, self._request("GET", f"/calibrations/{run_id}"))
+    def run(self, run_id: str, timeout_s: float | None = None) -> RunOut:
+        kw: dict[str, Any] = {} if timeout_s is None else {"timeout": timeout_s}
+        return self._model(RunOut, self._request("GET", f"/calibrations/{run_id}", **kw))
 
-    def cancel(self, run_id: str) -> RunOut:
+    def cancel(self, run_id: str, timeout_s: float | None = None) -> RunOut:
+        """The run once it has ended cancelled (the daemon answers after the arm stopped
+        and the end is recorded); `timeout_s`: how long to wait for that answer (default
+        the client's)."""
+        kw: dict[str, Any] = {} if timeout_s is None else {"timeout": timeout_s}
         return self._model(RunOut, self._request("POST", f"/calibrations/{run_id}/cancel",
-                                                 json={}))
+                                                 json={}, **kw))
 
     def apply(self, run_id: str, why: str | None = None) -> Accepted:
         """Start the run's apply (its progress on `events(run_id)`, its outcome in the
