@@ -4,6 +4,7 @@ emulated cell, through real HTTP; the exit codes and the one-line errors."""
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -181,6 +182,55 @@ def test_calibrate_follow_runs_apply_status_rollback(daemon: Daemon) -> None:
     assert r.returncode == EXIT_REFUSED and "version: 99" in one_line_error(r)
 
 
+# Deadlines for a hang only, no measure of the product: the CLI bounds its own wait after
+# Ctrl-C (CANCEL_WAIT_S, then LOOK_S) and exits 15 past it, which this test would report.
+HANG_S = 300.0
+
+
+class _Lines:
+    """A subprocess's standard error read as it comes, by a thread (the child never blocks
+    on a full pipe), kept whole for the assertion messages."""
+
+    def __init__(self, stream: Any) -> None:
+        self.seen: list[str] = []
+        self._more = threading.Condition()
+        self._ended = False
+        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
+
+    def _read(self, stream: Any) -> None:
+        for line in stream:
+            with self._more:
+                self.seen.append(line)
+                self._more.notify_all()
+        with self._more:
+            self._ended = True
+            self._more.notify_all()
+
+    def text(self) -> str:
+        with self._more:
+            return "".join(self.seen)
+
+    def wait_for(self, prefixes: tuple[str, ...], what: str) -> None:
+        with self._more:
+            ok = self._more.wait_for(
+                lambda: self._ended or any(ln.startswith(prefixes) for ln in self.seen),
+                HANG_S)
+            assert any(ln.startswith(prefixes) for ln in self.seen), (
+                f"{what}: {'the CLI ended first' if ok else f'not within {HANG_S:g} s'}; it "
+                f"printed: {''.join(self.seen)!r}")
+
+
+@contextlib.contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """Children started inside inherit SIGINT ignored, as a shell without job control
+    starts `cmd &` (and so every child of a test run started that way)."""
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(
         tmp_path: Path, daemons: list[Daemon]) -> None:
     # a daemon of its own with the longest fine round the config allows: the run outlasts
@@ -190,28 +240,38 @@ def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(
                                  fine_poses=200), port)
     daemons.append(daemon)
     daemon.wait_ready()
-    p = subprocess.Popen([sys.executable, "-m", "uscald", "calibrate", "--url", daemon.base],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=_env(USCALD_API_TOKEN=TOKEN))
+    # started with SIGINT ignored, the worst case (issue 21: a suite run in the background
+    # started every CLI so, and the Ctrl-C was never seen): Ctrl-C must cancel all the same
+    with sigint_ignored():
+        p = subprocess.Popen([sys.executable, "-m", "uscald", "calibrate", "--url",
+                              daemon.base], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, env=_env(USCALD_API_TOKEN=TOKEN))
     assert p.stderr is not None and p.stdout is not None
-    seen = []
-    # the arm moving (the daemon replays the current phase to the CLI's stream)
-    while not any(line.startswith(tuple(f"uscald: {ph}: " for ph in MOVING)) for line in seen):
-        line = p.stderr.readline()
-        assert line, seen
-        seen.append(line)
-    run_id = re.search(r"run (\w+) accepted", "".join(seen))
-    assert run_id is not None, seen
-    # one run at a time: a second trigger is refused with 409's code, in one line
-    r = uscald("calibrate", url=daemon.base)
-    assert r.returncode == EXIT_CONFLICT and run_id.group(1) in one_line_error(r)
+    err = _Lines(p.stderr)
+    try:
+        # the arm moving (the daemon replays the current phase to the CLI's stream)
+        err.wait_for(tuple(f"uscald: {ph}: " for ph in MOVING), "the arm moving")
+        run_id = re.search(r"run (\w+) accepted", err.text())
+        assert run_id is not None, err.text()
+        # one run at a time: a second trigger is refused with 409's code, in one line
+        r = uscald("calibrate", url=daemon.base)
+        assert r.returncode == EXIT_CONFLICT and run_id.group(1) in one_line_error(r)
 
-    p.send_signal(signal.SIGINT)
-    code = p.wait(timeout=60)
-    out, err = p.stdout.read(), p.stderr.read()
-    assert code == EXIT_RUN_CANCELLED, err
-    assert "cancelling run" in err and "Traceback" not in err
-    assert f"run {run_id.group(1)}: cancelled" in out
+        p.send_signal(signal.SIGINT)
+        err.wait_for(("uscald: interrupted: cancelling run",), "the CLI saying it cancels")
+        try:
+            code: int | None = p.wait(timeout=HANG_S)
+        except subprocess.TimeoutExpired:
+            code = None  # a hang: said below, with what the CLI printed
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+    out = p.stdout.read()
+    said = f"exit {code}; standard error: {err.text()!r}; standard output: {out!r}"
+    assert code == EXIT_RUN_CANCELLED and "Traceback" not in err.text(), said
+    assert f"cancelling run {run_id.group(1)} (the arm stops)" in err.text(), said
+    assert f"run {run_id.group(1)}: cancelled" in out, said
     row = httpx.get(f"{daemon.base}{API}/calibrations/{run_id.group(1)}", headers=AUTH).json()
     assert row["state"] == "cancelled" and "token@" in row["failure"]
     assert httpx.get(f"{daemon.base}{API}/health").json()["active_run"] is None
