@@ -202,8 +202,7 @@ class _CtrlC(httpx.SyncByteStream):
         raise KeyboardInterrupt
 
 
-def _ctrl_c_daemon(cancel: Any, state: str = "running") -> tuple[DaemonClient,
-                                                                   list[httpx.Request]]:
+def _ctrl_c_daemon(cancel: Any, **run: Any) -> tuple[DaemonClient, list[httpx.Request]]:
     seen: list[httpx.Request] = []
 
     def handler(req: httpx.Request) -> httpx.Response:
@@ -213,7 +212,7 @@ def _ctrl_c_daemon(cancel: Any, state: str = "running") -> tuple[DaemonClient,
                                   headers={"content-type": "text/event-stream"})
         if req.url.path.endswith("/cancel"):
             return cancel(req)  # type: ignore[no-any-return]
-        return httpx.Response(200, json=_run(state=state, phase="fine"))
+        return httpx.Response(200, json=_run(phase="fine", **run))
 
     return _client(handler), seen
 
@@ -230,22 +229,29 @@ def test_ctrl_c_cancels_the_run_and_waits_for_the_daemon_to_end_it(
     assert post[0].extensions["timeout"]["read"] == CANCEL_WAIT_S
 
 
-@pytest.mark.parametrize("state", ["running", "cancelled"])
-def test_a_cancel_not_confirmed_in_time_says_where_the_run_stands(state: str) -> None:
+@pytest.mark.parametrize(("run", "where"), [
+    ({"state": "running"}, "it is running (phase fine)"),
+    # an apply's job (uscald apply): the run succeeded, its apply goes on
+    ({"state": "succeeded", "applied": {"state": "running"}},
+     "it is succeeded, its apply running (phase fine)"),
+    ({"state": "cancelled"}, None),  # ended meanwhile: said as the daemon records it
+])
+def test_a_cancel_not_confirmed_in_time_says_where_the_run_stands(
+        run: dict[str, Any], where: str | None) -> None:
     def slow(req: httpx.Request) -> httpx.Response:
         raise httpx.ReadTimeout("slow", request=req)
 
-    c, seen = _ctrl_c_daemon(slow, state)
+    c, seen = _ctrl_c_daemon(slow, **run)
     with c:
-        if state == "cancelled":  # ended meanwhile: said as the daemon records it
+        if where is None:
             assert _follow(c, "r1").state == "cancelled"
             return
         with pytest.raises(DaemonUnreachableError) as e:
             _follow(c, "r1")
     msg = str(e.value)
     assert "did not answer in time" in msg and client_exit(e.value) == EXIT_UNREACHABLE
-    assert (f"the cancel of run r1 is not confirmed after {CANCEL_WAIT_S:g} s; it is running "
-            "(phase fine); `uscald status` says when it has ended") in msg
+    assert (f"the cancel of run r1 is not confirmed after {CANCEL_WAIT_S:g} s; {where}; "
+            "`uscald status` says when it has ended") in msg
     look = seen[-1]
     assert look.method == "GET" and look.extensions["timeout"]["read"] == LOOK_S
 

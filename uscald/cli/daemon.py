@@ -404,7 +404,7 @@ def apply_arguments(ap: Parser) -> None:
 
 
 def apply(args: argparse.Namespace) -> int:
-    with _client(args) as client:
+    with ctrl_c_raises(), _client(args) as client:
         client.apply(args.run_id, args.why)
         print(f"uscald: applying run {args.run_id}: the arm moves to the verification points "
               "(Ctrl-C cancels: the arm stops, the previous correction is put back)",
