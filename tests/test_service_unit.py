@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import signal
 import subprocess
 import sys
 import threading
@@ -17,6 +18,9 @@ from typing import Any
 import httpx
 import pytest
 
+from uscald.cli import EXIT_UNREACHABLE
+from uscald.cli.common import ctrl_c_raises
+from uscald.cli.daemon import CANCEL_WAIT_S, LOOK_S, _follow, client_exit
 from uscald.config import ConfigError
 from uscald.service.app import create_app
 from uscald.service.client import (
@@ -175,6 +179,81 @@ def test_the_event_stream_is_read_to_its_end() -> None:
     with _client(lambda req: httpx.Response(404, json={"message": "run r9: no such run"})
                  ) as c, pytest.raises(DaemonError, match="run r9: no such run"):
         list(c.events("r9"))
+
+
+def test_ctrl_c_raises_in_a_cli_started_with_sigint_ignored_and_is_put_back() -> None:
+    # a shell without job control starts `cmd &` with SIGINT ignored, and Python keeps that:
+    # `uscald calibrate` started so never saw the operator's Ctrl-C (issue 21)
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with pytest.raises(KeyboardInterrupt), ctrl_c_raises():
+            signal.raise_signal(signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+class _CtrlC(httpx.SyncByteStream):
+    """A run's event stream on which the operator presses Ctrl-C after the first event."""
+
+    def __iter__(self) -> Any:
+        yield (b'event: progress\ndata: {"phase": "fine", "progress": 0.5, '
+               b'"message": "pose 1 of 200"}\n\n')
+        raise KeyboardInterrupt
+
+
+def _ctrl_c_daemon(cancel: Any, **run: Any) -> tuple[DaemonClient, list[httpx.Request]]:
+    seen: list[httpx.Request] = []
+
+    def handler(req: httpx.Request) -> httpx.Response:
+        seen.append(req)
+        if req.url.path.endswith("/events"):
+            return httpx.Response(200, stream=_CtrlC(),
+                                  headers={"content-type": "text/event-stream"})
+        if req.url.path.endswith("/cancel"):
+            return cancel(req)  # type: ignore[no-any-return]
+        return httpx.Response(200, json=_run(phase="fine", **run))
+
+    return _client(handler), seen
+
+
+def test_ctrl_c_cancels_the_run_and_waits_for_the_daemon_to_end_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    c, seen = _ctrl_c_daemon(lambda req: httpx.Response(200, json=_run(state="cancelled")))
+    with c:
+        assert _follow(c, "r1").state == "cancelled"
+    assert "uscald: interrupted: cancelling run r1 (the arm stops)" in capsys.readouterr().err
+    post = [r for r in seen if r.method == "POST"]
+    assert [r.url.path for r in post] == [f"{API}/calibrations/r1/cancel"]
+    # the CLI's bound on the wait (docs/deploy.md), the request's own timeout
+    assert post[0].extensions["timeout"]["read"] == CANCEL_WAIT_S
+
+
+@pytest.mark.parametrize(("run", "where"), [
+    ({"state": "running"}, "it is running (phase fine)"),
+    # an apply's job (uscald apply): the run succeeded, its apply goes on
+    ({"state": "succeeded", "applied": {"state": "running"}},
+     "it is succeeded, its apply running (phase fine)"),
+    ({"state": "cancelled"}, None),  # ended meanwhile: said as the daemon records it
+])
+def test_a_cancel_not_confirmed_in_time_says_where_the_run_stands(
+        run: dict[str, Any], where: str | None) -> None:
+    def slow(req: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("slow", request=req)
+
+    c, seen = _ctrl_c_daemon(slow, **run)
+    with c:
+        if where is None:
+            assert _follow(c, "r1").state == "cancelled"
+            return
+        with pytest.raises(DaemonUnreachableError) as e:
+            _follow(c, "r1")
+    msg = str(e.value)
+    assert "did not answer in time" in msg and client_exit(e.value) == EXIT_UNREACHABLE
+    assert (f"the cancel of run r1 is not confirmed after {CANCEL_WAIT_S:g} s; {where}; "
+            "`uscald status` says when it has ended") in msg
+    look = seen[-1]
+    assert look.method == "GET" and look.extensions["timeout"]["read"] == LOOK_S
 
 
 def test_loop_lag_monitor_measures_a_blocked_loop_and_what_blocked_it() -> None:
