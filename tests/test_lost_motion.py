@@ -160,3 +160,15 @@ def _at_normal_incidence(q0_deg: np.ndarray, face: int, water_path_mm: float, x:
             break
     q += rng.normal(0.0, 0.0005, 6)
     return Observation(q, face, L + rng.normal(0.0, 0.002))
+
+
+def test_the_cell_config_turns_it_on() -> None:
+    from uscald.calibration import identification_options
+
+    assert identification_options(CELL).estimate_lost_motion == ()  # off by default
+    on = CELL.model_copy(update={"identification": CELL.identification.model_copy(
+        update={"lost_motion": True})})
+    assert identification_options(on).estimate_lost_motion == (1, 2, 3, 4, 5, 6)
+    offsets = on.model_copy(update={"identification": on.identification.model_copy(
+        update={"model": "offsets"})})
+    assert identification_options(offsets).estimate_lost_motion == ()

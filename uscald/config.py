@@ -312,8 +312,9 @@ class IdentificationConfig(_Strict):
     # With the extended model: each joint's lost motion (gear backlash), seen where the
     # gravity torque puts the gear on the other flank at some poses (every search
     # approaches from one side: uscald.compliance.lost_motion_flank); a robot model
-    # without masses has none.
-    lost_motion: bool = True
+    # without masses has none. Off by default until the zero check and the measured
+    # verification are no worse with it (docs/method.md, section 12).
+    lost_motion: bool = False
 
     @field_validator("compliance_joints")
     @classmethod
