@@ -16,7 +16,9 @@ from uscald.protocols.digitizer_can import (
     GateConfig,
     GateConfigAck,
     GateResult,
+    GateStamp,
     GateStatus,
+    SyncStamp,
 )
 from uscald.protocols.pulser_ascii import (
     SETTINGS,
@@ -90,15 +92,26 @@ def test_control_round_trip(cmd: Command, count: int, session: int) -> None:
     assert Control.decode(c.encode()) == c
 
 
+@given(st.integers(0, 65535), st.integers(0, 2**32 - 1), st.integers(0, 255))
+def test_stamps_round_trip(counter: int, us: int, session: int) -> None:
+    g = GateStamp(counter, us, session)
+    assert GateStamp.decode(g.encode()) == g
+    y = SyncStamp(counter, us, session)
+    assert SyncStamp.decode(y.encode()) == y and y.encode()[7] == session
+
+
 def test_node_ids_never_meet() -> None:
     """Node n's ids are node 1's + 0x10 x (n - 1): eight nodes, no id used twice, and
     within a node a GateResult wins arbitration over the answers."""
     from uscald.protocols.digitizer_can import NODES, frame_id, isotp_ids, protocol_ids
 
     ids = protocol_ids()
-    assert len(ids) == 6 * len(NODES)
+    assert len(ids) == 8 * len(NODES)
     for n in NODES:
         assert frame_id("GateResult", n) < min(frame_id("GateConfigAck", n), isotp_ids(n)[1])
+        # a pulse's stamp follows its result; both win over the answers (DBC 1.2)
+        assert frame_id("GateResult", n) < frame_id("GateStamp", n) < frame_id("SyncStamp", n)
+        assert frame_id("SyncStamp", n) < frame_id("GateConfigAck", n)
     assert (frame_id("GateResult", 2), isotp_ids(8)) == (0x191, (0x771, 0x7F1))
     with pytest.raises(ValueError, match="node 9"):
         frame_id("GateResult", 9)
@@ -108,6 +121,6 @@ def test_node_ids_never_meet() -> None:
 def test_can_garbage_rejected_never_crashes(data: bytes) -> None:
     import cantools
 
-    for cls in (GateResult, GateConfig, GateConfigAck, Control):
+    for cls in (GateResult, GateStamp, SyncStamp, GateConfig, GateConfigAck, Control):
         with contextlib.suppress(ValueError, cantools.database.DecodeError):
             cls.decode(data)

@@ -51,7 +51,7 @@ async def link(robot, cell) -> AsyncIterator[tuple]:  # type: ignore[no-untyped-
 
 async def test_version_and_state_stream(link) -> None:  # type: ignore[no-untyped-def]
     world, emu, client = link
-    assert await client.version() == (2, 0, 1, 6)
+    assert await client.version() == (2, 1, 1, 6)
     # the stream is live: a newer state message comes (no ceiling on its age: a loaded
     # machine delays it, the client's own stale_after_s decides what is too old)
     age = client.state_age_s
@@ -81,6 +81,69 @@ async def test_limits_refused_before_sending(link) -> None:  # type: ignore[no-u
     assert emu.moves == 0
     with pytest.raises(MotionLimitError, match="speed 0 %"):
         await client.move_joints(world.arm.encoders_deg, 0)
+
+
+async def test_a_path_with_one_point_out_of_range_is_refused_whole(link) -> None:  # type: ignore[no-untyped-def]
+    """Every point checked before anything is sent: the error names the point and the
+    joint's range; nothing is sent, nothing moves; the controller refuses it whole too."""
+    world, emu, client = link
+    start = world.arm.encoders_deg.copy()
+    pts = start + np.array([[5.0, 0, 0, 0, 0, 0], [10.0, 0, 0, 0, 0, 0],
+                            [15.0, 0, 0, 0, 0, 0]])
+    pts[1, 2] = 146.0
+    with pytest.raises(MotionLimitError, match=r"point 1 of 3: J3 = 146.0000 deg is outside "
+                                               r"its range"):
+        await client.move_path(pts, 10.0)
+    for bad, what in (((pts[[0, 2]], 110.0, 10.0), "speed 110.0 %"),
+                      ((pts[[0, 2]], 10.0, 150.0), "blend 150.0 mm"),
+                      ((np.repeat(pts[:1], 9, axis=0), 10.0, 10.0), "needs 1..8 points")):
+        with pytest.raises(MotionLimitError, match=what):
+            await client.move_path(*bad)
+    assert emu.moves == 0 and emu.path_id == 0
+    wire = [float(v) for q in pts for v in client.conv.to_controller(q)] + [0.0] * 30
+    reply = await client._request(MsgType.MOVE_PATH, (10.0, 10.0, 3, *wire), 2.0)
+    assert (reply.result, reply.fields[0]) == (Result.OUT_OF_LIMITS, 1)
+    assert emu.moves == 0 and np.array_equal(world.arm.encoders_deg, start)
+
+
+async def test_a_path_runs_blended_and_a_stop_ends_it(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """In real time: the path's progress counts up in the state stream and its reply
+    names the last point; a STOP mid-path ends it STOPPED, where the arm then stands."""
+    world, emu, client, _ = await make(robot, cell, time_scale=1.0)
+    try:
+        here = world.arm.encoders_deg.copy()
+        steps = np.array([[4.0, 0, 0, 0, 0, 0], [8.0, 2.0, 0, 0, 0, 0], [12.0, 2.0, 0, 0, 0, 2.0]])
+        done = await client.move_path(here + steps, 20.0)
+        assert done.reached == 2 and np.allclose(done.joints_deg, here + steps[-1], atol=1e-9)
+        first = client.path_progress
+        assert first[1] == 2 and emu.path_moves == 1
+        far = here + steps[-1] + np.array([[10.0, 0, 0, 0, 0, 0], [20.0, 0, 0, 0, 0, 0],
+                                            [30.0, 0, 0, 0, 0, 0]])
+        task = asyncio.ensure_future(client.move_path(far, 10.0))
+        await eventually(lambda: client.path_progress[0] not in (0, first[0])
+                         and client.path_progress[1] >= 0, "the second path past point 0")
+        await client.stop()
+        with pytest.raises(RobotRejectedError, match=r"STOPPED, last point reached [01]$"):
+            await task
+        assert not world.arm.moving and world.arm.encoders_deg[0] < far[-1][0]
+    finally:
+        await client.close()
+        await emu.close()
+
+
+async def test_a_path_is_refused_by_a_2_0_controller_before_sending(link, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from uscald.errors import RobotProtocolError
+
+    world, emu, client = link
+    client.protocol = (2, 0)  # as a 2.0 controller's VERSION says
+    monkeypatch.setattr(client, "_ensure", _connected)
+    with pytest.raises(RobotProtocolError, match=r"protocol 2.0: MOVE_PATH needs 2.1"):
+        await client.move_path(world.arm.encoders_deg[None, :] + 1.0, 10.0)
+    assert emu.moves == 0
+
+
+async def _connected() -> None:
+    return None
 
 
 async def test_emulator_enforces_limits_itself(link) -> None:  # type: ignore[no-untyped-def]

@@ -12,8 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import eventually
 
 from uscald.protocols.simple_message import (
+    PATH_MAX_POINTS,
     CommType,
     Frame,
     FrameDecoder,
@@ -140,8 +142,8 @@ async def _garbage(raw: Raw) -> None:
 # ------------------------------------------------------------- at once
 @row("VERSION", "-")
 async def _version(raw: Raw) -> None:
-    rep = await raw.ask(MsgType.VERSION, (2, 0))
-    assert (rep.result, rep.fields) == (Result.OK, (2, 0, 1, 6))
+    rep = await raw.ask(MsgType.VERSION, (2, 1))
+    assert (rep.result, rep.fields) == (Result.OK, (2, 1, 1, 6))
 
 
 @row("HEARTBEAT", "-")
@@ -302,6 +304,166 @@ async def _accepted(raw: Raw) -> None:
     assert np.allclose(raw.emu.encoder_reading_deg(), np.array(f[1:]) - raw.emu.correction)
     rep = await raw.ask(MsgType.ROTATE_TOOL, (20.0, 0.5, 0, 0))
     assert (rep.result, rep.fields) == (Result.OK, raw.reading()) and raw.emu.moves == 2
+
+
+# ------------------------------------------------------------- paths
+def path(raw: Raw, steps: list[tuple[float, ...]], speed: float = 20.0, blend: float = 10.0,
+         count: int | None = None) -> tuple[float | int, ...]:
+    """MOVE_PATH's fields: points at the reading plus each step (deg, joint by joint)."""
+    here = np.array(raw.reading())
+    pts = [tuple(float(v) for v in here + np.array(d + (0.0,) * (6 - len(d))))
+           for d in steps]
+    flat = [v for q in pts for v in q] + [0.0] * (6 * (PATH_MAX_POINTS - len(pts)))
+    return (speed, blend, len(pts) if count is None else count, *flat)
+
+
+def point(rep: Reply) -> int:
+    return int(rep.fields[0])
+
+
+async def fed_until(raw: Raw, cond: Callable[[], bool]) -> None:
+    """Wait for a state of the emulator, the watchdog fed meanwhile (a HEARTBEAT each
+    poll): a loaded machine is slower, never stopped by the watchdog. (The path's reply
+    comes only at its end, after the state waited for.)"""
+    while not cond():
+        raw.send(MsgType.HEARTBEAT)
+        assert (await raw.reply()).msg_type == MsgType.HEARTBEAT
+        await asyncio.sleep(0.005)
+
+
+@row("MOVE_PATH", "busy")
+async def _path_busy(raw: Raw) -> None:
+    raw.world.arm.moving = True
+    rep = await raw.ask(MsgType.MOVE_PATH, path(raw, [(1.0,)]))
+    assert (rep.result, rep.fields) == (Result.BUSY, (-1, *raw.reading()))
+    assert raw.emu.moves == 0
+
+
+@row("MOVE_PATH", "the motion task not running")
+async def _path_dead(raw: Raw) -> None:
+    raw.emu.kill_motion_task()
+    rep = await raw.ask(MsgType.MOVE_PATH, path(raw, [(1.0,)]))
+    assert (rep.result, rep.fields) == (Result.MOTION_FAILED, (-1, *raw.reading()))
+
+
+@row("MOVE_PATH", "speed not 0 < speed <= 50, count not 1..8, blend_mm not 0..100, or a "
+     "value of the first count points NaN or infinite")
+async def _path_bad(raw: Raw) -> None:
+    nan, inf = float("nan"), float("inf")
+    steps = [(1.0,), (2.0,), (3.0,)]
+    for f in (path(raw, steps, speed=0.0), path(raw, steps, speed=50.5),
+              path(raw, steps, speed=nan), path(raw, steps, blend=-1.0),
+              path(raw, steps, blend=100.5), path(raw, steps, blend=nan),
+              path(raw, steps, count=0), path(raw, steps, count=PATH_MAX_POINTS + 1)):
+        rep = await raw.ask(MsgType.MOVE_PATH, f)
+        assert (rep.result, rep.fields) == (Result.BAD_REQUEST, (-1, *raw.reading())), f[:3]
+    for bad_point, value in ((1, nan), (2, inf), (0, -inf)):
+        f = list(path(raw, steps))
+        f[3 + 6 * bad_point + 4] = value
+        rep = await raw.ask(MsgType.MOVE_PATH, tuple(f))
+        assert (rep.result, point(rep)) == (Result.BAD_REQUEST, bad_point), value
+    assert raw.emu.moves == 0
+    f = list(path(raw, steps))
+    f[3 + 6 * 5] = nan  # a slot beyond count: not a point, not looked at
+    assert (await raw.ask(MsgType.MOVE_PATH, tuple(f))).result == Result.OK
+
+
+@row("MOVE_PATH", "not ready")
+async def _path_not_ready(raw: Raw) -> None:
+    arm = raw.world.arm
+    for attr, value in (("drives_powered", False), ("e_stopped", True), ("mode_auto", False)):
+        setattr(arm, attr, value)
+        rep = await raw.ask(MsgType.MOVE_PATH, path(raw, [(1.0,), (2.0,)]))
+        assert (rep.result, rep.fields) == (Result.NOT_READY, (-1, *raw.reading())), attr
+        setattr(arm, attr, not value)
+    assert raw.emu.moves == 0
+
+
+@row("MOVE_PATH", "a point's encoder target (point - correction) outside a travel range")
+async def _path_out_of_limits(raw: Raw) -> None:
+    """One point out of range refuses the path whole: nothing moves, the first point
+    refused is named (its neighbours in range, the last too)."""
+    hi = raw.emu.joint_max_deg[4]
+    raw.emu.correction = np.array([0, 0, 0, 0, -1.0, 0])
+    start = raw.world.arm.encoders_deg.copy()
+    here = raw.reading()
+    steps = [(1.0,), (2.0, 0, 0, 0, hi - 0.5 - here[4]), (3.0,), (4.0, 0, 0, 0, 500.0)]
+    rep = await raw.ask(MsgType.MOVE_PATH, path(raw, steps))
+    # point 1: inside as commanded, outside once the correction is taken off
+    assert (rep.result, rep.fields) == (Result.OUT_OF_LIMITS, (1, *raw.reading()))
+    assert raw.emu.moves == 0 and np.array_equal(raw.world.arm.encoders_deg, start)
+    assert raw.emu.path_id == 0
+
+
+@row("MOVE_PATH", "accepted")
+async def _path_accepted(raw: Raw) -> None:
+    raw.emu.correction = np.array([0.25, 0, 0, 0, 0, 0])
+    f = path(raw, [(2.0,), (4.0, 1.0), (6.0, 1.0, -1.0)])
+    rid = raw.send(MsgType.MOVE_PATH, f)
+    rep = await raw.reply()
+    assert (rep.request_id, rep.result, point(rep)) == (rid, Result.OK, 2)
+    assert rep.fields[1:] == raw.reading() and rep.fields[1:] == f[3 + 12 : 3 + 18]
+    assert (raw.emu.path_id, raw.emu.path_reached, raw.emu.moves) == (rid, 2, 1)
+
+
+LONG_PATH = [(6.0,), (12.0,), (18.0,), (24.0,)]  # J1, collinear: 0.85 s at 10 %
+
+
+@row("(path in progress)", "STOP, motion client gone, or watchdog lapsed", 1.0)
+async def _path_stopped(raw: Raw) -> None:
+    """Stopped within one receiver cycle of the STOP (the cycle that reads it), of the
+    lapse of the watchdog (no frame for 0.5 s), of the link's loss: the reply names the
+    last point reached, and the arm stands where the trajectory was at that cycle."""
+    emu, arm = raw.emu, raw.world.arm
+    cycle = emu.stream.cycle_s
+    # STOP, once the path has passed its first point
+    rid = raw.send(MsgType.MOVE_PATH, path(raw, LONG_PATH, speed=10.0))
+    await fed_until(raw, lambda: emu.path_id == rid and emu.path_reached >= 0)
+    traj = emu.trajectory
+    sid = raw.send(MsgType.STOP)
+    rep = await raw.reply()
+    assert (rep.request_id, rep.result) == (rid, Result.STOPPED)
+    assert 0 <= point(rep) < len(LONG_PATH) - 1 and point(rep) == emu.path_reached
+    assert (await raw.reply()).request_id == sid
+    assert emu.last_stop is not None and traj is not None
+    received, frozen = emu.last_stop
+    assert 0 <= received - frozen < cycle
+    assert np.array_equal(arm.encoders_deg, traj.at(frozen)) and not arm.moving
+    assert rep.fields[1:] == raw.reading()
+    # the watchdog: nothing sent after the path
+    raw.send(MsgType.MOVE_PATH, path(raw, LONG_PATH, speed=10.0))
+    rep = await raw.reply()
+    assert rep.result == Result.STOPPED and emu.watchdog_stops == 1
+    assert emu.last_watchdog is not None
+    lapse, frozen = emu.last_watchdog
+    assert 0 <= frozen - lapse < cycle and point(rep) < len(LONG_PATH) - 1
+    # the client goes away mid-path
+    start = arm.encoders_deg.copy()
+    rid = raw.send(MsgType.MOVE_PATH, path(raw, [(-6.0,), (-12.0,), (-18.0,)], speed=10.0))
+    await fed_until(raw, lambda: emu.path_id == rid and emu.path_reached >= 0)
+    stops = emu.last_stop
+    raw.close()
+    await eventually(lambda: emu.last_stop != stops and not arm.moving, "the path stopped")
+    received, frozen = emu.last_stop
+    assert 0 <= received - frozen < cycle and -18.0 < arm.encoders_deg[0] - start[0] < 0
+
+
+@row("(path in progress)", "held: drives off, e-stop or a mode change, while moving or "
+     "settling", 1.0)
+async def _path_held(raw: Raw) -> None:
+    emu, arm = raw.emu, raw.world.arm
+    for owner, attr, value in HOLDS:
+        obj = arm if owner == "world" else emu
+        rid = raw.send(MsgType.MOVE_PATH, path(raw, [(5.0,), (10.0,), (15.0,)], speed=10.0))
+        await fed_until(raw, lambda r=rid: emu.path_id == r and emu.path_reached >= 0)
+        setattr(obj, attr, value)
+        rep = await raw.reply()
+        assert (rep.request_id, rep.result) == (rid, Result.MOTION_FAILED), attr
+        assert 0 <= point(rep) < 2 and rep.fields[1:] == raw.reading(), attr
+        stopped_at = arm.encoders_deg.copy()
+        setattr(obj, attr, not value)  # the drives come back: nothing moves
+        assert (await raw.ask(MsgType.HEARTBEAT)).result == Result.OK
+        assert np.array_equal(arm.encoders_deg, stopped_at) and not arm.moving, attr
 
 
 @row("(motion in progress)", "STOP, motion client gone, or watchdog lapsed", 1.0)

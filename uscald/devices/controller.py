@@ -12,7 +12,13 @@ both links up: a lost link (motion or state) fails whatever is pending with
 RobotConnectionError and the next call reconnects both with capped back-off. A
 correction request whose link fails is decided by reconnecting and reading back.
 Every motion is checked here against the joint ranges and the speed cap before
-anything is sent, and every correction against the controller's limit.
+anything is sent, and every correction against the controller's limit; a path
+(`move_path`, protocol 2.1) point by point, refused whole naming the point.
+
+Protocol 2.1's USCALD_SAMPLES fills `samples` (uscald.timebase.JointSamples: the
+setpoint of every receiver cycle on the controller's clock, model angles, emptied on
+every new link), feeds the sync edges to `sync_listener` (uscald.timebase.ClockSync)
+and says a path's progress (`path_progress`).
 
 The wire carries the controller's angles (its own zero and direction of turn, what
 `herej()` and the pendant read); this client converts at its boundary with the robot
@@ -29,6 +35,7 @@ import itertools
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +55,7 @@ from uscald.errors import (
 from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, RobotModel
 from uscald.motion_time import SETTLE_S, move_duration_s
 from uscald.protocols.simple_message import (
+    PATH_MAX_POINTS,
     PROTOCOL_VERSION,
     CommType,
     CrcError,
@@ -61,14 +69,27 @@ from uscald.protocols.simple_message import (
     Request,
     Result,
     RobotStatus,
+    UscaldSamples,
     UscaldState,
     checksum,
 )
+from uscald.timebase import JointSamples
 from uscald.transport.tcp import Backoff, open_stream
 
 log = logging.getLogger("uscald.devices.controller")
 
 CLIENT_PROTOCOL = PROTOCOL_VERSION
+PATH_MINOR = 1  # MOVE_PATH and USCALD_SAMPLES: protocol 2.1
+MAX_BLEND_MM = 100.0  # the controller's bound of MOVE_PATH's blend (PROTOCOL.md)
+
+
+@dataclass(frozen=True)
+class PathResult:
+    """A path's end: `reached` the index of the last point reached, `joints_deg` the
+    settled reading (model angles)."""
+
+    reached: int
+    joints_deg: Array
 
 
 @dataclass(frozen=True)
@@ -158,6 +179,14 @@ class StaubliController:
         self._known: dict[int, tuple[float, ...]] = {0: (0.0,) * 6}
         self.latency = LinkLatency()
         self.retries = RetryCounters()
+        self.protocol: tuple[int, int] = (0, 0)  # the controller's, from VERSION
+        self.samples = JointSamples()
+        # (request id of the last path accepted, index of the last point it reached)
+        self.path_progress: tuple[int, int] = (0, -1)
+        # (edges raised, the controller time of the last one in s, arrival on
+        # time.monotonic): called on every new edge (uscald.timebase.ClockSync)
+        self.sync_listener: Callable[[int, float, float], None] | None = None
+        self._sync_count: int | None = None
 
     @property
     def where(self) -> str:
@@ -206,6 +235,9 @@ class StaubliController:
                 f"controller {s.host}:{s.state_port} (state port): cannot connect: {exc}"
             ) from None
         self._writer, self._state_writer = w, sw
+        # a controller restarted starts its clock at 0: no sample of the link before
+        self.samples.reset()
+        self._sync_count = None
         first_state = self._first_state = asyncio.get_running_loop().create_future()
         self._tasks = [asyncio.create_task(self._read_motion(r, w)),
                        asyncio.create_task(self._read_state(sr, sw))]
@@ -215,6 +247,7 @@ class StaubliController:
             raise RobotProtocolError(
                 f"{self.where}: VERSION reply: protocol {major}.{minor} with {n} joints; "
                 f"this daemon speaks {CLIENT_PROTOCOL[0]}.x with 6")
+        self.protocol = (int(major), int(minor))
         # Connected once the state link has proved accepted too, by its first message: a
         # controller still serving the previous state client closes the new one at once
         # (one client per port), after the VERSION's reply may have come; taken for
@@ -338,10 +371,12 @@ class StaubliController:
                     self._state_lost(writer, "closed by the controller")
                     return
                 for frame in decoder.feed(data):
-                    if frame.msg_type != MsgType.USCALD_STATE:
-                        continue  # the standard topics carry no CRC: not used here
                     try:
-                        self._accept_state(UscaldState.parse(frame))
+                        if frame.msg_type == MsgType.USCALD_STATE:
+                            self._accept_state(UscaldState.parse(frame))
+                        elif frame.msg_type == MsgType.USCALD_SAMPLES:
+                            self._accept_samples(UscaldSamples.parse(frame))
+                        # (the standard topics carry no CRC: not used here)
                     except DecodeError as exc:
                         self.counters.garbage += 1
                         log.warning("%s: bad state message ignored: %s", self.where, exc)
@@ -358,6 +393,19 @@ class StaubliController:
         f = self._first_state
         if f is not None and not f.done():
             f.set_result(None)
+
+    def _accept_samples(self, m: UscaldSamples) -> None:
+        for tick, q in m.samples:
+            self.samples.add(tick, self.conv.to_model(np.array(q, dtype=float)), m.cycle_us)
+        self.path_progress = (m.path_id, m.path_reached)
+        if m.sync_count != self._sync_count:
+            first = self._sync_count is None
+            self._sync_count = m.sync_count
+            # not the edge a new link finds raised: it may be a period old, and the
+            # first pairing goes by arrival (uscald.timebase.ClockSync)
+            if self.sync_listener is not None and self.samples.cycle_s > 0 and not first:
+                t = self.samples.unwrap(m.sync_tick) * self.samples.cycle_s
+                self.sync_listener(m.sync_count, t, time.monotonic())
 
     @property
     def state_age_s(self) -> float:
@@ -433,6 +481,55 @@ class StaubliController:
                                    f"(as the controller reads it: [{ctl}] deg)")
         self._check_speed(speed_pct)
 
+    def check_path(self, points_deg: Array, speed_pct: float, blend_mm: float) -> Array:
+        """The whole path checked before anything is sent: 1..8 points of six finite
+        values (model angles), each within the travel ranges, the speed within the cap,
+        the blend within the controller's bound. Refused whole (MotionLimitError),
+        naming the first point refused, its joint and the range."""
+        q = np.asarray(points_deg, dtype=float)
+        if q.ndim != 2 or q.shape[1] != 6 or not 1 <= len(q) <= PATH_MAX_POINTS:
+            raise MotionLimitError(f"path of shape {list(q.shape)}: needs 1..{PATH_MAX_POINTS} "
+                                   "points of six joints (deg)")
+        self._check_speed(speed_pct)
+        if not (0.0 <= blend_mm <= MAX_BLEND_MM):  # NaN fails too
+            raise MotionLimitError(f"path blend {blend_mm} mm refused: allowed 0 <= blend "
+                                   f"<= {MAX_BLEND_MM:g} mm")
+        for i, row in enumerate(q):
+            bad = self.robot.limit_violations(row)
+            if bad:
+                ctl = ", ".join(f"{v:.4f}" for v in self.conv.to_controller(row))
+                raise MotionLimitError(
+                    f"path refused whole, nothing moved: point {i} of {len(q)}: "
+                    f"{'; '.join(bad)} (model angles; as the controller reads it: [{ctl}] deg)")
+        return q
+
+    async def move_path(self, points_deg: Array, speed_pct: float,
+                        blend_mm: float = 10.0) -> PathResult:
+        """A blended joint path through `points_deg` (model angles, 1..8 points), one
+        speed, the controller not stopping at the points but the last (MOVE_PATH,
+        protocol 2.1). Every point is checked first (`check_path`); the controller
+        checks them all again before the first moves. Its progress is `path_progress`;
+        a STOP, a stale state stream, a silent link or a cancelled call stop it, as for
+        a move. Returns the last point reached and the settled reading."""
+        q = self.check_path(points_deg, speed_pct, blend_mm)
+        await self._ensure()
+        if self.protocol < (CLIENT_PROTOCOL[0], PATH_MINOR):
+            raise RobotProtocolError(
+                f"{self.where}: the controller speaks protocol {self.protocol[0]}."
+                f"{self.protocol[1]}: MOVE_PATH needs {CLIENT_PROTOCOL[0]}.{PATH_MINOR} "
+                "(install the VAL3 application of this release)")
+        wire = [float(v) for row in q for v in self.conv.to_controller(row)]
+        wire += [0.0] * (6 * PATH_MAX_POINTS - len(wire))
+        here = self.joints_deg if self.joints_deg is not None else q[0]
+        vmax = np.array(self.robot.speed_max_deg_s)
+        timeout = sum(move_duration_s(b - a, vmax, speed_pct)
+                      for a, b in zip([here, *q[:-1]], q, strict=True))
+        reply = await self._motion(MsgType.MOVE_PATH,
+                                   (float(speed_pct), float(blend_mm), len(q), *wire),
+                                   timeout + SETTLE_S + self.settings.move_margin_s)
+        return PathResult(int(reply.fields[0]),
+                          self.conv.to_model(np.array(reply.fields[1:7], dtype=float)))
+
     async def version(self) -> tuple[int, int, int, int]:
         f = (await self._call(MsgType.VERSION, CLIENT_PROTOCOL)).fields
         return int(f[0]), int(f[1]), int(f[2]), int(f[3])
@@ -449,8 +546,9 @@ class StaubliController:
         self.check_motion(target_deg, speed_pct)
         q = np.array(target_deg, dtype=float)
         wire = tuple(float(v) for v in self.conv.to_controller(q))
-        return await self._motion(MsgType.MOVE_JOINTS, (float(speed_pct), *wire),
-                                  self._timeout_for(q, speed_pct))
+        reply = await self._motion(MsgType.MOVE_JOINTS, (float(speed_pct), *wire),
+                                   self._timeout_for(q, speed_pct))
+        return self.conv.to_model(np.array(reply.fields, dtype=float))
 
     async def rotate_tool(self, rx_deg: float, ry_deg: float, rz_deg: float,
                           speed_pct: float) -> Array:
@@ -463,10 +561,11 @@ class StaubliController:
             raise MotionLimitError(f"tool rotation {list(r)} deg refused: more than 10 deg "
                                    "per step")
         timeout = self.settings.move_margin_s + 2.0
-        return await self._motion(MsgType.ROTATE_TOOL, (float(speed_pct), *r), timeout)
+        reply = await self._motion(MsgType.ROTATE_TOOL, (float(speed_pct), *r), timeout)
+        return self.conv.to_model(np.array(reply.fields, dtype=float))
 
     async def _motion(self, mt: MsgType, fields: tuple[float | int, ...],
-                      timeout_s: float) -> Array:
+                      timeout_s: float) -> Reply:
         s = self.settings
         await self._ensure()
         started = time.monotonic()
@@ -501,9 +600,15 @@ class StaubliController:
             await self._stop_quietly()
             raise
         if reply.result != Result.OK:
-            raise RobotRejectedError(f"{self.where}: {mt.name} ended: {reply.result.name}",
-                                     int(reply.result))
-        return self.conv.to_model(np.array(reply.fields, dtype=float))
+            more = ""
+            if mt == MsgType.MOVE_PATH:
+                point = int(reply.fields[0])
+                more = (f" at point {point}" if reply.result in (Result.OUT_OF_LIMITS,
+                                                                  Result.BAD_REQUEST)
+                        else f", last point reached {point}")
+            raise RobotRejectedError(
+                f"{self.where}: {mt.name} ended: {reply.result.name}{more}", int(reply.result))
+        return reply
 
     async def _stop_quietly(self) -> None:
         with contextlib.suppress(RobotError):

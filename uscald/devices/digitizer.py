@@ -12,7 +12,10 @@ full transmit queue never blocks the loop. A-scans come over ISO-TP on can-isotp
 NotifierBasedCanStack, the stack that shares the Notifier. Every frame is checked for
 its node (its id) and its session (drawn when the client starts, sent in every request
 and echoed by the device): another node's or another session's frames are counted and
-dropped, never used (DIGITIZER.md, Node and session).
+dropped, never used (DIGITIZER.md, Node and session). A stamped burst
+(`acquire(count, stamped=True)`, DBC 1.2) also takes each pulse's firing time on the
+digitizer's clock (GateStamp); every sync edge the digitizer latched (SyncStamp) goes to
+`sync_listener` (uscald.timebase.ClockSync), whatever its session (DIGITIZER.md, Time).
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ from uscald.protocols.digitizer_can import (
     GateConfig,
     GateConfigAck,
     GateResult,
+    GateStamp,
+    SyncStamp,
     frame_id,
     isotp_ids,
     protocol_ids,
@@ -97,6 +102,9 @@ class Burst:
     missing: int  # pulses fired whose GateResult never arrived
     repeated: int  # counters seen again, out of the burst's window, or of the burst before
     quiet_tail: bool = False  # the burst ended in silence: its last frames were lost
+    # stamped bursts: each result's firing time on the digitizer's clock (raw 32-bit us;
+    # None where its GateStamp was lost), aligned with `results`; empty when not stamped
+    fire_us: list[int | None] = field(default_factory=list)
 
 
 @dataclass
@@ -111,6 +119,8 @@ class BusCounters:
     stale_acks: int = 0  # a GateConfigAck of another configuration than the one awaited
     other_node: int = 0  # frames with another digitizer node's ids: dropped
     other_session: int = 0  # frames of this node in another session (another host): dropped
+    gate_stamps: int = 0
+    sync_stamps: int = 0
     last_frame_at: float = 0.0
     bus_errors: deque[str] = field(default_factory=lambda: deque(maxlen=16))
 
@@ -152,6 +162,13 @@ class _Window:
     results: list[GateResult] = field(default_factory=list)
     repeated: int = 0
     last_at: float = 0.0
+    stamped: bool = False
+    stamps: dict[int, int] = field(default_factory=dict)  # offset -> fire time (raw us)
+
+    def complete(self) -> bool:
+        """The last pulse's frames are in: its GateResult, and its GateStamp if stamped."""
+        last = self.count - 1
+        return last in self.seen and (not self.stamped or last in self.stamps)
 
 
 class Digitizer:
@@ -198,7 +215,11 @@ class Digitizer:
         self._gate_taken: int | None = None
         self._gate_id = frame_id("GateResult", s.node)
         self._ack_id = frame_id("GateConfigAck", s.node)
+        self._stamp_id = frame_id("GateStamp", s.node)
+        self._sync_id = frame_id("SyncStamp", s.node)
         self._ids = protocol_ids()
+        # (edge counter, the digitizer's raw us at the edge, arrival on time.monotonic)
+        self.sync_listener: Callable[[int, int, float], None] | None = None
 
     @property
     def where(self) -> str:
@@ -295,6 +316,18 @@ class Digitizer:
                     c.other_session += 1  # another host's burst, or a client's before
                     return
                 self._gate_result(r)
+            elif aid == self._stamp_id:
+                st = GateStamp.decode(bytes(msg.data))
+                if st.session != self.session:
+                    c.other_session += 1
+                    return
+                self._gate_stamp(st)
+            elif aid == self._sync_id:
+                # an edge is an edge: taken whatever the session in force
+                sy = SyncStamp.decode(bytes(msg.data))
+                c.sync_stamps += 1
+                if self.sync_listener is not None:
+                    self.sync_listener(sy.edge_counter, sy.edge_us, time.monotonic())
             elif aid == self._ack_id:
                 ack = GateConfigAck.decode(bytes(msg.data))
                 if ack.session != self.session:
@@ -357,7 +390,22 @@ class Digitizer:
         w.seen.add(off)
         w.results.append(r)
         w.high = max(w.high, off)
-        if off == w.count - 1 and not w.done.done():
+        if w.complete() and not w.done.done():
+            w.done.set_result(None)
+
+    def _gate_stamp(self, st: GateStamp) -> None:
+        """A pulse's firing time: kept for its GateResult (which comes first: its id wins
+        the bus and the device sends it first) in a stamped burst's window."""
+        self.counters.gate_stamps += 1
+        w = self._window
+        if w is None or not w.stamped or w.anchor is None:
+            return
+        off = (st.pulse_counter - w.anchor) & 0xFFFF
+        if off not in w.seen or off in w.stamps:
+            return
+        w.stamps[off] = st.fire_us
+        w.last_at = self._clock()
+        if w.complete() and not w.done.done():
             w.done.set_result(None)
 
     def _bus_error(self) -> DigitizerBusError:
@@ -424,22 +472,23 @@ class Digitizer:
             self._ack = None
             self._want = None
 
-    async def acquire(self, count: int) -> Burst:
+    async def acquire(self, count: int, stamped: bool = False) -> Burst:
         """Fire `count` pulses and collect their gate results (`_burst`). A burst from
         which no frame at all came (DigitizerQuietError: its ACQUIRE lost on the way, or
         the device not firing) is fired again by the retry policy (uscald.devices.retry,
         counted as "burst"): nothing of it was taken and the arm holds still while it
         fires, so a second one measures the same; at 1 % of the frames lost, one burst
-        in a hundred (issue 20's soak)."""
+        in a hundred (issue 20's soak). `stamped`: ACQUIRE_STAMPED (DBC 1.2), each
+        result with its firing time on the digitizer's clock (`Burst.fire_us`)."""
         if not 0 < count <= 65535:
             raise DigitizerError(f"{self.where}: pulse count {count}: must be 1..65535")
         return await retried(
-            "burst", lambda _t: self._burst(count), where=self.where,
+            "burst", lambda _t: self._burst(count, stamped), where=self.where,
             floor_s=self.settings.watchdog_s, policy=self.settings.retry,
             latency=self._burst_latency, counters=self.retries,
             transient=(DigitizerQuietError,))
 
-    async def _burst(self, count: int) -> Burst:
+    async def _burst(self, count: int, stamped: bool = False) -> Burst:
         """Fire `count` pulses and collect their gate results.
 
         The burst's pulses carry `count` consecutive counters from where the device's
@@ -472,14 +521,15 @@ class Digitizer:
                                      f"before is not known to be over ({exc}); configuring "
                                      f"the gate ends it") from None
         loop = asyncio.get_running_loop()
-        w = _Window(count, loop.create_future(), last_at=self._clock())
+        w = _Window(count, loop.create_future(), last_at=self._clock(), stamped=stamped)
         self._window = w
         # or "complete" (the last pulse's frame arrived), "quiet", or "stopped" (failed
         # midway, then closed by the device's answer: _next is set by that)
         ended = "failed"
         try:
-            await self._send("Control", self._control(Command.ACQUIRE, count),
-                             f"ACQUIRE {count}")
+            command = Command.ACQUIRE_STAMPED if stamped else Command.ACQUIRE
+            await self._send("Control", self._control(command, count),
+                             f"{command.name} {count}")
             w.last_at = self._clock()
             wait = self.settings.watchdog_s
             # Only the watchdog's end wakes this loop, never a frame: it sleeps again for
@@ -514,8 +564,10 @@ class Digitizer:
                               else None)
         missing = count - len(w.results)
         self.counters.missing += missing
+        fire = ([w.stamps.get((r.pulse_counter - w.anchor) & 0xFFFF) for r in w.results]
+                if stamped and w.anchor is not None else [])
         if ended == "complete":
-            return Burst(w.results, missing, w.repeated)
+            return Burst(w.results, missing, w.repeated, fire_us=fire)
         await self._stop_burst()
         if not w.results:
             raise DigitizerQuietError(
@@ -523,7 +575,7 @@ class Digitizer:
                 f"0 of {count} gate results")
         log.warning("%s: burst ended quiet, %d of %d gate results lost", self.where, missing,
                     count)
-        return Burst(w.results, missing, w.repeated, True)
+        return Burst(w.results, missing, w.repeated, True, fire_us=fire)
 
     async def _after_failure(self) -> bool:
         """A burst failed midway (its window still open, so that the frames still on

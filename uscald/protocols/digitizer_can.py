@@ -38,6 +38,7 @@ class Command(IntEnum):
     STOP = 0
     ACQUIRE = 1
     SEND_ASCAN = 2
+    ACQUIRE_STAMPED = 3  # DBC 1.2: ACQUIRE, each GateResult followed by its GateStamp
 
 
 class AckStatus(IntEnum):
@@ -95,7 +96,8 @@ def protocol_ids() -> dict[int, tuple[str, int]]:
     """Every id the protocol uses, at every node: id -> (frame name, node)."""
     out: dict[int, tuple[str, int]] = {}
     for n in NODES:
-        for name in ("GateResult", "GateConfig", "GateConfigAck", "Control"):
+        for name in ("GateResult", "GateStamp", "SyncStamp", "GateConfig", "GateConfigAck",
+                     "Control"):
             out[frame_id(name, n)] = (name, n)
         tx, rx = isotp_ids(n)
         out[tx], out[rx] = ("IsoTpFlowControl", n), ("IsoTpAscan", n)
@@ -122,6 +124,45 @@ class GateResult:
         d = _decode("GateResult", data)
         return cls(int(d["PulseCounter"]), float(d["Amplitude"]), float(d["TimeOfFlight"]),
                    GateStatus(int(d["GateStatus"])), int(d["Session"]))
+
+
+@dataclass(frozen=True)
+class GateStamp:
+    """A pulse's firing time on the digitizer's clock (ACQUIRE_STAMPED; DIGITIZER.md,
+    Time): 32-bit microseconds."""
+
+    pulse_counter: int
+    fire_us: int
+    session: int = 0
+
+    def encode(self) -> bytes:
+        return bytes(message("GateStamp").encode({"PulseCounter": self.pulse_counter,
+                                                  "FireTime": self.fire_us,
+                                                  "Session": self.session}))
+
+    @classmethod
+    def decode(cls, data: bytes) -> GateStamp:
+        d = _decode("GateStamp", data)
+        return cls(int(d["PulseCounter"]), int(d["FireTime"]), int(d["Session"]))
+
+
+@dataclass(frozen=True)
+class SyncStamp:
+    """A rising edge of the SYNC input, on the digitizer's clock (DIGITIZER.md, Time)."""
+
+    edge_counter: int
+    edge_us: int
+    session: int = 0  # the session in force (0: none)
+
+    def encode(self) -> bytes:
+        return bytes(message("SyncStamp").encode({"EdgeCounter": self.edge_counter,
+                                                  "EdgeTime": self.edge_us,
+                                                  "Session": self.session}))
+
+    @classmethod
+    def decode(cls, data: bytes) -> SyncStamp:
+        d = _decode("SyncStamp", data)
+        return cls(int(d["EdgeCounter"]), int(d["EdgeTime"]), int(d["Session"]))
 
 
 @dataclass(frozen=True)

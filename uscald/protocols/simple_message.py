@@ -17,7 +17,13 @@ requests and replies, in the freely assignable range 65100-65119, carry a reques
 first and reals as float64 degrees (float32 resolves only 1.4e-5 deg near 180 deg,
 coarser than the arm's encoders), and end with a CRC-32 of the header and the body
 (simple_message has no checksum of its own; a corrupted reading must fail, never
-pass). uscald's own state topic (USCALD_STATE) carries the same CRC.
+pass). uscald's own state topics (USCALD_STATE, USCALD_SAMPLES) carry the same CRC.
+
+Protocol 2.1 adds, without changing any 2.0 message: the USCALD_SAMPLES topic (the
+joint setpoints of every receiver cycle, each with its cycle's tick on the controller's
+clock, the sync pulse's last edge and a path's progress) and MOVE_PATH (a blended joint
+path). A 2.0 client ignores the topic; a 2.1 client sends MOVE_PATH only to a 2.1
+controller.
 """
 
 from __future__ import annotations
@@ -29,7 +35,11 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 MAX_FRAME = 512  # bytes after the prefix; anything longer is garbage, not a message
-PROTOCOL_VERSION = (2, 0)  # 2.0: CRC on uscald bodies, HEARTBEAT, USCALD_STATE, history
+# 2.0: CRC on uscald bodies, HEARTBEAT, USCALD_STATE, history; 2.1: USCALD_SAMPLES, MOVE_PATH
+PROTOCOL_VERSION = (2, 1)
+PATH_MAX_POINTS = 8  # MOVE_PATH's points (its body's fixed size: 412 bytes)
+SAMPLES_PER_MESSAGE = 8  # USCALD_SAMPLES' sample slots
+TICK_WRAP = 2**31  # USCALD_SAMPLES' ticks count 0 .. 2**31 - 1, then 0 again
 CRC = struct.Struct("<i")
 
 
@@ -63,6 +73,8 @@ class MsgType(IntEnum):
     SET_TOOL = 65110
     HEARTBEAT = 65111
     USCALD_STATE = 65112
+    MOVE_PATH = 65113
+    USCALD_SAMPLES = 65114
 
 
 class Result(IntEnum):
@@ -234,6 +246,54 @@ class UscaldState:
                    RobotStatus(*(int(x) for x in v[7:14])))
 
 
+@dataclass(frozen=True)
+class UscaldSamples:
+    """uscald's sample topic (USCALD_SAMPLES, protocol 2.1; PROTOCOL.md, Time): the
+    corrected joint setpoints (float64 deg) of up to 8 receiver cycles, each with its
+    `tick` (the cycle's index on the controller's clock, in units of `cycle_us`); the
+    last sync edge (`sync_count` edges raised, modulo 65536, the last one in cycle
+    `sync_tick`); the
+    request id of the last MOVE_PATH accepted (0: none) and the index of the last of its
+    points reached (-1: none yet). Sealed with the CRC."""
+
+    sequence: int
+    cycle_us: int
+    path_id: int
+    path_reached: int
+    sync_count: int
+    sync_tick: int
+    samples: tuple[tuple[int, tuple[float, ...]], ...]  # (tick, joints_deg[6]), oldest first
+    HEAD = struct.Struct("<7i")
+    SAMPLE = struct.Struct("<i6d")
+    SIZE = HEAD.size + SAMPLES_PER_MESSAGE * SAMPLE.size
+
+    def frame(self) -> Frame:
+        if len(self.samples) > SAMPLES_PER_MESSAGE:
+            raise ValueError(f"USCALD_SAMPLES: {len(self.samples)} samples, at most "
+                             f"{SAMPLES_PER_MESSAGE}")
+        body = self.HEAD.pack(self.sequence, self.cycle_us, self.path_id, self.path_reached,
+                              self.sync_count, self.sync_tick, len(self.samples))
+        body += b"".join(self.SAMPLE.pack(t, *q) for t, q in self.samples)
+        body += bytes(self.SAMPLE.size * (SAMPLES_PER_MESSAGE - len(self.samples)))
+        return sealed(MsgType.USCALD_SAMPLES, CommType.TOPIC, ReplyCode.INVALID, body)
+
+    @classmethod
+    def parse(cls, frame: Frame) -> UscaldSamples:
+        if len(frame.body) != cls.SIZE + CRC.size:
+            raise DecodeError(f"USCALD_SAMPLES: body of {len(frame.body)} bytes, expected "
+                              f"{cls.SIZE + CRC.size}")
+        body = unseal(frame, "USCALD_SAMPLES")
+        seq, cyc, pid, reached, n_sync, sync_tick, n = cls.HEAD.unpack_from(body)
+        if not 0 <= n <= SAMPLES_PER_MESSAGE or cyc <= 0:
+            raise DecodeError(f"USCALD_SAMPLES: {n} samples, cycle {cyc} us")
+        out = []
+        for i in range(n):
+            v = cls.SAMPLE.unpack_from(body, cls.HEAD.size + i * cls.SAMPLE.size)
+            out.append((int(v[0]), tuple(float(x) for x in v[1:])))
+        return cls(int(seq), int(cyc), int(pid), int(reached), int(n_sync), int(sync_tick),
+                   tuple(out))
+
+
 # Request and reply bodies of uscald's own messages: (request struct, reply struct),
 # both without the CRC that ends every body on the wire (4 bytes more each).
 # Every body starts with the int32 request id; every reply then has the int32 Result.
@@ -250,6 +310,10 @@ LAYOUTS: dict[MsgType, tuple[struct.Struct, struct.Struct]] = {
     MsgType.PERSIST_CORRECTION: (struct.Struct("<ii"), struct.Struct("<iiiii6d")),
     MsgType.SET_TOOL: (struct.Struct("<i6d"), struct.Struct("<ii")),
     MsgType.HEARTBEAT: (struct.Struct("<i"), struct.Struct("<ii")),
+    # speed_pct, blend_mm, count, then PATH_MAX_POINTS x 6 joints (unused slots 0);
+    # reply: the point (the last reached, or the first refused; -1 none), the reading
+    MsgType.MOVE_PATH: (struct.Struct(f"<iddi{6 * PATH_MAX_POINTS}d"),
+                        struct.Struct("<iii6d")),
 }
 
 

@@ -14,6 +14,17 @@ first), as the application's corrSave; garbage answered by dropping the connecti
 Nagle off on both ports, as the application sets it (asyncio's TCP transports set
 TCP_NODELAY themselves; tests/test_controller_emulator.py holds it).
 
+Time (PROTOCOL.md, Time): the receiver's cycles are emulated on the world's clock
+(`_receiver_cycles`, `StreamTiming`): in each, in order, the watchdog, the setpoint
+sampled with its tick on the controller's clock (the trajectory is a function of the
+world's time, so a sample is exact whenever the emulator gets to it), the sync pulse
+(an edge every sync period on the world's `SyncWire`, with the output's delay and
+jitter). USCALD_SAMPLES goes out behind USCALD_STATE with every sample taken since the
+last one (a loaded host sends late, never fewer), after a random send delay. A STOP, a
+lost client, the watchdog or a hold freeze the trajectory at a receiver cycle: the arm
+stops within one cycle. MOVE_PATH runs a blended joint path through its points without
+stopping at them (the emulated blend passes them exactly, within any blend_mm).
+
 What a VAL3 controller does and a Python process cannot (a synchronous task overrunning
 its period, the motion task dying of a runtime error, the pendant's mode selector in
 local automatic) are fault knobs: `rx_overruns`, `state_overruns`, `kill_motion_task`,
@@ -31,11 +42,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import logging
+import math
 import os
 import struct
 import time
+from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +59,10 @@ from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG, Array, xyz_rotati
 from uscald.motion_time import profile_fraction
 from uscald.protocols.simple_message import (
     LAYOUTS,
+    PATH_MAX_POINTS,
     PROTOCOL_VERSION,
+    SAMPLES_PER_MESSAGE,
+    TICK_WRAP,
     CommType,
     DecodeError,
     Frame,
@@ -57,6 +75,7 @@ from uscald.protocols.simple_message import (
     Request,
     Result,
     RobotStatus,
+    UscaldSamples,
     UscaldState,
     checksum,
 )
@@ -83,7 +102,85 @@ STATE_PERIOD_S = 0.02
 Fields = tuple[float | int, ...]
 Outcome = tuple[Result, Fields]
 MOTION_STEP_S = 0.01
-MOTIONS = (MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL)
+MOTIONS = (MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL, MsgType.MOVE_PATH)
+MAX_BLEND_MM = 100.0  # MOVE_PATH: 0 <= blend_mm <= this (mdesc leave / reach)
+SAMPLE_BACKLOG = 256  # receiver cycles the emulator keeps for the state port (1 s)
+
+
+@dataclass(frozen=True)
+class StreamTiming:
+    """The emulated controller's clock and link (PROTOCOL.md, Time). `cycle_s`: the
+    receiver task's period (one sample each); `clock_offset_s`: the controller's clock()
+    when the world's clock starts; `sync_period_s`: an edge of the sync output every
+    this long; `sync_delay_s` +- `sync_jitter_s` (uniform): from the receiver's cycle to
+    the edge at the digitizer; `send_jitter_s`: a state message leaves 0..this late."""
+
+    cycle_s: float = 0.004
+    clock_offset_s: float = 1000.0
+    sync_period_s: float = 1.0
+    sync_delay_s: float = 0.0005
+    sync_jitter_s: float = 0.0001
+    send_jitter_s: float = 0.002
+
+
+class _Trajectory:
+    """Commanded encoders (model angles) against the world's time, from `t0_s`: the
+    polyline start -> points, the path coordinate s (cruise seconds, `knots`) on a
+    trapezoid (speed 1, full speed after `ramp_s`), or for a single move the former
+    profile (`profile_fraction` over `total_s`). `stop_at` freezes it."""
+
+    def __init__(self, start: Array, points: list[Array], knots: Array, t0_s: float,
+                 total_s: float, ramp_s: float, single: bool) -> None:
+        self.nodes = np.vstack([start, *points])
+        self.knots = knots  # cumulative, knots[0] = 0
+        self.t0_s = t0_s
+        self.total_s = total_s
+        self.ramp_s = ramp_s
+        self.single = single
+        self.stopped_at: float | None = None
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + self.total_s
+
+    def _s(self, t: float) -> float:
+        if self.stopped_at is not None:
+            t = min(t, self.stopped_at)
+        u, c = t - self.t0_s, float(self.knots[-1])
+        if u <= 0 or c <= 0:
+            return 0.0
+        if u >= self.total_s:
+            return c
+        if self.single:
+            return c * profile_fraction(u, self.total_s)
+        ta = min(self.ramp_s, 0.5 * self.total_s)  # accelerating for ta, as long braking
+        a = 1.0 / self.ramp_s
+        v = a * ta
+        if u < ta:
+            return 0.5 * a * u * u
+        if u > self.total_s - ta:
+            w = self.total_s - u
+            return c - 0.5 * a * w * w
+        return 0.5 * a * ta * ta + v * (u - ta)
+
+    def at(self, t: float) -> Array:
+        s = self._s(t)
+        i = int(np.searchsorted(self.knots, s, side="right")) - 1
+        if i >= len(self.knots) - 1:
+            out: Array = self.nodes[-1].copy()
+            return out
+        span = float(self.knots[i + 1] - self.knots[i])
+        f = (s - float(self.knots[i])) / span if span > 0 else 1.0
+        res: Array = self.nodes[i] + f * (self.nodes[i + 1] - self.nodes[i])
+        return res
+
+    def reached(self, t: float) -> int:
+        """The index of the last point passed (-1: none yet)."""
+        return int(np.searchsorted(self.knots[1:], self._s(t) + 1e-12, side="right")) - 1
+
+    def stop_at(self, t: float) -> None:
+        if self.stopped_at is None:
+            self.stopped_at = t
 
 
 class ControllerEmulator:
@@ -94,8 +191,9 @@ class ControllerEmulator:
     restarted)."""
 
     def __init__(self, world: CellWorld, host: str = "127.0.0.1",
-                 data_file: Path | None = None) -> None:
+                 data_file: Path | None = None, stream: StreamTiming | None = None) -> None:
         self.world = world
+        self.stream = stream or StreamTiming()
         self.host = host
         self.data_file = data_file
         self.conv = world.robot.convention
@@ -129,6 +227,23 @@ class ControllerEmulator:
         self._state_writer: asyncio.StreamWriter | None = None
         self._handlers: set[asyncio.Task[object]] = set()
         self._seq = 0
+        # the receiver's cycles (PROTOCOL.md, Time): the last one emulated, the samples
+        # not yet sent (raw tick, corrected joints), the sync output, the path's progress
+        self._tick_done: int | None = None
+        self._pending: deque[tuple[int, tuple[float, ...]]] = deque(maxlen=SAMPLE_BACKLOG)
+        self._traj: _Trajectory | None = None
+        self._traj_is_path = False
+        self._sync_idx: int | None = None
+        self.sync_count = 0
+        self.sync_tick = 0
+        self.path_id = 0
+        self.path_reached = -1
+        self.path_moves = 0
+        # (world time a STOP / lost client arrived, world time the trajectory froze);
+        # the watchdog's (its lapse, the freeze): for the tests of "within one cycle"
+        self.last_stop: tuple[float, float] | None = None
+        self.last_watchdog: tuple[float, float] | None = None
+        self._rng = np.random.default_rng(7)
 
     # ------------------------------------------------------------ lifecycle
     async def start(self, motion_port: int = 0, state_port: int = 0) -> tuple[int, int]:
@@ -193,6 +308,91 @@ class ControllerEmulator:
         self.motion_task_error = task_status
         self._stop.set()
 
+    # ----------------------------------------------------- receiver cycles
+    def _tick_of(self, t_world_s: float) -> int:
+        """The last receiver cycle at or before a world time (controller ticks)."""
+        st = self.stream
+        return math.floor((t_world_s + st.clock_offset_s) / st.cycle_s + 1e-9)
+
+    def _tick_time(self, k: int) -> float:
+        st = self.stream
+        return k * st.cycle_s - st.clock_offset_s
+
+    def _lapse_s(self, now: float) -> float | None:
+        """The world time the watchdog lapses (0.5 s after the last valid frame, on the
+        wall clock the client's heartbeats keep), while a motion runs; None otherwise
+        or in modelled time (a move is one step there)."""
+        scale = self.world.clock.time_scale
+        if self._traj is None or scale == 0:
+            return None
+        wall_left = self._last_rx + WATCHDOG_S - time.monotonic()
+        return now + wall_left / scale
+
+    def _receiver_cycles(self) -> None:
+        """The receiver task's cycles since the last emulated, up to now, in order
+        (PROTOCOL.md, Time; the VAL3 receiver): the watchdog (a lapse freezes the
+        trajectory at the first cycle after it), the setpoint sampled with its tick, the
+        sync output's edge at the first cycle of each sync period."""
+        st, now = self.stream, self.world.clock.now()
+        k_now = self._tick_of(now)
+        # modelled time jumps a whole move at once: its last cycles only (nobody waits
+        # for the samples of a move that took no time)
+        k0 = k_now - (SAMPLE_BACKLOG if self.world.clock.time_scale > 0
+                      else SAMPLES_PER_MESSAGE) + 1
+        if self._tick_done is not None:
+            k0 = max(k0, self._tick_done + 1)
+        lapse = self._lapse_s(now)
+        sync_cycles = max(1, round(st.sync_period_s / st.cycle_s))
+        for k in range(k0, k_now + 1):
+            t = self._tick_time(k)
+            tr = self._traj
+            if tr is not None and tr.stopped_at is None and lapse is not None and t >= lapse:
+                tr.stop_at(t)
+                self.last_watchdog = (lapse, t)
+                self.watchdog_stops += 1
+                log.warning("motion port: no frame for %.2f s during a motion: stopped",
+                            WATCHDOG_S)
+            if tr is not None:
+                q = tr.at(t)
+                if self._traj_is_path:
+                    self.path_reached = max(self.path_reached, tr.reached(t))
+            else:
+                q = self.world.arm.encoders_deg
+            reading = self.conv.to_controller(q) + self.correction
+            self._pending.append((k % TICK_WRAP, tuple(float(v) for v in reading)))
+            idx = k // sync_cycles
+            if self._sync_idx is None:
+                self._sync_idx = idx
+            elif idx != self._sync_idx:
+                self._sync_idx = idx
+                self.sync_count = (self.sync_count + 1) % 65536  # as the VAL3 packs it
+                self.sync_tick = k % TICK_WRAP
+                jitter = float(self._rng.uniform(-st.sync_jitter_s, st.sync_jitter_s))
+                self.world.sync_wire.edge(t + st.sync_delay_s + jitter)
+        self._tick_done = k_now if self._tick_done is None else max(self._tick_done, k_now)
+
+    def _freeze(self) -> float | None:
+        """Stop the trajectory at the receiver cycle in progress (the one that reads the
+        STOP, sees the client gone or the hold); its world time, None if none runs."""
+        self._receiver_cycles()
+        tr = self._traj
+        if tr is None or tr.stopped_at is not None or self._tick_done is None:
+            return None
+        t = self._tick_time(self._tick_done)
+        tr.stop_at(t)
+        return t
+
+    def samples_frames(self) -> list[Frame]:
+        """The USCALD_SAMPLES messages of this state cycle: every sample not yet sent, 8
+        a message (one message, maybe empty, at least: progress and sync)."""
+        pend = list(self._pending)
+        self._pending.clear()
+        chunks = [pend[i:i + SAMPLES_PER_MESSAGE]
+                  for i in range(0, len(pend), SAMPLES_PER_MESSAGE)] or [[]]
+        return [UscaldSamples(self._seq, round(self.stream.cycle_s * 1e6), self.path_id,
+                              self.path_reached, self.sync_count, self.sync_tick,
+                              tuple(c)).frame() for c in chunks]
+
     async def _state_client(self, reader: asyncio.StreamReader,
                             writer: asyncio.StreamWriter) -> None:
         if self._state_writer is not None:  # one client per port (spec: Transport)
@@ -201,15 +401,23 @@ class ControllerEmulator:
             return
         self._state_writer = writer
         self._track()
+        self._receiver_cycles()
+        self._pending.clear()  # a new client: from the newest samples on
         try:
             while not writer.is_closing():
+                self._receiver_cycles()
                 q = self.reported_deg()
                 st = self.status()
                 self._seq = self._seq + 1 if self._seq < SEQUENCE_MAX else 0
-                writer.write(JointPosition(tuple(np.radians(q))).frame().encode()
-                             + st.frame().encode()
-                             + UscaldState(self._seq, tuple(float(v) for v in q), st)
-                             .frame().encode())
+                out = (JointPosition(tuple(np.radians(q))).frame().encode()
+                       + st.frame().encode()
+                       + UscaldState(self._seq, tuple(float(v) for v in q), st)
+                       .frame().encode())
+                out += b"".join(f.encode() for f in self.samples_frames())
+                jitter = self.stream.send_jitter_s
+                if jitter > 0:  # the state task's schedule and the way out
+                    await asyncio.sleep(float(self._rng.uniform(0.0, jitter)))
+                writer.write(out)
                 await writer.drain()
                 await asyncio.sleep(STATE_PERIOD_S)
         except (ConnectionError, OSError, asyncio.CancelledError):
@@ -247,6 +455,9 @@ class ControllerEmulator:
             pass
         finally:
             # No listening client, no motion (spec: Transport).
+            t = self._freeze()
+            if t is not None:
+                self.last_stop = (self.world.clock.now(), t)
             await self._abort_motion()
             self._motion_writer = None
             writer.close()
@@ -270,6 +481,8 @@ class ControllerEmulator:
             self._send(writer, Frame(frame.msg_type, CommType.SERVICE_REPLY,
                                      ReplyCode.FAILURE, b""))
             return
+        # the cycles before this frame first: a lapse of the watchdog before it stands
+        self._receiver_cycles()
         self._last_rx = time.monotonic()  # the watchdog counts valid frames only
         mt = req.msg_type
         if mt in MOTIONS:
@@ -283,7 +496,11 @@ class ControllerEmulator:
             self._motion = asyncio.create_task(self._run_motion(req, writer))
             return
         if mt == MsgType.STOP:
-            # The motion's own reply (STOPPED) goes first, then STOP's, arm at rest.
+            # Frozen at the cycle that reads it (within one cycle), the queued points of a
+            # path cancelled; the motion's own reply (STOPPED) goes first, then STOP's.
+            t = self._freeze()
+            if t is not None:
+                self.last_stop = (self.world.clock.now(), t)
             await self._abort_motion()
             self._send(writer, self._reply(req, Result.OK, ()))
             return
@@ -304,7 +521,10 @@ class ControllerEmulator:
             await writer.drain()
 
     def _reply(self, req: Request, result: Result, fields: Fields) -> Reply:
-        if not fields:
+        if req.msg_type == MsgType.MOVE_PATH and len(fields) < 7:
+            # (point, reading): the point a refusal names, or the last one reached
+            fields = (int(fields[0]) if fields else -1, *self._reading_fields())
+        elif not fields:
             fields = self._reading_fields() if _has_joints(req.msg_type) else _zeros(req.msg_type)
         return Reply(req.msg_type, req.request_id, result, fields)
 
@@ -313,11 +533,15 @@ class ControllerEmulator:
         return tuple(float(v) for v in self.reported_deg())
 
     async def _run_motion(self, req: Request, writer: asyncio.StreamWriter) -> None:
+        fields: Fields = ()
         if req.msg_type == MsgType.MOVE_JOINTS:
             result = await self._move_joints(req.fields)
+        elif req.msg_type == MsgType.MOVE_PATH:
+            result, point = await self._move_path(req.request_id, req.fields)
+            fields = (point,)
         else:
             result = await self._rotate_tool(req.fields)
-        self._send(writer, self._reply(req, result, ()))
+        self._send(writer, self._reply(req, result, fields))
         with contextlib.suppress(ConnectionError, OSError):
             await writer.drain()
 
@@ -391,43 +615,116 @@ class ControllerEmulator:
         # the controller's time for it (the physics profile's ControllerTiming): the
         # command's way in, the trajectory, settling and the reply's way out
         before, total, after = self.world.move_time_s(enc_target - start, speed)
-        arm.moving = True
         self.moves += 1
+        traj = _Trajectory(start, [enc_target], np.array([0.0, 1.0]), clock.now() + before,
+                           total, self.world.physics.timing.ramp_s, single=True)
+        return await self._drive(traj, before, after, path=False)
+
+    def _path_trajectory(self, start: Array, points: list[Array],
+                         speed: float) -> tuple[_Trajectory, float, float]:
+        """A blended path: each segment at the slowest joint's cruise speed (speed % of
+        its nominal), never stopping at a point; one ramp up, one down (the physics'
+        ramp_s). (before, after): the command's way in, the way out and settling."""
+        v = np.array(self.world.robot.speed_max_deg_s) * speed / 100.0
+        nodes = [start, *points]
+        seg = [float(np.max(np.abs(b - a) / v)) for a, b in itertools.pairwise(nodes)]
+        knots = np.concatenate([[0.0], np.cumsum(seg)])
+        c, ramp = float(knots[-1]), self.world.physics.timing.ramp_s
+        total = c + ramp if c >= ramp else 2.0 * math.sqrt(c * ramp)
+        before, after = self.world.physics.timing.overhead_s(points[-1] - points[-2]
+                                                             if len(points) > 1
+                                                             else points[-1] - start,
+                                                             self.world.timing_rng)
+        traj = _Trajectory(start, points, knots, self.world.clock.now() + before, total,
+                           ramp, single=False)
+        return traj, before, after
+
+    async def _move_path(self, request_id: int, f: Fields) -> tuple[Result, int]:
+        """MOVE_PATH's rows of the behaviour table, in their order; (result, point)."""
+        speed, blend, n = float(f[0]), float(f[1]), int(f[2])
+        pts = np.array(f[3:], dtype=float).reshape(PATH_MAX_POINTS, 6)
+        if self._bad_speed(speed) or not (0.0 <= blend <= MAX_BLEND_MM) or not (
+                1 <= n <= PATH_MAX_POINTS):  # NaN fails too
+            return Result.BAD_REQUEST, -1
+        for i in range(n):
+            if not np.all(np.isfinite(pts[i])):
+                return Result.BAD_REQUEST, i
+        if not self._ready():
+            return Result.NOT_READY, -1
+        # every point checked before the first one moves: refused whole, naming it
+        enc = pts[:n] - self.correction
+        for i in range(n):
+            if not np.all((enc[i] >= self.joint_min_deg) & (enc[i] <= self.joint_max_deg)):
+                return Result.OUT_OF_LIMITS, i
+        start = self.world.arm.encoders_deg.copy()
+        traj, before, after = self._path_trajectory(
+            start, [self.conv.to_model(q) for q in enc], speed)
+        self.path_id, self.path_reached = request_id, -1
+        self.moves += 1
+        self.path_moves += 1
+        result = await self._drive(traj, before, after, path=True)
+        return result, self.path_reached
+
+    async def _drive(self, traj: _Trajectory, before: float, after: float,
+                     path: bool) -> Result:
+        """Run a trajectory on the world's arm, as the motion task with the receiver:
+        stopped (frozen at a receiver cycle) by STOP, a lost client or the watchdog;
+        failed when held or when the motion task dies."""
+        arm, clock = self.world.arm, self.world.clock
+        arm.moving = True
+        self._traj, self._traj_is_path = traj, path
         try:
             if clock.time_scale == 0:
                 # modelled time: the move is one step, no wall time passes, so neither
                 # STOP nor the watchdog can land inside it
-                await clock.sleep(before + total + after)
-                self.modelled_motion_s += before + total + after
-                arm.encoders_deg = enc_target.copy()
+                await clock.sleep(before + traj.total_s + after)
+                self.modelled_motion_s += before + traj.total_s + after
+                arm.encoders_deg = traj.nodes[-1].copy()
+                if path:
+                    self.path_reached = len(traj.nodes) - 2
                 return Result.OK
             await clock.sleep(before)
-            t0 = clock.now()
             while True:
-                t = clock.now() - t0
-                arm.encoders_deg = start + (enc_target - start) * profile_fraction(t, total)
+                self._receiver_cycles()
+                t = clock.now()
+                arm.encoders_deg = traj.at(t)
                 if self.motion_task_error is not None:  # the receiver's resetMotion
+                    self._freeze()
+                    arm.encoders_deg = traj.at(t)
                     return Result.MOTION_FAILED
-                if self._stop.is_set():
-                    return Result.STOPPED
-                if time.monotonic() - self._last_rx > WATCHDOG_S:
-                    # the client fell silent (no heartbeat): stop the arm (spec: Watchdog)
-                    self.watchdog_stops += 1
-                    log.warning("motion port: no frame for %.2f s during a move: stopped",
-                                time.monotonic() - self._last_rx)
+                if traj.stopped_at is not None or self._stop.is_set():
+                    self._freeze()  # STOP, the client gone, or the watchdog
+                    arm.encoders_deg = traj.at(t)
                     return Result.STOPPED
                 if not self._ready():
                     # the move is held: cancelled (resetMotion), it never resumes
+                    self._freeze()
+                    arm.encoders_deg = traj.at(t)
                     return Result.MOTION_FAILED
-                if t >= total:
+                if t >= traj.end_s:
                     break
                 await clock.sleep(MOTION_STEP_S)
+            if path:
+                self.path_reached = len(traj.nodes) - 2
             await clock.sleep(after)
-            self.modelled_motion_s += before + total + after
+            self.modelled_motion_s += before + traj.total_s + after
             # held while it settled: failed too (the application's test after its loop)
             return Result.OK if self._ready() else Result.MOTION_FAILED
         finally:
+            self._receiver_cycles()  # the cycles up to its end see the trajectory
             arm.moving = False
+            self._traj = None
+
+    @property
+    def trajectory(self) -> _Trajectory | None:
+        """The motion in progress: its `at(t)` (the world's time) is the commanded
+        encoders (model angles) that a sample of that time holds; it stays valid after
+        the motion ends (frozen where it stopped)."""
+        return self._traj
+
+    def controller_time_s(self, t_world_s: float) -> float:
+        """The controller's clock (s) at a world time: a tick's time is k x cycle_s."""
+        return t_world_s + self.stream.clock_offset_s
 
     async def _abort_motion(self) -> None:
         self._stop.set()
@@ -562,7 +859,8 @@ class ControllerEmulator:
 
 
 def _has_joints(mt: MsgType) -> bool:
-    return mt in (MsgType.READ_JOINTS, MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL)
+    return mt in (MsgType.READ_JOINTS, MsgType.MOVE_JOINTS, MsgType.ROTATE_TOOL,
+                  MsgType.MOVE_PATH)
 
 
 def _zeros(mt: MsgType) -> Fields:

@@ -8,6 +8,10 @@ and a frame of another session than the one in force not acted on during a burst
 (DIGITIZER.md, Node and session).
 Each pulse is computed from the world (uscald.sim.echo): the real beam against the real
 block at the arm's real pose, the pulser's gain and energy, the water's sound speed.
+
+Its clock (DIGITIZER.md, Time) is the world's, offset and drifting (`DeviceClock`):
+ACQUIRE_STAMPED sends each pulse's firing time on it (GateStamp), and every edge of the
+world's sync wire (the controller's sync pulse) is latched on it and sent (SyncStamp).
 """
 
 from __future__ import annotations
@@ -15,7 +19,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
+from collections import deque
+from dataclasses import dataclass
 
 import can
 import cantools
@@ -30,7 +37,9 @@ from uscald.protocols.digitizer_can import (
     GateConfig,
     GateConfigAck,
     GateResult,
+    GateStamp,
     GateStatus,
+    SyncStamp,
     frame_id,
     isotp_ids,
 )
@@ -41,10 +50,27 @@ log = logging.getLogger("uscald.sim.digitizer")
 ASCAN_SAMPLES = 2000
 
 
+@dataclass(frozen=True)
+class DeviceClock:
+    """The digitizer's free-running clock: the world's time offset by `offset_s` and
+    running `drift_ppm` fast, in whole microseconds, 32 bits (DIGITIZER.md, Time)."""
+
+    offset_s: float = 100.0
+    drift_ppm: float = 30.0
+
+    def us(self, t_world_s: float) -> int:
+        return math.floor((t_world_s + self.offset_s) * (1.0 + 1e-6 * self.drift_ppm)
+                          * 1e6) % 2**32
+
+
 class DigitizerEmulator:
     def __init__(self, world: CellWorld, bus: can.BusABC, probe: ProbeModel | None = None,
-                 node: int = 1) -> None:
+                 node: int = 1, clock: DeviceClock | None = None) -> None:
         self.world = world
+        self.clock = clock or DeviceClock()
+        self.sync_edges = 0  # rising edges seen on SYNC (16 bits on the wire)
+        # (pulse counter, world time fired): what a test compares a stamp with
+        self.fired: deque[tuple[int, float]] = deque(maxlen=4096)
         self.node = node
         self.bus = bus
         self.probe = probe or ProbeModel()
@@ -77,8 +103,11 @@ class DigitizerEmulator:
         )
         self._isotp.start()
         self._task = asyncio.create_task(self._serve())
+        self.world.sync_wire.listeners.append(self._on_sync_edge)
 
     async def close(self) -> None:
+        with contextlib.suppress(ValueError):
+            self.world.sync_wire.listeners.remove(self._on_sync_edge)
         for t in (self._burst, self._task):
             if t is not None:
                 t.cancel()
@@ -135,9 +164,10 @@ class DigitizerEmulator:
                 # nothing more, and a GateConfig or ACQUIRE right behind is not BUSY
                 self._burst.cancel()
                 self._burst = None
-        elif ctl.command == Command.ACQUIRE:
+        elif ctl.command in (Command.ACQUIRE, Command.ACQUIRE_STAMPED):
             if not self.busy:
-                self._burst = asyncio.create_task(self._fire(ctl.count, ctl.session))
+                self._burst = asyncio.create_task(self._fire(
+                    ctl.count, ctl.session, ctl.command == Command.ACQUIRE_STAMPED))
         elif ctl.command == Command.SEND_ASCAN and self.last_scan is not None:
             counts, t0 = self.last_scan
             # At most ASCAN_SAMPLES around the peak: an ISO-TP frame holds 4095 bytes.
@@ -183,10 +213,22 @@ class DigitizerEmulator:
         self.pulses += 1
         return GateResult(self.counter, min(amp, 102.375), tof, status, session)
 
-    async def _fire(self, count: int, session: int) -> None:
+    def _on_sync_edge(self, t_world_s: float) -> None:
+        """A rising edge on SYNC: the clock latched at it, sent at once."""
+        self.sync_edges += 1
+        self._send("SyncStamp", SyncStamp(self.sync_edges & 0xFFFF, self.clock.us(t_world_s),
+                                          self.session).encode())
+
+    async def _fire(self, count: int, session: int, stamped: bool = False) -> None:
         prf = float(self.world.pulser["PR"])
         for i in range(count):
-            self._send("GateResult", self.pulse(session).encode())
+            fired_at = self.world.clock.now()
+            result = self.pulse(session)
+            self._send("GateResult", result.encode())
+            self.fired.append((result.pulse_counter, fired_at))
+            if stamped:
+                self._send("GateStamp", GateStamp(result.pulse_counter,
+                                                  self.clock.us(fired_at), session).encode())
             await self.world.clock.sleep(1.0 / prf)
             if i % 32 == 31:
                 await asyncio.sleep(0)

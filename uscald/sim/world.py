@@ -3,6 +3,7 @@ three emulators (controller, pulser-receiver, digitizer)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -77,6 +78,22 @@ class ArmState:
             rng.uniform(-0.5, 0.5, 6) * n.encoder_quantum_deg)
 
 
+class SyncWire:
+    """The sync pulse's wire, from the controller's sync output to the digitizer's SYNC
+    input (drivers/staubli_val3/PROTOCOL.md and drivers/pulser/DIGITIZER.md, Time): the
+    controller emulator raises an edge at a world time, every listener (the digitizer
+    emulator) latches its own clock at that time."""
+
+    def __init__(self) -> None:
+        self.listeners: list[Callable[[float], None]] = []
+        self.edges = 0
+
+    def edge(self, t_world_s: float) -> None:
+        self.edges += 1
+        for f in self.listeners:
+            f(t_world_s)
+
+
 @dataclass
 class CellWorld:
     """`robot` is the nominal model (the controller's own, for its travel ranges and its
@@ -92,6 +109,7 @@ class CellWorld:
     physics: PhysicsProfile = field(default_factory=lambda: physics_profile("ideal"))
     drawn_arm: DrawnArm | None = None  # the arm's lost motion, compliance, warm-up
     timing_rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    sync_wire: SyncWire = field(default_factory=SyncWire)
     _imperfection: tuple[int, Array] | None = field(default=None, repr=False)
     _fired_at: dict[bytes, tuple[Array, Array]] = field(default_factory=dict, repr=False)
 
