@@ -17,9 +17,13 @@ from pathlib import Path
 
 from uscald.protocols.simple_message import (
     LAYOUTS,
+    PATH_MAX_POINTS,
     PROTOCOL_VERSION,
+    SAMPLES_PER_MESSAGE,
+    TICK_WRAP,
     MsgType,
     Result,
+    UscaldSamples,
     UscaldState,
     checksum,
     wire_sizes,
@@ -505,3 +509,98 @@ def test_the_player_moves_only_on_its_correction_version_and_every_target_in_ran
     assert m[w + 1 : w + 4] == ["if !isPowered() or esStatus() != 0", "resetMotion()",
                                 "l_bHeld = true"]
     assert m[-2:] == ["x_nResult = x_nCount", "end"]
+
+
+def test_a_path_is_checked_whole_before_its_first_movej() -> None:
+    """MOVE_PATH (pathRun, a job of the motion task): speed, blend, count, every value
+    finite, ready, and every point's range checked, all before the first movej, with
+    the emulator's limits; the points queued blended (mPath) but the last (mDesc, blend
+    off), each movej guarded by the STOP latch and reset after, no waitEndMove, the end
+    polled and a hold cancelling it as for a move."""
+    m = PROGRAMS["pathRun"].lines
+    first_move = min(i for i, line in enumerate(m) if line.startswith("movej("))
+    checks = [m.index(f"if !(nMoveArgs[0] > 0 and nMoveArgs[0] <= min(nSpeedCap, "
+                      f"{emu.SPEED_CAP_PCT:g})) or !(nMoveArgs[1] >= 0 and nMoveArgs[1] <= "
+                      f"{emu.MAX_BLEND_MM:g}) or !(nPathLen >= 1 and nPathLen <= "
+                      f"{PATH_MAX_POINTS})"),
+              m.index("if x_nRes == 0 and !(abs(nPathArgs[l_i]) <= 100000)"),
+              m.index("if x_nRes == 0 and (!isPowered() or workingMode() != 4 or "
+                      "esStatus() != 0)"),
+              m.index("if x_nRes == 0 and !isInRange(l_jPath[l_i])")]
+    assert checks == sorted(checks) and checks[-1] < first_move
+    # every point's range: the loop over all of them closes before the first movej
+    loop = m.index("for l_i = 0 to nPathLen - 1")
+    assert loop < checks[-1] < m.index("endFor", checks[-1]) < first_move
+    assert m[m.index("if x_nRes == 0 and !isInRange(l_jPath[l_i])") + 1:][:2] == [
+        f"x_nRes = {int(Result.OUT_OF_LIMITS)}", "nPathPt = l_i"]
+    assert m[first_move - 1 : first_move + 3] == [
+        "if !bStopReq and l_i < nPathLen - 1", "movej(l_jPath[l_i], tTool, mPath)",
+        "elseIf !bStopReq", "movej(l_jPath[l_i], tTool, mDesc)"]
+    assert m[m.index("endFor", first_move) + 1 : m.index("endFor", first_move) + 3] == [
+        "if bStopReq", "resetMotion()"]
+    assert "waitEndMove()" not in m
+    w = m.index("while !(isEmpty() and isSettled())")
+    assert m[w + 1 : w + 4] == ["if !isPowered() or esStatus() != 0 or workingMode() != 4",
+                                "resetMotion()", "l_bHeld = true"]
+    assert "nPathAt = max(nPathAt, roundDown(getMoveId()) - 2)" in m
+    assert m.index("nPathAt = -1") < m.index("nPathId = nMoveId") < first_move
+    dtx = _data(APP / "uscald.dtx")
+    blend = {n: dtx[n].getElementsByTagName("Value")[0].getAttribute("blend")
+             for n in ("mPath", "mDesc")}
+    assert blend == {"mPath": "joint", "mDesc": "off"}
+    assert int(dtx["nPathArgs"].getAttribute("size")) == 6 * PATH_MAX_POINTS
+    # the motion task runs it as a job; the receiver replies with the point, and its
+    # watchdog and STOP (resetMotion in the cycle that reads it) hold for it
+    mt = PROGRAMS["motionTask"].lines
+    assert mt[mt.index("elseIf nMoveType == 65113") + 1:][:1] == ["call pathRun(l_nRes)"]
+    assert "movej(" not in "\n".join(mt[: mt.index("elseIf nMoveType == 65113")])
+    assert sum("nMoveType != 65113" in line for line in mt) == 3
+    rx = PROGRAMS["receiver"].lines
+    assert rx[rx.index("elseIf bConnected and nMoveType == 65113") + 1] == \
+        "call replyPath(nMoveType, nMoveId, nMoveRes, nPathPt)"
+    d = PROGRAMS["dispatch"].code
+    branch = d.split("l_nType == 65113 and", 1)[1].split("elseIf l_nType ==", 1)[0]
+    lines = [line.strip() for line in branch.splitlines() if line.strip()]
+    assert lines[1:5] == ["if l_bBusy", f"call replyPath(l_nType, l_nId, {int(Result.BUSY)}, -1)",
+                          "elseIf l_bDead",
+                          f"call replyPath(l_nType, l_nId, {int(Result.MOTION_FAILED)}, -1)"]
+    assert lines[-3:] == ["bStopReq = false", "bMoveReq = true", "endIf"]
+
+
+def test_the_samples_and_the_sync_pulse_are_the_spec_and_the_emulators() -> None:
+    """The receiver samples every cycle with its tick (clock() snapped to its own 4 ms
+    period, wrapped as the codec unwraps), into a ring the state task sends 8 a message
+    from; the sync output's edge once a period, its count and tick one value; the
+    constants are the emulator's (StreamTiming) and the codec's (UscaldSamples)."""
+    st = emu.StreamTiming()
+    start = PROGRAMS["start"].code
+    period = float(re.search(r'taskCreateSync "uscaldRx", ([\d.]+),', start).group(1))
+    assert period == st.cycle_s
+    rx = PROGRAMS["receiver"].lines
+    assert f"l_nTick = roundDown(clock() / {period:g} + 0.5)" in rx
+    assert f"l_nTick = l_nTick - {TICK_WRAP} * roundDown(l_nTick / {TICK_WRAP})" in rx
+    head = rx.index("nSmpHead = nSmpHead + 1")
+    assert all(rx.index(f"nSmpJ[6 * l_nSlot + {j}] = l_jTrue.j{j + 1}") < head
+               for j in range(1, 6)) and rx.index("nSmpTick[l_nSlot] = l_nTick") < head
+    assert "l_nSlot = nSmpHead - 16 * roundDown(nSmpHead / 16)" in rx
+    assert rx.index("nSmpHead = nSmpHead + 1") < rx.index("call dispatch()")  # each cycle
+    assert "dioSync = l_bEdge" in rx and "nSyncEdge = nSyncCount * 2147483648 + l_nTick" in rx
+    dtx = _data(APP / "uscald.dtx")
+    assert int(dtx["nSmpTick"].getAttribute("size")) == 16
+    assert int(dtx["nSmpJ"].getAttribute("size")) == 96
+    assert dtx["dioSync"].getAttribute("type") == "dio"
+    assert _value(APP / "uscald.dtx", "nSyncPer") == st.sync_period_s
+    assert "nSyncCyc = roundDown(nSyncPer / 0.004 + 0.5)" in start
+    s = PROGRAMS["streamState"]
+    lines = s.lines
+    assert f"l_nH7[1] = {round(st.cycle_s * 1e6)}" in lines
+    assert f"l_nN = min(l_nHead - l_nNext, {SAMPLES_PER_MESSAGE})" in lines
+    assert f"for l_i = 0 to {SAMPLES_PER_MESSAGE - 1}" in lines
+    size = UscaldSamples.SIZE + 4
+    assert f"l_nHdr[0] = {12 + size}" in lines and "l_nHdr[1] = 65114" in lines
+    assert int(MsgType.USCALD_SAMPLES) == 65114 and s.locals["l_nTx4"] == 16 + size
+    assert f"call crc:crc32(l_nTx4, 4, {8 + size}, l_nCrc)" in lines
+    assert (f'toBinary(l_nTk, 1, "-4l", l_nTx4[{16 + UscaldSamples.HEAD.size} + '
+            f'{UscaldSamples.SAMPLE.size} * l_i])') in lines
+    # the progress read in the order the motion task does not write it (id, then point)
+    assert lines.index("l_nH7[2] = nPathId") < lines.index("l_nH7[3] = nPathAt")
