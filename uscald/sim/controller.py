@@ -335,10 +335,9 @@ class ControllerEmulator:
         sync output's edge at the first cycle of each sync period."""
         st, now = self.stream, self.world.clock.now()
         k_now = self._tick_of(now)
-        # modelled time jumps a whole move at once: its last cycles only (nobody waits
-        # for the samples of a move that took no time)
-        k0 = k_now - (SAMPLE_BACKLOG if self.world.clock.time_scale > 0
-                      else SAMPLES_PER_MESSAGE) + 1
+        # modelled time jumps a whole move at once: its last cycle only (nobody waits
+        # for the samples of a move that took no time; each costs the emulator 15 us)
+        k0 = k_now - (SAMPLE_BACKLOG if self.world.clock.time_scale > 0 else 1) + 1
         if self._tick_done is not None:
             k0 = max(k0, self._tick_done + 1)
         lapse = self._lapse_s(now)
