@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sqlite3
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -166,3 +167,114 @@ def test_the_retries_are_in_the_metrics(tmp_path: Path, robot: RobotModel,
             '2.0') in text
     assert ('uscald_device_retries_exhausted_total{device="controller",request="GET_STATUS"} '
             '1.0') in text
+
+
+async def test_an_apply_cut_short_is_judged_at_the_next_start(
+        tmp_path: Path, robot: RobotModel, cell: CellConfig) -> None:
+    """The daemon killed during an apply (tests/test_service_e2e.py kills a real one): at
+    the next start the watch calls its write, unverified and not saved, an alarm, and the
+    start rolls it back to the version the apply started from; a start whose devices do
+    not answer leaves it unchecked for the next; nothing written, or saved on the
+    controller (the apply got to its save), is left as it is. Each said in the run's
+    `applied` and counted in /metrics."""
+    emu = EmulatedCell(robot, cell, 3, noise="none")
+    ends = await emu.start()
+    devices = await open_devices(robot, DeviceEndpoints.of(ends.as_dict()))
+    ctl = devices.controller
+    stores: list[Store] = []
+
+    async def start(judge: bool = True) -> Runner:
+        """A daemon's start on the history: opened (an apply left running marked
+        interrupted), the applies cut short loaded, the devices checked, judged (unless
+        the devices did not answer: `judge` False)."""
+        if stores:
+            await stores[-1].close()
+        stores.append(Store(tmp_path))
+        await stores[-1].open()
+        r = Runner(ServiceSettings(), robot, cell, devices, stores[-1])
+        r.load_cut_short(await stores[-1].unchecked_applies())
+        if judge:
+            assert await r.check_links()
+            await r.read_correction()
+            await r.recover_applies()
+        return r
+
+    async def cut_short(r: Runner, run_id: str, write: bool, persist: bool) -> Correction:
+        """An apply of `run_id` begun on the controller's correction (returned), the daemon
+        gone after its write (or before it, or after its save)."""
+        await r.store.insert_run({"id": run_id, "state": "succeeded", "options": {},
+                                  "created_at": 1.0})
+        c = await ctl.read_correction()
+        await r.store.update_run(run_id, applied={
+            "state": "running", "by": "test", "at": 2.0, "from_version": c.version,
+            "from_values_deg": list(c.values_deg)})
+        if write:
+            await ctl.write_correction(np.array(c.values_deg) + 0.01)
+        if persist:
+            await ctl.persist_correction()
+        return c
+
+    async def applied(r: Runner, run_id: str) -> dict[str, Any]:
+        row = await r.store.get_run(run_id)
+        assert row is not None and row["applied"]["state"] == "interrupted", row
+        return row["applied"]  # type: ignore[no-any-return]
+
+    try:
+        r = await start()
+        assert await r.check_links()
+        first = await r._write_verified(await r.read_correction(), VALUES, kind="apply",
+                                        run_id=None, who="test", why="the one in use")
+        assert (first.version, first.persisted_version) == (1, 1)
+
+        # written, not saved; the next start finds no devices, the one after does
+        begun = await cut_short(r, "w", write=True, persist=False)
+        r = await start(judge=False)
+        assert "not judged" not in (a := await applied(r, "w"))["failed"] and a["unchecked"]
+        r = await start(judge=False)  # (still said, still to judge)
+        assert (await applied(r, "w"))["unchecked"]
+        r = await start(judge=False)
+        assert await r.check_links()
+        alarm = r.watch.alarm
+        assert alarm is not None and "run w's apply, never verified" in alarm, alarm
+        assert b"uscald_correction_alarm 1.0" in Metrics(lambda: r).exposition()
+        await r.read_correction()
+        await r.recover_applies()
+        now = await ctl.read_correction()
+        assert now.values_deg == begun.values_deg and now.version == begun.version + 2
+        assert now.persisted_version == begun.version  # the rollback is not saved
+        a = await applied(r, "w")
+        assert "unchecked" not in a and a["rolled_back"] is True
+        assert (a["version_written"], a["version_after"]) == (2, 3)
+        assert ("version 2 written, neither verified nor saved on the controller: rolled "
+                "back at the next start to version 1's values as version 3") in a["failed"]
+        assert r.watch.alarm is None and r.watch.cut_short == {}
+        text = Metrics(lambda: r).exposition().decode()
+        assert 'uscald_apply_interrupted_total{outcome="rolled_back"} 1.0' in text
+        assert "uscald_correction_alarm 0.0" in text
+        w = (await r.store.offset_writes())[-1]
+        assert (w["kind"], w["run_id"], w["before_version"], w["after_version"]) == (
+            "rollback", "w", 2, 3)
+        r = await start()  # judged once: nothing more at the next start
+        assert (await ctl.read_correction()).version == 3 and r.applies_interrupted == {}
+
+        # nothing written before the stop: nothing to undo
+        await cut_short(r, "n", write=False, persist=False)
+        r = await start()
+        a = await applied(r, "n")
+        assert "nothing written" in a["failed"] and a["rolled_back"] is False
+        assert (await ctl.read_correction()).version == 3
+        assert r.applies_interrupted == {"nothing_to_undo": 1}
+
+        # saved on the controller (the apply got to its save, not to its record): kept
+        await cut_short(r, "p", write=True, persist=True)
+        r = await start()
+        a = await applied(r, "p")
+        assert a["persisted"] is True and a["version_after"] == 4, a
+        assert "saved on it: left as it is" in a["failed"]
+        now = await ctl.read_correction()
+        assert (now.version, now.persisted_version) == (4, 4)
+        assert r.watch.alarm is None and r.applies_interrupted == {"kept_persisted": 1}
+    finally:
+        await close_devices(devices)
+        await stores[-1].close()
+        await emu.close()

@@ -38,6 +38,7 @@ from service_daemon import (
 )
 
 from uscald.config import load_robot
+from uscald.service.store import Store
 
 
 def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
@@ -171,14 +172,11 @@ def sim() -> Iterator[dict[str, Any]]:
             p.kill()
 
 
-def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daemon],
-                                              sim: dict[str, Any]) -> None:
-    """config/emulated-external.toml as shipped: the daemon reaches a separate `uscald
-    sim` only through the endpoints in its config (this test's own ports and CAN port
-    given as the environment overrides a cell integrator would use)."""
+def external_daemon(tmp_path: Path, port: int, sim: dict[str, Any]) -> Daemon:
+    """config/emulated-external.toml as shipped, on the test's `uscald sim` (its ports and
+    CAN port given as the environment overrides a cell integrator would use)."""
     c, pu, g = sim["controller"], sim["pulser"], sim["digitizer"]
     assert g["interface"] == "udp_multicast"
-    port = free_port()
     env = {"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path / "state"),
            "USCALD_DEVICES__CONTROLLER__MOTION_PORT": str(c["motion_port"]),
            "USCALD_DEVICES__CONTROLLER__STATE_PORT": str(c["state_port"]),
@@ -186,20 +184,36 @@ def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daem
            "USCALD_DEVICES__DIGITIZER__PORT": str(g["port"]),
            # the links, not the run's accuracy, under test: a short fine round
            "USCALD_CALIBRATION__FINE_POSES": str(SHORT_RUN)}
-    d = Daemon(ROOT / "config" / "emulated-external.toml", port, env=env,
-               log=tmp_path / "serve.log")
+    return Daemon(ROOT / "config" / "emulated-external.toml", port, env=env,
+                  log=tmp_path / "serve.log")
+
+
+def sim_correction(sim: dict[str, Any]) -> dict[str, Any]:
+    """The sim's controller's correction read by `uscald correction` (no daemon holding
+    its ports: it serves one client per port)."""
+    c = sim["controller"]
+    out = subprocess.run(
+        [sys.executable, "-m", "uscald", "correction", "--motion-port", str(c["motion_port"]),
+         "--state-port", str(c["state_port"]), "--json"],
+        capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)  # type: ignore[no-any-return]
+
+
+def test_external_sim_over_tcp_serial_and_can(tmp_path: Path, daemons: list[Daemon],
+                                              sim: dict[str, Any]) -> None:
+    """config/emulated-external.toml as shipped: the daemon reaches a separate `uscald
+    sim` only through the endpoints in its config (this test's own ports and CAN port
+    given as the environment overrides a cell integrator would use)."""
+    port = free_port()
+    d = external_daemon(tmp_path, port, sim)
     daemons.append(d)
     d.wait_ready()
     last = calibrate_apply_rollback(d.base, full=False)
     # the external sim's controller holds what the daemon wrote last (the rollback); it
     # serves one client per port: the daemon holds it, so stop the daemon first
     assert d.stop() == 0
-    out = subprocess.run(
-        [sys.executable, "-m", "uscald", "correction", "--motion-port", str(c["motion_port"]),
-         "--state-port", str(c["state_port"]), "--json"],
-        capture_output=True, text=True, timeout=30)
-    assert out.returncode == 0, out.stderr
-    corr = json.loads(out.stdout)
+    corr = sim_correction(sim)
     assert corr["version"] == last["version"] == 3
     assert corr["correction_deg"] == last["values_deg"] != [0.0] * 6
     # the controller holds it in its own convention: a sign per joint
@@ -382,6 +396,65 @@ def test_kill_9_mid_run_leaves_it_interrupted_with_its_observations(
     assert c.post("/calibrations", json={}).status_code == 202
 
 
+def test_kill_9_mid_apply_rolls_the_unverified_correction_back_at_the_next_start(
+        tmp_path: Path, daemons: list[Daemon], sim: dict[str, Any]) -> None:
+    """The daemon killed (-9: a crash, the PC's power lost) after the apply wrote the
+    correction and before the verification passed: the controller (a `uscald sim` of its
+    own, which outlives the daemon) holds it unverified, not saved. The next start rolls
+    it back to the values the apply started from, as a new version, and records it."""
+    port = free_port()
+    d = external_daemon(tmp_path, port, sim)
+    daemons.append(d)
+    d.wait_ready()
+    c = httpx.Client(base_url=d.base + API, headers=AUTH, timeout=30.0)
+    before = c.get("/offsets").json()
+    run_id = c.post("/calibrations", json={}).json()["id"]
+    end = events(d.base, run_id)[-1][1]
+    assert end["state"] == "succeeded", end["failure"]
+    apply_run(d.base, run_id, "to be cut short", until=lambda n, data: (
+        n == "progress" and data["message"].startswith("verification point 3 of 20")))
+    d.p.kill()  # SIGKILL: no shutdown, no rollback by the apply itself
+    d.p.wait()
+    # the written correction live on the controller, neither verified nor saved
+    cut = sim_correction(sim)
+    written = before["version"] + 1
+    assert cut["version"] == written, cut
+    assert cut["persisted_version"] == before["persisted_version"]
+    assert cut["correction_deg"] != before["values_deg"]
+
+    d2 = external_daemon(tmp_path, port, sim)
+    daemons.append(d2)
+    d2.wait_ready()
+    c = httpx.Client(base_url=d2.base + API, headers=AUTH, timeout=30.0)
+    now = c.get("/offsets").json()
+    # the values the apply started from, as a new version; the one on disk unchanged
+    assert now["version"] == written + 1, now
+    assert now["values_deg"] == before["values_deg"]
+    assert now["persisted_version"] == before["persisted_version"] != written
+    w = now["writes"][-1]
+    assert (w["kind"], w["ok"], w["run_id"]) == ("rollback", True, run_id), w
+    assert (w["before_version"], w["after_version"]) == (written, written + 1)
+    applied = c.get(f"/calibrations/{run_id}").json()["applied"]
+    assert applied["state"] == "interrupted", applied
+    assert (f"rolled back at the next start to version {before['version']}'s values as "
+            f"version {written + 1}") in applied["failed"]
+    assert (applied["version_written"], applied["version_after"]) == (written, written + 1)
+    assert applied["rolled_back"] is True
+    # the unverified version seen is recorded as not good; the alarm it raised is over
+    db = sqlite3.connect(tmp_path / "state" / "uscald.sqlite3")
+    seen = db.execute("SELECT good FROM correction_log WHERE version=?", (written,)).fetchall()
+    db.close()
+    assert seen and not any(g for (g,) in seen), seen
+    h = c.get("/health").json()
+    assert h["status"] == "ok" and h["correction_alarm"] is None, h
+    m = httpx.get(d2.base + "/metrics", timeout=10.0).text
+    assert 'uscald_apply_interrupted_total{outcome="rolled_back"} 1.0' in m
+    # the run, measured on top of the version back on the controller's values, is not
+    # applied again blindly: the controller's version moved on
+    assert c.post(f"/calibrations/{run_id}/apply", json={}).status_code == 409
+    assert d2.stop() == 0  # (before its cell goes: no links lost on the way out)
+
+
 def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) -> None:
     port = free_port()
     cfg = write_config(tmp_path / "auto.toml", tmp_path / "state", port, fine_poses=SHORT_RUN)
@@ -415,16 +488,35 @@ def test_auto_apply_writes_within_bounds(tmp_path: Path, daemons: list[Daemon]) 
 
 
 def test_devices_that_do_not_answer_fail_the_start(tmp_path: Path) -> None:
+    """... and an apply cut short at the last stop stays to judge at the next start,
+    said with the reason the start failed."""
     port, dead = free_port(), free_port()
     devices = (f'mode = "external"\n[devices.controller]\nmotion_port = {dead}\n'
                f'state_port = {dead}\n')
     cfg = write_config(tmp_path / "dead.toml", tmp_path / "state", port, devices=devices)
+
+    async def an_apply_cut_short() -> None:
+        s = Store(tmp_path / "state")
+        await s.open()
+        await s.insert_run({"id": "r1", "state": "succeeded", "options": {},
+                            "created_at": 1.0})
+        await s.update_run("r1", applied={"state": "running", "by": "test", "at": 2.0,
+                                          "from_version": 3, "from_values_deg": [0.0] * 6})
+        await s.close()
+
+    asyncio.run(an_apply_cut_short())
     d = Daemon(cfg, port)
     code = d.p.wait(timeout=60)
     d.stop()
     assert code != 0
     log = d.log.read_text()
     assert f"cannot start: preflight: controller 127.0.0.1:{dead}: cannot connect" in log
+    assert ("; the apply of run r1 was cut short at a stop, not judged: the controller may "
+            "hold its correction unverified") in log
     assert "Traceback" not in log
     with pytest.raises(httpx.ConnectError):
         httpx.get(d.base + API + "/health", timeout=1.0)
+    db = sqlite3.connect(tmp_path / "state" / "uscald.sqlite3")
+    applied = json.loads(db.execute("SELECT applied FROM runs WHERE id='r1'").fetchone()[0])
+    db.close()
+    assert applied["state"] == "interrupted" and applied["unchecked"] is True, applied
