@@ -147,6 +147,10 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         cut = await store.open()
         for run_id in cut:
             log.warning("run %s was cut short at the last stop: marked interrupted", run_id)
+        cut_applies = await store.unchecked_applies()
+        for row in cut_applies:
+            log.warning("the apply of run %s was cut short at a stop: the controller's "
+                        "correction is judged once the devices answer", row["id"])
         emu = None
         devices: CellDevices | None = None
 
@@ -170,11 +174,15 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             ends, emu = await _start_devices(settings, app)
             devices = await open_devices(robot, ends)
             runner = Runner(settings, robot, cell, devices, store, offload=compute.run)
+            # (before the link check's first read of the correction: the watch judges an
+            # apply's unverified write as such)
+            runner.load_cut_short(cut_applies)
             if not await runner.check_links():
                 raise ServiceError(f"the devices do not answer: {runner.links_problem}")
             c = await runner.read_correction()
             log.info("devices answer; the controller holds correction version %d %s",
                      c.version, list(c.values_deg))
+            await runner.recover_applies()
             runner.ended["interrupted"] += len(cut)
             app.state.runner = runner
             checker = Checker(runner)
@@ -182,8 +190,12 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             app.state.checker = checker
             checker.start_schedule()
         except (UscaldError, ServiceError, ValueError, OSError) as exc:
-            app.state.startup_error = str(exc)
-            log.error("cannot start: %s", exc)
+            # an apply cut short stays to judge (its record `unchecked`): said with why
+            app.state.startup_error = str(exc) + "".join(
+                f"; the apply of run {row['id']} was cut short at a stop, not judged: the "
+                "controller may hold its correction unverified, not saved (uscald "
+                "correction)" for row in cut_applies)
+            log.error("cannot start: %s", app.state.startup_error)
             await close()
             raise
         # The history drawn now, in the background: the renderer's process started and

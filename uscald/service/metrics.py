@@ -18,6 +18,11 @@ Names (docs/deploy.md lists them for the fleet's Prometheus):
     uscald_offsets_version                              the controller's correction version
     uscald_offsets_correction_degrees{joint}            the controller's correction values
     uscald_correction_alarm                             1 if the correction is not the history's
+    uscald_apply_interrupted_total{outcome}             applies found cut short at the start
+                                                        (the daemon killed during them), by
+                                                        what it did: rolled_back,
+                                                        kept_persisted, nothing_to_undo,
+                                                        not_judged
     uscald_device_retries_total{device,request}         late requests sent again
     uscald_device_retries_exhausted_total{device,request}  still late after every attempt
     uscald_zero_check_verdict                           the last zero check's: 0 unchanged,
@@ -62,6 +67,7 @@ if TYPE_CHECKING:
     from uscald.service.runner import Runner
 
 ENDED_STATES = ("succeeded", "failed", "cancelled", "interrupted")
+APPLY_OUTCOMES = ("rolled_back", "kept_persisted", "nothing_to_undo", "not_judged")
 JOINTS = ("J1", "J2", "J3", "J4", "J5", "J6")
 # to the first byte: the status page's requests take a few ms, a report seconds
 BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
@@ -144,6 +150,12 @@ class _RunnerCollector(Collector):
         yield GaugeMetricFamily("uscald_correction_alarm", "1 if the controller's "
                                 "correction went backwards or differs from the history",
                                 value=0.0 if r.watch.alarm is None else 1.0)
+        cut = CounterMetricFamily("uscald_apply_interrupted", "Applies found cut short at "
+                                  "this start (the daemon stopped during them), by what the "
+                                  "start did", labels=["outcome"])
+        for outcome in APPLY_OUTCOMES:
+            cut.add_metric([outcome], float(r.applies_interrupted.get(outcome, 0)))
+        yield cut
         c = r.last_correction
         if c is not None:
             yield GaugeMetricFamily("uscald_offsets_version",

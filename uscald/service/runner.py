@@ -11,6 +11,9 @@ phases): write, read back, the verification measured through the devices at the 
 (twice: compensated joints, judged; the controller's own kinematics, recorded), saved on
 the controller once passed; a verification over the limit, a failure or a cancel stops
 the arm and puts the previous correction back. Its outcome is recorded with the write.
+One cut short by the daemon's death (its record left "running", with the version it
+started from) is judged at the next start (`recover_applies`): its unverified write
+rolled back.
 Rollback and restore write, read back, compare and record (`_write_verified`).
 """
 
@@ -44,7 +47,7 @@ from uscald.calibration import (
 )
 from uscald.config import CellConfig
 from uscald.devices.controller import Correction, zero_adjustment_lines
-from uscald.errors import DeviceError, RobotRejectedError
+from uscald.errors import CorrectionVerifyError, DeviceError, RobotRejectedError
 from uscald.identification.observations import JOINT_NAMES, Observation
 from uscald.kinematics import RobotModel
 from uscald.offload import Offload, in_thread
@@ -52,7 +55,7 @@ from uscald.protocols.digitizer_can import GateConfig
 from uscald.protocols.simple_message import checksum
 from uscald.service.settings import ServiceSettings
 from uscald.service.store import Store
-from uscald.service.watch import CorrectionWatch
+from uscald.service.watch import CorrectionWatch, same_values
 from uscald.verification import top_face, verification_plan
 
 log = logging.getLogger("uscald.service.runner")
@@ -342,6 +345,8 @@ class Runner:
         self.last_correction: Correction | None = None
         self.watch = CorrectionWatch(store)  # the correction against the history
         self.ended: collections.Counter[str] = collections.Counter()  # this process's runs
+        # the applies found cut short at this start, by what the start did about them
+        self.applies_interrupted: collections.Counter[str] = collections.Counter()
         self.last_ended_at: dict[str, float] = {}
 
     # ------------------------------------------------------------ runs
@@ -538,6 +543,90 @@ class Runner:
         await self.watch.observe(c)
         return c
 
+    # ------------------------------------------------------------ applies cut short
+    def load_cut_short(self, rows: list[dict[str, Any]]) -> None:
+        """The applies cut short at an earlier stop (the daemon killed between their write
+        and its save or rollback) that no start has judged yet (`Store.unchecked_applies`),
+        told to the correction watch before the first link check reads the controller."""
+        for row in rows:
+            a = row["applied"]
+            start = (row.get("result") or {}).get("correction_before") or {}
+            version = a.get("from_version", start.get("version"))  # (before the field)
+            values = a.get("from_values_deg", start.get("values_deg"))
+            if version is None or values is None:
+                log.error("the apply of run %s was cut short, the version it started from "
+                          "not recorded: check the controller's correction", row["id"])
+                continue
+            self.watch.cut_short[row["id"]] = (int(version), [float(v) for v in values])
+
+    async def recover_applies(self) -> None:
+        """At the start, once the devices answer: each apply cut short judged against the
+        controller's correction. Neither the version it started from nor its values, and
+        not saved on the controller: its write, unverified, rolled back to that version's
+        values (read back; not saved, as an apply's own rollback). Saved on the
+        controller: left (the apply saves once its verification passed). Recorded in the
+        run's `applied`; a start that cannot judge it leaves it `unchecked`."""
+        ctl = self.devices.controller
+        for run_id, (version, values) in list(self.watch.cut_short.items()):
+            row = await self.store.get_run(run_id)
+            assert row is not None
+            fields: dict[str, Any] = {}
+            async with self._offsets_lock:
+                try:
+                    now = await ctl.read_correction()
+                    self.last_correction = now
+                    if now.version == version or same_values(values, now.values_deg):
+                        outcome = "nothing_to_undo"
+                        what = (f"nothing written: the controller holds version {version}, "
+                                "the one it started from" if now.version == version else
+                                f"the controller holds version {version}'s values again, "
+                                f"as version {now.version}: nothing to undo")
+                        fields = {"version_after": now.version, "rolled_back": False}
+                    elif now.persisted_version == now.version:
+                        outcome = "kept_persisted"
+                        what = (f"the controller holds version {now.version}, saved on it: "
+                                "left as it is (an apply saves its correction once its "
+                                "verification passed; what it measured was lost with the "
+                                "daemon)")
+                        fields = {"version_after": now.version, "persisted": True,
+                                  "rolled_back": False}
+                    else:
+                        back = await ctl.rollback_correction(to_version=version)
+                        self.last_correction = back
+                        if not same_values(values, back.values_deg):
+                            raise CorrectionVerifyError(
+                                f"the rollback read back version {back.version} "
+                                f"{list(back.values_deg)}, not {values}")
+                        outcome = "rolled_back"
+                        what = (f"version {now.version} written, neither verified nor saved "
+                                f"on the controller: rolled back at the next start to "
+                                f"version {version}'s values as version {back.version}")
+                        fields = {"version_written": now.version,
+                                  "version_after": back.version, "rolled_back": True}
+                        await self.watch.observe(back, written=True)
+                        await self.store.offset_write(
+                            kind="rollback", run_id=run_id, before_version=now.version,
+                            before_deg=list(now.values_deg), after_version=back.version,
+                            after_deg=list(back.values_deg), ok=True, who="uscald (start)",
+                            why=f"the apply of run {run_id} was cut short (the daemon "
+                                f"stopped during it): {what}")
+                except (DeviceError, OSError) as exc:
+                    outcome = "not_judged"
+                    what = (f"not judged at the start ({exc}): check the controller's "
+                            f"correction (uscald correction); if it holds another than "
+                            f"version {version}'s values, not saved, `uscald rollback "
+                            f"{version}`")
+            a = dict(row["applied"] or {})
+            a.update(fields, failed=f"the daemon stopped during the apply (crash or kill); "
+                     f"{what}", checked_at=time.time())
+            if outcome != "not_judged":
+                a.pop("unchecked", None)
+                del self.watch.cut_short[run_id]
+            await self.store.update_run(run_id, applied=a)
+            self.applies_interrupted[outcome] += 1
+            (log.error if outcome == "not_judged" else log.warning)(
+                "the apply of run %s was cut short at the last stop: %s", run_id, what)
+
     async def apply(self, run_id: str, who: str, why: str, auto: bool = False) -> ActiveRun:
         """Start the apply of succeeded run `run_id`, refused (ServiceError) before
         anything moves when it may not be: a job in the run slot (one motion job at a
@@ -646,8 +735,12 @@ class Runner:
                     pass  # a link check that began before the apply ends first
                 log.info("apply of run %s by %s: writing the correction, then measuring the "
                          "verification at its points", run_id, who)
-                await self.store.update_run(run_id, applied={"state": "running", "by": who,
-                                                             "at": time.time()})
+                # the version it starts from: what the next start puts back if the
+                # daemon dies before this ends (recover_applies)
+                await self.store.update_run(run_id, applied={
+                    "state": "running", "by": who, "at": time.time(),
+                    "from_version": before.version,
+                    "from_values_deg": list(before.values_deg)})
                 rows = await self.store.observations(run_id)
                 applier = CorrectionApply(
                     self.robot, self.cell, self.devices, self.run_options(),

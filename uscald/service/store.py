@@ -172,8 +172,9 @@ _CHECK_OBS_COLUMNS = ("idx", "face", "joints_deg", "water_path_mm", "water_path_
 
 
 APPLY_INTERRUPTED = ("the daemon stopped during the apply (crash or kill): the controller may "
-                     "hold the correction unverified, not saved on it; check it (uscald "
-                     "status) and roll back if so")
+                     "hold the correction unverified, not saved on it; the daemon judges it "
+                     "once the devices answer at a start (and rolls it back if so), or check "
+                     "it (uscald correction) and roll back")
 
 
 class StoreError(RuntimeError):
@@ -251,16 +252,29 @@ class Store:
             db.execute("UPDATE checks SET state='interrupted', finished_at=?, failure=? WHERE "
                        "state IN ('queued', 'running')",
                        (time.time(), "the daemon stopped during the check (crash or kill)"))
-        # An apply left running (its verification cut short): said in the run's record.
+        # An apply left running (its verification cut short): said in the run's record,
+        # `unchecked` until a start has judged the controller's correction (a start whose
+        # devices do not answer leaves it so: the next one judges it)
         for run_id, applied in db.execute(
                 "SELECT id, applied FROM runs WHERE applied LIKE '%\"state\": \"running\"%'"
                 ).fetchall():
             a = json.loads(applied)
             if a.get("state") == "running":
-                a.update(state="interrupted", failed=APPLY_INTERRUPTED, finished_at=time.time())
+                a.update(state="interrupted", failed=APPLY_INTERRUPTED, finished_at=time.time(),
+                         unchecked=True)
                 with db:
                     db.execute("UPDATE runs SET applied=? WHERE id=?", (json.dumps(a), run_id))
         return cut
+
+    def _unchecked_applies(self) -> list[dict[str, Any]]:
+        """The runs whose apply was cut short and not judged yet (`applied.unchecked`)."""
+        rows = self.db.execute(
+            f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs WHERE applied LIKE "
+            "'%\"unchecked\": true%' ORDER BY seq").fetchall()
+        return [r for r in map(_row_to_run, rows) if (r["applied"] or {}).get("unchecked")]
+
+    async def unchecked_applies(self) -> list[dict[str, Any]]:
+        return await self._do(self._unchecked_applies)
 
     @classmethod
     def read_only(cls, directory: Path) -> Store:

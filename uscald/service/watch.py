@@ -11,7 +11,11 @@ as good.
   the ALARM. Health says "degraded" with the reason, /metrics' uscald_correction_alarm
   is 1, the status page shows it; what was seen is recorded as not good; applying a run
   is refused until `restore` wrote the last good values back (or the controller holds
-  them again by itself)."""
+  them again by itself);
+- a correction neither the version an apply cut short (the daemon killed during it)
+  started from, nor its values, nor saved on the controller: that apply's write, never
+  verified: the ALARM too, until the start has rolled it back (`Runner.recover_applies`).
+  Saved on the controller, it is the apply's own, saved once its verification passed."""
 
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ log = logging.getLogger("uscald.service.watch")
 _SAME_DEG = 1e-9  # the values travel as decimal text: equal to well below a micro-degree
 
 
-def _same_values(a: list[float], b: tuple[float, ...] | list[float]) -> bool:
+def same_values(a: list[float], b: tuple[float, ...] | list[float]) -> bool:
     return len(a) == len(b) and all(math.isclose(x, y, rel_tol=0.0, abs_tol=_SAME_DEG)
                                     for x, y in zip(a, b, strict=True))
 
@@ -39,6 +43,18 @@ class CorrectionWatch:
         self.alarm: str | None = None
         self.alarms = 0  # raised in this process (a counter for /metrics)
         self._loaded = False
+        # run id -> the version its apply started from and its values, for the applies
+        # cut short at the last stop that the start has not judged yet
+        self.cut_short: dict[str, tuple[int, list[float]]] = {}
+
+    def unverified(self, c: Correction) -> str | None:
+        """The run whose apply, cut short, left `c` on the controller unverified: not the
+        version it started from, not its values, not saved on the controller."""
+        for run_id, (version, values) in self.cut_short.items():
+            if (c.version != version and c.persisted_version != c.version
+                    and not same_values(values, c.values_deg)):
+                return run_id
+        return None
 
     async def observe(self, c: Correction, *, written: bool = False) -> str | None:
         """Compare what the controller holds with the history and record it; returns the
@@ -50,7 +66,8 @@ class CorrectionWatch:
         crc = c.checksum & 0xFFFFFFFF
         reason = None if written else self._judge(c, crc)
         if reason is None:
-            if self.good is not None and c.version > self.good["version"] and not written:
+            if (self.good is not None and c.version > self.good["version"] and not written
+                    and not self.cut_short):  # (else: the apply cut short, saved it)
                 log.warning("the controller holds correction version %d %s, written "
                             "outside this daemon (the history's last was version %d)",
                             c.version, list(c.values_deg), self.good["version"])
@@ -71,6 +88,14 @@ class CorrectionWatch:
         return reason
 
     def _judge(self, c: Correction, crc: int) -> str | None:
+        run_id = self.unverified(c)
+        if run_id is not None:
+            v = self.cut_short[run_id][0]
+            return (f"the controller holds correction version {c.version} "
+                    f"{list(c.values_deg)}, not saved on it (persisted version "
+                    f"{c.persisted_version}): the write of run {run_id}'s apply, never "
+                    "verified (the daemon stopped during it: crash or kill); its start "
+                    f"was version {v}: `uscald rollback {v}` puts its values back")
         g = self.good
         if g is None:
             return None  # nothing recorded yet: the first sight is the baseline
@@ -81,7 +106,7 @@ class CorrectionWatch:
                     f"{list(c.values_deg)} ({last}): a controller restarted without its "
                     f"saved data?{fix}")
         if c.version == g["version"] and (
-                not _same_values(g["values_deg"], c.values_deg)
+                not same_values(g["values_deg"], c.values_deg)
                 or (g["checksum"] is not None and g["checksum"] != crc)):
             return (f"the controller's correction version {c.version} holds "
                     f"{list(c.values_deg)} (checksum {crc:08x}), not what the history "
