@@ -84,7 +84,9 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     # what goes to the controller: the deployable offsets (the controller's nominal
     # kinematics' best over the scan volume), the identified ones beside them
     assert list(res["correction_offsets_deg"].values()) == res["deployment"]["offsets_deg"]
-    assert res["deployment"]["identified_offsets_deg"] == list(res["offsets_deg"].values())
+    # (the identified ones with joint 6's for the beam: docs/method.md, section 13)
+    assert res["deployment"]["identified_offsets_deg"] == list(
+        res["beam_offsets_deg"].values())
     want = [b + o for b, o in zip(before["values_deg"], res["correction_offsets_deg"].values(),
                                   strict=True)]
     assert after["values_deg"] == pytest.approx(want, abs=1e-12)
