@@ -160,11 +160,19 @@ def identify(
     block: CalibrationBlock,
     observations: list[Observation] | ObservationSet,
     options: IdentificationOptions | None = None,
+    *,
+    start: CalibrationResult | None = None,
 ) -> CalibrationResult:
     """Joint offsets (and the block, squint, sound speed) from normal-incidence observations.
 
     `mount` and `block` are the nominal ones (the holder drawing, the block's nominal
     orientation); the block's position is always estimated.
+
+    `start`: a result of these observations with the same unknowns and other sigmas
+    (identification.weighting's re-estimations), where the fit starts instead of the
+    nominal start; with the extended model, its identifiable set is where the reduction
+    starts instead of the plain model's fit (_identify_extended). The same minimum and
+    the same settled set are reached, at about a third of the cost.
     """
     options = options or IdentificationOptions()
     model = build_model(robot, mount, block, observations, options)
@@ -172,7 +180,10 @@ def identify(
         # Numeric warnings (overflow in a trial step, ...) become one line of the
         # result's warnings, not numpy's text on stderr.
         warnings.simplefilter("always")
-        result = _identify_extended(model) if options.extended else _identify(model)
+        if options.extended:
+            result = _identify_extended(model, start)
+        else:
+            result = _identify(model, None if start is None else _start_vector(model, start))
     numeric = [w for w in caught if issubclass(w.category, RuntimeWarning)]
     if numeric:
         result.warnings.append(
@@ -390,6 +401,15 @@ def _transfer(src: MeasurementModel, x: Array, dst: MeasurementModel) -> Array:
     return y
 
 
+def _start_vector(model: MeasurementModel, start: CalibrationResult) -> Array:
+    """`start`'s estimate in `model`'s layout (internal units)."""
+    values = {p.name: p.value for p in start.parameters}
+    names = model.layout.names
+    if not set(names) <= set(values):
+        raise ValueError(f"start: the result has no {sorted(set(names) - set(values))}")
+    return np.array([values[n] / model.layout.report_scale(n) for n in names])
+
+
 def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
             ) -> tuple[IdentificationOptions, _Fixed]:
     """The identifiable set at x_full: offsets first, then the block, tool and water
@@ -400,17 +420,7 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
     _, J = full.evaluate(x_full)
     assert J is not None
     ident = identifiable_set(J, names, full.layout.prior(), stages)
-    kept = set(ident.kept)
-    o = full.layout.options
-    opts = replace(
-        model.layout.options, extended=False,
-        dh_parameters=tuple(n for n in ALL_DH if n in kept),
-        estimate_block_tilt=tuple(a for a in o.estimate_block_tilt if f"block_tilt_{a}" in kept),
-        estimate_squint_in_plane=o.estimate_squint_in_plane and "squint_in_plane" in kept,
-        estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
-        estimate_compliance=tuple(j for j in o.estimate_compliance
-                                  if f"compliance_j{j}" in kept),
-    )
+    opts = _kept_options(model, full, set(ident.kept))
     prior = dict(zip(names, full.layout.prior(), strict=True))
     top = int(np.argmax(model.block.normals[:, 2]))
     fixed = _Fixed(kept=ident.kept)
@@ -422,12 +432,38 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
     return opts, fixed
 
 
-def _identify_extended(model: MeasurementModel) -> CalibrationResult:
+def _kept_options(model: MeasurementModel, full: MeasurementModel, kept: set[str]
+                  ) -> IdentificationOptions:
+    """The plain options of the extended model's unknowns reduced to `kept`."""
+    o = full.layout.options
+    return replace(
+        model.layout.options, extended=False,
+        dh_parameters=tuple(n for n in ALL_DH if n in kept),
+        estimate_block_tilt=tuple(a for a in o.estimate_block_tilt if f"block_tilt_{a}" in kept),
+        estimate_squint_in_plane=o.estimate_squint_in_plane and "squint_in_plane" in kept,
+        estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
+        estimate_compliance=tuple(j for j in o.estimate_compliance
+                                  if f"compliance_j{j}" in kept),
+    )
+
+
+def _identify_extended(model: MeasurementModel, start: CalibrationResult | None = None
+                       ) -> CalibrationResult:
     """The offsets with every D-H delta, the levelling, the squint and the sound speed,
     reduced to what these observations identify (docs/method.md, section 11): a first
     fit of the plain model gives the point; there the prior-scaled Jacobian of the whole
     set is pivoted (identification.observability.identifiable_set); the kept set is
-    fitted, and the reduction repeated once at that solution."""
+    fitted, and the reduction repeated once at that solution.
+
+    With `start` (a result of an extended identification of these observations: the
+    weights' re-estimation), its identifiable set and estimate replace the plain fit's
+    set and point: the reduction is then judged at the solution of that set, as the
+    cold path's second reduction is, and the set refitted only if it changes. A
+    departure from the cold path (issue 21): that one's plain fit and first reduced fit
+    only lead to the settled set; the weights' re-estimations move the minimum little
+    (a few of its sigmas), so the previous set's fit from the previous estimate is
+    already the settled one's (tests/test_solver_warm.py holds the two to each other).
+    """
     o = model.layout.options
     tilt = tuple(a for a in ("x", "y") if a not in o.estimate_block_tilt)
     full_opts = replace(o, extended=False, dh_parameters=ALL_DH,
@@ -435,9 +471,14 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
     full = _rebuild(model, full_opts)
     plain = _rebuild(model, replace(o, extended=False))
     check_observability(plain, plain.initial_guess())
-    x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
-    src = plain
-    opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    if start is None or not start.identifiable:
+        x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
+        src = plain
+        opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    else:
+        opts = _kept_options(model, full, set(start.identifiable))
+        src = _rebuild(model, opts)
+        x = _start_vector(src, start)
     fit: _Fit | None = None
     for _ in range(2):
         reduced = _rebuild(model, opts)

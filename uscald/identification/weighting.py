@@ -43,9 +43,16 @@ def identify_weighted(
     options: IdentificationOptions | None = None,
     *,
     iterations: int = 4,
+    warm: bool = True,
 ) -> tuple[CalibrationResult, IdentificationOptions]:
     """`identify` with the angle and distance sigmas estimated from the residuals; the
-    result and the options (with those sigmas) it was computed with."""
+    result and the options (with those sigmas) it was computed with.
+
+    `warm`: each fit after the first starts from the previous one's result (`identify`'s
+    `start`: its estimate and, extended, its identifiable set), where the former path
+    (`warm=False`, kept as the reference of tests/test_solver_warm.py) solved each
+    afresh from the nominal start; the same results within the fits' own noise, in
+    about half the time (issue 21)."""
     final = options or IdentificationOptions()
     # A single bad observation (an outlier, a mislabelled face) is named with the assumed
     # sigmas, before it could inflate the estimated ones; a misfit of the whole set may
@@ -82,6 +89,8 @@ def identify_weighted(
         opts = replace(opts, angle_sigma_deg=float(s_ang), distance_sigma_mm=float(s_mm))
         if done:
             break
-        result = identify(robot, mount, block, observations, opts)
+        result = identify(robot, mount, block, observations, opts,
+                          start=result if warm else None)
     opts = replace(opts, gross_error_alpha=final.gross_error_alpha)
-    return identify(robot, mount, block, observations, opts), opts
+    return identify(robot, mount, block, observations, opts,
+                    start=result if warm else None), opts
