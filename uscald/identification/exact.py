@@ -25,6 +25,7 @@ are too few for a sigma; when an offset is beyond the controller's correction li
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -69,6 +70,10 @@ WATER_PATH_MARGIN_MM = 1.0
 # 1e-10 moves that point by ~1e-10 of itself and saves a fifth of the weighted solve's
 # model evaluations.
 PLAIN_TOL = 1e-10
+# Gauss-Newton's stop (_fit): the step below this fraction of every unknown's a-priori
+# sigma (the fits to 1e-15 before moved their estimate by up to 6e-6 sigma when their
+# start moved by 1e-9: their stop was the cost's rounding, not the estimate's)
+STEP_TOL_SIGMA = 1e-9
 
 
 def build_model(
@@ -114,9 +119,11 @@ def beam_angle_deg(mount: TransducerMount) -> float:
     return float(np.degrees(np.arcsin(min(1.0, s))))
 
 
-def check_observability(model: MeasurementModel, x: Array) -> list[str]:
+def check_observability(model: MeasurementModel, x: Array, J: Array | None = None
+                        ) -> list[str]:
     """Raise if the unknowns cannot be told apart at x (structurally: too few equations,
-    a near-coaxial beam, a direction no observation sees); return warnings."""
+    a near-coaxial beam, a direction no observation sees); return warnings. `J`: the
+    Jacobian at x, when the caller has it."""
     layout = model.layout
     opts = layout.options
     n = len(layout)
@@ -139,8 +146,9 @@ def check_observability(model: MeasurementModel, x: Array) -> list[str]:
             f"{opts.min_beam_angle_deg:g} deg minimum)",
             ["offset_j6"],
         )
-    _, J = model.evaluate(x)
-    assert J is not None
+    if J is None:
+        _, J = model.evaluate(x)
+        assert J is not None
     report = analyse(J, layout.names, layout.prior())
     _raise_unobservable(report.unobservable, n)
     return []
@@ -230,16 +238,59 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
         return r, J
 
     m3, n = 3 * len(model.obs), len(model.layout)
-    sol = least_squares(
-        # (copies to MINPACK: the kept arrays stay the model's)
-        lambda x: evaluate(x)[0].copy(), x0, jac=lambda x: evaluate(x)[1].copy(),
-        method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=200 * n,
-        x_scale="jac",
-    )
+    sol = _gauss_newton(evaluate, x0) if m3 > n else None
+    if sol is None:
+        sol = least_squares(
+            # (copies to MINPACK: the kept arrays stay the model's)
+            lambda x: evaluate(x)[0].copy(), x0, jac=lambda x: evaluate(x)[1].copy(),
+            method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol,
+            max_nfev=200 * n, x_scale="jac",
+        )
     x = np.array(sol.x)
-    x[:6] = _wrap_rad(x[:6])
+    if np.any(np.abs(x[:6]) > np.pi):
+        # (only then: the wrap moves the last bit of every angle, and the point is then
+        # one not evaluated)
+        x[:6] = _wrap_rad(x[:6])
     r, J = evaluate(x)
     return _Fit(x, r, J, sol)
+
+
+def _gauss_newton(evaluate: Callable[[Array], tuple[Array, Array]], x0: Array,
+                  max_steps: int = 30) -> OptimizeResult | None:
+    """Gauss-Newton steps from x0 until the step is below STEP_TOL_SIGMA of every
+    unknown's a-priori sigma; None, for MINPACK's Levenberg-Marquardt to take over,
+    when a step raises the cost, the Jacobian is rank-deficient or the steps do not
+    settle. A departure from the former fits (issue 21), MINPACK's from the start with
+    its tolerances at 1e-15: the same minimum (tests/test_solver_reference.py), in about
+    half the evaluations, since near it (a warm start, or the nominal start of this
+    mildly nonlinear model) each full step gains an order of magnitude or more and none
+    is rejected."""
+    from scipy.optimize import OptimizeResult  # (where used: see _fit)
+
+    x = np.array(x0, dtype=float)
+    r, J = evaluate(x)
+    cost, nfev = float(r @ r), 1
+    for _ in range(max_steps):
+        U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+        if not sv[-1] > sv[0] * 1e-12:
+            return None
+        V = Vt.T / sv
+        dx = -V @ (U.T @ r)
+        sigma = np.sqrt(np.einsum("ij,ij->i", V, V))
+        if np.max(np.abs(dx) / sigma) < STEP_TOL_SIGMA:
+            return OptimizeResult(x=x, nfev=nfev, njev=nfev, success=True, status=1,
+                                  message="Gauss-Newton: the step below "
+                                          f"{STEP_TOL_SIGMA:g} of the sigmas")
+        x_new = x + dx
+        r, J = evaluate(x_new)
+        nfev += 1
+        new_cost = float(r @ r)
+        # (near the minimum the cost's rounding is ~1e-12 of it: whitened residuals of
+        # ~1 are differences of terms of ~1e5; whether it is reached is the step's test)
+        if not new_cost <= cost * (1.0 + 1e-9):
+            return None
+        x, cost = x_new, new_cost
+    return None
 
 
 def _wrap_rad(a: Array) -> Array:
@@ -463,15 +514,17 @@ def _identify_extended(model: MeasurementModel, start: CalibrationResult | None 
     only lead to the settled set; the weights' re-estimations move the minimum little
     (a few of its sigmas), so the previous set's fit from the previous estimate is
     already the settled one's (tests/test_solver_warm.py holds the two to each other).
+    The plain model's observability check is then not repeated (these observations
+    passed it; the reduced set's is checked at its start and at its solution).
     """
     o = model.layout.options
     tilt = tuple(a for a in ("x", "y") if a not in o.estimate_block_tilt)
     full_opts = replace(o, extended=False, dh_parameters=ALL_DH,
                         estimate_block_tilt=o.estimate_block_tilt + tilt)
     full = _rebuild(model, full_opts)
-    plain = _rebuild(model, replace(o, extended=False))
-    check_observability(plain, plain.initial_guess())
     if start is None or not start.identifiable:
+        plain = _rebuild(model, replace(o, extended=False))
+        check_observability(plain, plain.initial_guess())
         x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
         src = plain
         opts, fixed = _reduce(model, full, _transfer(src, x, full))
@@ -550,7 +603,8 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     o = layout.options
     n = len(layout)
     x0 = model.initial_guess() if x0 is None else x0
-    warns = check_observability(model, x0)
+    # (a given fit ends at x0: its Jacobian is x0's)
+    warns = check_observability(model, x0, None if fit is None else fit.J)
     fit = _fit(model, x0) if fit is None else fit
     x, J, sol = fit.x, fit.J, fit.sol
     # Observability where it matters: at the solution, with the prior ranges.
