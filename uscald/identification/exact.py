@@ -24,6 +24,7 @@ are too few for a sigma; when an offset is beyond the controller's correction li
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -124,6 +125,19 @@ def check_observability(model: MeasurementModel, x: Array, J: Array | None = Non
     """Raise if the unknowns cannot be told apart at x (structurally: too few equations,
     a near-coaxial beam, a direction no observation sees); return warnings. `J`: the
     Jacobian at x, when the caller has it."""
+    warns = _check_structure(model)
+    if J is None:
+        _, J = model.evaluate(x)
+        assert J is not None
+    layout = model.layout
+    report = analyse(J, layout.names, layout.prior())
+    _raise_unobservable(report.unobservable, len(layout))
+    return warns
+
+
+def _check_structure(model: MeasurementModel) -> list[str]:
+    """check_observability's tests that need no Jacobian: the equations' count, the
+    beam's angle to joint 6."""
     layout = model.layout
     opts = layout.options
     n = len(layout)
@@ -146,11 +160,6 @@ def check_observability(model: MeasurementModel, x: Array, J: Array | None = Non
             f"{opts.min_beam_angle_deg:g} deg minimum)",
             ["offset_j6"],
         )
-    if J is None:
-        _, J = model.evaluate(x)
-        assert J is not None
-    report = analyse(J, layout.names, layout.prior())
-    _raise_unobservable(report.unobservable, n)
     return []
 
 
@@ -215,6 +224,19 @@ class _Fit:
     def variance_factor(self) -> float:
         return float(self.r @ self.r) / self.dof if self.dof > 0 else float("nan")
 
+    @functools.cached_property
+    def svd(self) -> tuple[Array, Array, Array]:
+        """J = U S V^T (thin), once for the tests, the covariance and the sensitivities."""
+        U, sv, Vt = np.linalg.svd(self.J, full_matrices=False)
+        return U, sv, Vt
+
+    def solve(self, B: Array) -> Array:
+        """The least-squares solution of J X = B (np.linalg.lstsq's, with its cutoff)."""
+        U, sv, Vt = self.svd
+        keep = sv > np.finfo(float).eps * max(self.J.shape) * sv[0]
+        out: Array = (Vt[keep].T / sv[keep]) @ (U[:, keep].T @ B)
+        return out
+
 
 def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
     # scipy where a fit runs: the daemon imports this module but runs its fits in its
@@ -271,12 +293,21 @@ def _gauss_newton(evaluate: Callable[[Array], tuple[Array, Array]], x0: Array,
     r, J = evaluate(x)
     cost, nfev = float(r @ r), 1
     for _ in range(max_steps):
-        U, sv, Vt = np.linalg.svd(J, full_matrices=False)
-        if not sv[-1] > sv[0] * 1e-12:
+        # The normal equations of the unit-norm columns, by Cholesky (a fifth of an SVD's
+        # time): their error only slows the steps, the minimum is where J^T r vanishes.
+        d = np.linalg.norm(J, axis=0)
+        if not np.all(d > 0):
             return None
-        V = Vt.T / sv
-        dx = -V @ (U.T @ r)
-        sigma = np.sqrt(np.einsum("ij,ij->i", V, V))
+        Js = J / d
+        try:
+            Linv = np.linalg.inv(np.linalg.cholesky(Js.T @ Js))
+        except np.linalg.LinAlgError:
+            return None
+        y = Linv @ (Js.T @ r)
+        dx = -(Linv.T @ y) / d
+        sigma = np.sqrt(np.einsum("ki,ki->i", Linv, Linv)) / d  # diag (J^T J)^-1
+        if not np.all(np.isfinite(dx)):
+            return None
         if np.max(np.abs(dx) / sigma) < STEP_TOL_SIGMA:
             return OptimizeResult(x=x, nfev=nfev, njev=nfev, success=True, status=1,
                                   message="Gauss-Newton: the step below "
@@ -323,7 +354,7 @@ def _tests(fit: _Fit, alpha: float) -> _Tests:
     # The residuals' cofactor is I - H, H = U U^T (J = U S V^T); each observation's three
     # residuals tested together against their 3x3 block (Baarda's data snooping, the
     # multivariate form), at alpha / m so that the m tests share the false-alarm rate.
-    U, sv, _ = np.linalg.svd(fit.J, full_matrices=False)
+    U, sv, _ = fit.svd
     U = U[:, sv > sv[0] * 1e-12]
     r = fit.r.reshape(m, 3)
     Ub = U.reshape(m, 3, -1)
@@ -573,7 +604,7 @@ def _rebuild(model: MeasurementModel, options: IdentificationOptions) -> Measure
                             ParameterLayout(model.layout.faces, options))
 
 
-def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, float]
+def _systematic(model: MeasurementModel, fit: _Fit, sources: dict[str, float]
                 ) -> dict[str, Array]:
     """Each source's effect on the offsets (rad, per joint) when it sits at its
     tolerance's standard deviation (uniform: tolerance / sqrt(3)): the fit's sensitivity
@@ -589,10 +620,10 @@ def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, 
         o, estimate_squint_out_of_plane=True, estimate_block_tilt=axes,
         dh_parameters=tuple(n for n in ALL_DH if n in o.dh_parameters or n in names),
         estimate_compliance=tuple(sorted(set(o.estimate_compliance) | joints))))
-    _, Js = sup.evaluate(_transfer(model, x, sup))
+    _, Js = sup.evaluate(_transfer(model, fit.x, sup))
     assert Js is not None
     cols = Js[:, [sup.layout.index[n] for n in names]]
-    sens = -np.linalg.lstsq(J, cols, rcond=None)[0][:6]  # d(offsets)/d(source)
+    sens = -fit.solve(cols)[:6]  # d(offsets)/d(source)
     return {n: sens[:, i] * sources[n] / np.sqrt(3.0) for i, n in enumerate(names)}
 
 
@@ -603,9 +634,12 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     o = layout.options
     n = len(layout)
     x0 = model.initial_guess() if x0 is None else x0
-    # (a given fit ends at x0: its Jacobian is x0's)
-    warns = check_observability(model, x0, None if fit is None else fit.J)
-    fit = _fit(model, x0) if fit is None else fit
+    if fit is None:
+        warns = check_observability(model, x0)
+        fit = _fit(model, x0)
+    else:
+        # a given fit ends at x0: the check at x0 is the one at the solution below
+        warns = _check_structure(model)
     x, J, sol = fit.x, fit.J, fit.sol
     # Observability where it matters: at the solution, with the prior ranges.
     report = analyse(J, layout.names, layout.prior())
@@ -624,7 +658,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
             f"degrees of freedom: the observations are better than the assumed sigmas "
             f"(angle {o.angle_sigma_deg:g} deg, distance {o.distance_sigma_mm:g} mm)"
         )
-    _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    _, sv, Vt = fit.svd
     cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
     cov = cov_unit * s2
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
@@ -638,7 +672,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         sources["block_tilt_z"] = float(np.radians(o.block_yaw_tol_deg))
     if fixed is not None:
         sources.update(fixed.priors)
-    effects = _systematic(model, x, J, sources)
+    effects = _systematic(model, fit, sources)
     sys_rad = np.sqrt(sum((e**2 for e in effects.values()), np.zeros(6)))
     sigma_random = sigma[:6].copy()
     sigma[:6] = np.hypot(sigma[:6], sys_rad)
