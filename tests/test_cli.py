@@ -293,14 +293,14 @@ def test_solve_numeric_warnings_are_one_line(
 
     import uscald.identification.weighting as weighting
 
-    real = weighting.identify
+    real = weighting.identify_with_redundancy
 
     def noisy(*a, **k):  # type: ignore[no-untyped-def]
         warnings.warn("overflow encountered in multiply", RuntimeWarning, stacklevel=1)
         np.float64(1e308) * 10  # numpy's own RuntimeWarning
         return real(*a, **k)
 
-    monkeypatch.setattr(weighting, "identify", noisy)
+    monkeypatch.setattr(weighting, "identify_with_redundancy", noisy)
     f = tmp_path / "o.json"
     f.write_text(json.dumps(obs_doc))
     assert main(["solve", str(f)]) == 0

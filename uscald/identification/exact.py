@@ -66,15 +66,17 @@ CORRELATION_REPORTED = 0.9
 # A measured water path may exceed the transducer's nominal range by the sound-speed
 # error and the noise (the range is on the true path); beyond this it is no reading.
 WATER_PATH_MARGIN_MM = 1.0
-# The extended identification's first fit, of the plain model, only gives the point at
-# which the set is reduced and the start of the reduced fits (which converge to 1e-15):
-# 1e-10 moves that point by ~1e-10 of itself and saves a fifth of the weighted solve's
-# model evaluations.
-PLAIN_TOL = 1e-10
 # Gauss-Newton's stop (_fit): the step below this fraction of every unknown's a-priori
 # sigma (the fits to 1e-15 before moved their estimate by up to 6e-6 sigma when their
 # start moved by 1e-9: their stop was the cost's rounding, not the estimate's)
 STEP_TOL_SIGMA = 1e-9
+# The extended identification's first fit, of the plain model, only gives the point at
+# which the set is reduced and the start of the reduced fits (which converge to
+# STEP_TOL_SIGMA): within 1e-3 of its sigmas that point is the solution's for the
+# reduction (its information |R_kk| moves by far less than its margin to the threshold)
+# and saves two of its six evaluations; MINPACK's tolerance, should it take over.
+PLAIN_STEP_TOL_SIGMA = 1e-3
+PLAIN_TOL = 1e-10
 
 
 def build_model(
@@ -191,6 +193,23 @@ def identify(
     starts instead of the plain model's fit (_identify_extended). The same minimum and
     the same settled set are reached, at about a third of the cost.
     """
+    return identify_with_redundancy(robot, mount, block, observations, options,
+                                    start=start)[0]
+
+
+def identify_with_redundancy(
+    robot: RobotModel,
+    mount: TransducerMount,
+    block: CalibrationBlock,
+    observations: list[Observation] | ObservationSet,
+    options: IdentificationOptions | None = None,
+    *,
+    start: CalibrationResult | None = None,
+) -> tuple[CalibrationResult, Array, Array]:
+    """`identify`'s result, with the whitened residuals (3m,) at its solution and the
+    redundancy of each, 1 - h_ii (h the hat matrix of the whitened problem, J (J^T J)^+
+    J^T): what identification.weighting estimates the sigmas from, the fit's own
+    (it evaluated the model there again before)."""
     options = options or IdentificationOptions()
     model = build_model(robot, mount, block, observations, options)
     with warnings.catch_warnings(record=True) as caught:
@@ -198,15 +217,19 @@ def identify(
         # result's warnings, not numpy's text on stderr.
         warnings.simplefilter("always")
         if options.extended:
-            result = _identify_extended(model, start)
+            result, fit = _identify_extended(model, start)
         else:
-            result = _identify(model, None if start is None else _start_vector(model, start))
+            result, fit = _identify(model, None if start is None
+                                    else _start_vector(model, start))
     numeric = [w for w in caught if issubclass(w.category, RuntimeWarning)]
     if numeric:
         result.warnings.append(
             f"{len(numeric)} numeric warning(s) during the solve, first: {numeric[0].message}"
         )
-    return result
+    U, sv, _ = fit.svd
+    keep = sv**2 > 1e-15 * sv[0] ** 2  # (the cutoff of pinv(J^T J), the former way)
+    redundancy = 1.0 - np.einsum("ij,ij->i", U[:, keep], U[:, keep])
+    return result, fit.r, redundancy
 
 
 @dataclass
@@ -238,7 +261,8 @@ class _Fit:
         return out
 
 
-def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
+def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15,
+         step_tol: float = STEP_TOL_SIGMA) -> _Fit:
     # scipy where a fit runs: the daemon imports this module but runs its fits in its
     # worker process (uscald.offload), and keeps scipy's ~75 MB out of its memory
     from scipy.optimize import least_squares
@@ -260,7 +284,7 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
         return r, J
 
     m3, n = 3 * len(model.obs), len(model.layout)
-    sol = _gauss_newton(evaluate, x0) if m3 > n else None
+    sol = _gauss_newton(evaluate, x0, step_tol) if m3 > n else None
     if sol is None:
         sol = least_squares(
             # (copies to MINPACK: the kept arrays stay the model's)
@@ -278,9 +302,9 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
 
 
 def _gauss_newton(evaluate: Callable[[Array], tuple[Array, Array]], x0: Array,
-                  max_steps: int = 30) -> OptimizeResult | None:
-    """Gauss-Newton steps from x0 until the step is below STEP_TOL_SIGMA of every
-    unknown's a-priori sigma; None, for MINPACK's Levenberg-Marquardt to take over,
+                  step_tol: float, max_steps: int = 30) -> OptimizeResult | None:
+    """Gauss-Newton steps from x0 until the step is below `step_tol` of every unknown's
+    a-priori sigma; None, for MINPACK's Levenberg-Marquardt to take over,
     when a step raises the cost, the Jacobian is rank-deficient or the steps do not
     settle. A departure from the former fits (issue 21), MINPACK's from the start with
     its tolerances at 1e-15: the same minimum (tests/test_solver_reference.py), in about
@@ -308,10 +332,10 @@ def _gauss_newton(evaluate: Callable[[Array], tuple[Array, Array]], x0: Array,
         sigma = np.sqrt(np.einsum("ki,ki->i", Linv, Linv)) / d  # diag (J^T J)^-1
         if not np.all(np.isfinite(dx)):
             return None
-        if np.max(np.abs(dx) / sigma) < STEP_TOL_SIGMA:
+        if np.max(np.abs(dx) / sigma) < step_tol:
             return OptimizeResult(x=x, nfev=nfev, njev=nfev, success=True, status=1,
-                                  message="Gauss-Newton: the step below "
-                                          f"{STEP_TOL_SIGMA:g} of the sigmas")
+                                  message=f"Gauss-Newton: the step below {step_tol:g} of "
+                                          "the sigmas")
         x_new = x + dx
         r, J = evaluate(x_new)
         nfev += 1
@@ -530,7 +554,7 @@ def _kept_options(model: MeasurementModel, full: MeasurementModel, kept: set[str
 
 
 def _identify_extended(model: MeasurementModel, start: CalibrationResult | None = None
-                       ) -> CalibrationResult:
+                       ) -> tuple[CalibrationResult, _Fit]:
     """The offsets with every D-H delta, the levelling, the squint and the sound speed,
     reduced to what these observations identify (docs/method.md, section 11): a first
     fit of the plain model gives the point; there the prior-scaled Jacobian of the whole
@@ -556,7 +580,7 @@ def _identify_extended(model: MeasurementModel, start: CalibrationResult | None 
     if start is None or not start.identifiable:
         plain = _rebuild(model, replace(o, extended=False))
         check_observability(plain, plain.initial_guess())
-        x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
+        x = _fit(plain, plain.initial_guess(), PLAIN_TOL, PLAIN_STEP_TOL_SIGMA).x
         src = plain
         opts, fixed = _reduce(model, full, _transfer(src, x, full))
     else:
@@ -628,8 +652,10 @@ def _systematic(model: MeasurementModel, fit: _Fit, sources: dict[str, float]
 
 
 def _identify(model: MeasurementModel, x0: Array | None = None,
-              fixed: _Fixed | None = None, fit: _Fit | None = None) -> CalibrationResult:
-    """The result of the fit from x0 (or of `fit`, one of this layout ending at x0)."""
+              fixed: _Fixed | None = None, fit: _Fit | None = None
+              ) -> tuple[CalibrationResult, _Fit]:
+    """The result of the fit from x0 (or of `fit`, one of this layout ending at x0), and
+    that fit."""
     layout = model.layout
     o = layout.options
     n = len(layout)
@@ -725,7 +751,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         condition_number=unit_norm.condition_number,
         prior_condition_number=report.condition_number,
         correlations=pairs,
-        residuals=model.physical_residuals(x),
+        residuals=model.physical(fit.r),  # (the fit's: those at x)
         variance_factor=s2,
         warnings=warns,
         n_observations=len(model.obs),
@@ -738,7 +764,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         identifiable=[] if fixed is None else list(layout.names),
         not_identifiable=_tolerance_sentences(o, effects)
         + ([] if fixed is None else list(fixed.sentences)),
-    )
+    ), fit
 
 
 def _tolerance_sentences(o: IdentificationOptions, effects: dict[str, Array]) -> list[str]:

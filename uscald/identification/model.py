@@ -382,6 +382,10 @@ class MeasurementModel:
     def physical_residuals(self, x: Array) -> Array:
         """Residuals (m, 3) in deg, deg, mm."""
         r, _ = self.evaluate(x, want_jac=False)
+        return self.physical(r)
+
+    def physical(self, r: Array) -> Array:
+        """Whitened residuals (3m,) as residuals (m, 3) in deg, deg, mm."""
         out: Array = r.reshape(-1, 3) / self.w
         out[:, :2] = np.degrees(out[:, :2])
         return out

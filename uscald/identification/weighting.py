@@ -20,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.exact import build_model, fitted_options, identify
+from uscald.identification.exact import identify_with_redundancy
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import CalibrationResult, GrossError, Observation
 from uscald.kinematics import RobotModel
@@ -59,24 +59,20 @@ def identify_weighted(
     # be the assumed sigmas' own, which is what the estimation decides.
     opts = replace(final, gross_error_alpha=0.0)
     try:
-        result = identify(robot, mount, block, observations, final)
+        result, r, red = identify_with_redundancy(robot, mount, block, observations, final)
     except GrossError as exc:
         if exc.kind != "misfit":
             raise
         # The fits that estimate the sigmas run no chi-square test (alpha 0); the final
         # fit, with the sigmas estimated, runs them all. (When the assumed sigmas pass,
         # the fit without the tests is this one: the tests change no estimate.)
-        result = identify(robot, mount, block, observations, opts)
+        result, r, red = identify_with_redundancy(robot, mount, block, observations, opts)
     for _ in range(iterations):
-        model = build_model(robot, mount, block, observations, fitted_options(opts, result))
-        layout = model.layout
-        x = np.array([p.value / layout.report_scale(p.name) for p in result.parameters])
-        r, J = model.evaluate(x)
-        assert J is not None
-        # Redundancy of each row, 1 - h_ii (h the hat matrix of the whitened problem):
-        # each group's share of the degrees of freedom, exactly.
-        Q = np.linalg.pinv(J.T @ J)
-        red = (1.0 - np.einsum("ij,jk,ik->i", J, Q, J)).reshape(-1, 3)
+        # The whitened residuals at the solution and the redundancy of each row, 1 - h_ii
+        # (h the hat matrix of the whitened problem): each group's share of the degrees
+        # of freedom, exactly. (The fit's own: the model was evaluated there once more
+        # before, issue 21.)
+        red = red.reshape(-1, 3)
         rr = r.reshape(-1, 3) ** 2
         r_ang, r_mm = float(red[:, :2].sum()), float(red[:, 2].sum())
         if r_ang <= 1.0 or r_mm <= 1.0:
@@ -89,8 +85,8 @@ def identify_weighted(
         opts = replace(opts, angle_sigma_deg=float(s_ang), distance_sigma_mm=float(s_mm))
         if done:
             break
-        result = identify(robot, mount, block, observations, opts,
-                          start=result if warm else None)
+        result, r, red = identify_with_redundancy(robot, mount, block, observations, opts,
+                                                  start=result if warm else None)
     opts = replace(opts, gross_error_alpha=final.gross_error_alpha)
-    return identify(robot, mount, block, observations, opts,
-                    start=result if warm else None), opts
+    return identify_with_redundancy(robot, mount, block, observations, opts,
+                                    start=result if warm else None)[0], opts
