@@ -370,9 +370,14 @@ class _Tests:
                     and np.max(self.per_observation) <= self.per_observation_limit)
 
 
-def _tests(fit: _Fit, alpha: float) -> _Tests:
-    from scipy.stats import chi2  # (where used: see _fit)
+def _chi2_ppf(p: float, dof: float) -> float:
+    """scipy.stats.chi2.ppf(p, dof), the function it calls (a hundredth of its time)."""
+    from scipy.special import gammaincinv  # (where used: see _fit)
 
+    return float(2.0 * gammaincinv(0.5 * dof, p))
+
+
+def _tests(fit: _Fit, alpha: float) -> _Tests:
     dof = fit.dof
     m = fit.J.shape[0] // 3
     # The residuals' cofactor is I - H, H = U U^T (J = U S V^T); each observation's three
@@ -383,13 +388,18 @@ def _tests(fit: _Fit, alpha: float) -> _Tests:
     r = fit.r.reshape(m, 3)
     Ub = U.reshape(m, 3, -1)
     Q = np.eye(3)[None] - Ub @ Ub.transpose(0, 2, 1)
-    T = np.einsum("ni,nij,nj->n", r, np.linalg.pinv(Q, rcond=1e-9, hermitian=True), r)
+    # r^T Q^+ r, Q^+ as np.linalg.pinv(Q, rcond=1e-9, hermitian=True) takes it (the
+    # eigenvalues below 1e-9 of the block's largest dropped), without forming it
+    w, V = np.linalg.eigh(Q)
+    keep = np.abs(w) > 1e-9 * np.max(np.abs(w), axis=1, keepdims=True)
+    y = np.einsum("nij,ni->nj", V, r)
+    T = np.sum(np.where(keep, y * y / np.where(keep, w, 1.0), 0.0), axis=1)
     return _Tests(
         variance_factor=fit.variance_factor,
-        upper=float(chi2.ppf(1 - alpha, dof) / dof),
-        lower=float(chi2.ppf(alpha, dof) / dof),
+        upper=_chi2_ppf(1 - alpha, dof) / dof,
+        lower=_chi2_ppf(alpha, dof) / dof,
         per_observation=T,
-        per_observation_limit=float(chi2.ppf(1 - alpha / m, 3)),
+        per_observation_limit=_chi2_ppf(1 - alpha / m, 3),
     )
 
 
@@ -570,7 +580,7 @@ def _identify_extended(model: MeasurementModel, start: CalibrationResult | None 
     (a few of its sigmas), so the previous set's fit from the previous estimate is
     already the settled one's (tests/test_solver_warm.py holds the two to each other).
     The plain model's observability check is then not repeated (these observations
-    passed it; the reduced set's is checked at its start and at its solution).
+    passed it; the reduced set's is checked at its solution, _identify).
     """
     o = model.layout.options
     tilt = tuple(a for a in ("x", "y") if a not in o.estimate_block_tilt)
@@ -600,7 +610,8 @@ def _identify_extended(model: MeasurementModel, start: CalibrationResult | None 
         fit = None
     # the set settled: its fit is the solution (fitting it again from there moved the
     # estimate by 1e-10 of a sigma, and cost a tenth of the solve)
-    reduced = _rebuild(model, opts)
+    if fit is None:
+        reduced = _rebuild(model, opts)
     return _identify(reduced, _transfer(src, x, reduced), fixed, fit)
 
 

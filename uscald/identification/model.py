@@ -228,7 +228,11 @@ class MeasurementModel:
         self._dh_at = (np.array([DH_KINDS.index(kind) for _, _, kind in self.dh], dtype=int),
                        np.array([i for i, _, _ in self.dh], dtype=int),
                        np.array([col for _, col, _ in self.dh], dtype=int))
-        self.face_col = np.array([layout.index[f"face_{k}_offset"] for k in obs.face])
+        face_cols = np.array([layout.index.get(f"face_{k}_offset", -1) for k in range(3)])
+        self.face_col = face_cols[obs.face]
+        if np.any(self.face_col < 0):
+            raise ValueError(f"faces {sorted(set(obs.face.tolist()))}: the layout has "
+                             f"{layout.faces}")
         # each observation's two other faces (their normals are its face's tangents), then
         # its own
         faces3 = np.array([[j for j in range(3) if j != f] + [f] for f in range(3)])

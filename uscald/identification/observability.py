@@ -137,20 +137,22 @@ def identifiable_set(J: Array, names: list[str], prior: Array,
         dropped_names += [(names[idx[p]], float(diag[i]) if i < len(diag) else 0.0)
                           for i, p in enumerate(piv[k:], start=k)]
         Q = np.hstack([Q, Qs[:, :k]])
-    K = [col[n] for n in kept]
     out = IdentifiableSet(kept, [])
+    if not dropped_names:
+        return out
+    JK = Js[:, [col[n] for n in kept]]
+    D = Js[:, [col[n] for n, _ in dropped_names]]
     # every dropped column against the kept ones, in one solve
-    betas = np.linalg.lstsq(Js[:, K], Js[:, [col[n] for n, _ in dropped_names]],
-                            rcond=None)[0] if dropped_names else np.zeros((len(K), 0))
+    betas = np.linalg.lstsq(JK, D, rcond=None)[0]
+    # each kept parameter's share of a dropped one's column (the null vector's entries
+    # weighed by what they move in the residuals), all at once
+    d_norms = np.linalg.norm(D, axis=0)
+    shares = (np.abs(betas) * np.linalg.norm(JK, axis=0)[:, None]
+              / np.maximum(d_norms, 1e-300))
     for d, (name, info) in enumerate(dropped_names):
-        c = Js[:, col[name]]
-        beta = betas[:, d]
-        # each kept parameter's share of the dropped one's column (the null vector's
-        # entries weighed by what they move in the residuals)
-        share = np.abs(beta) * np.linalg.norm(Js[:, K], axis=0) / max(
-            float(np.linalg.norm(c)), 1e-300)
-        partners = {kept[i]: float(b) for i, b in enumerate(beta) if share[i] > PARTICIPATION}
-        if np.linalg.norm(c) < 1.0:
+        partners = {kept[i]: float(betas[i, d])
+                    for i in np.flatnonzero(shares[:, d] > PARTICIPATION)}
+        if d_norms[d] < 1.0:
             partners = {}  # at its whole prior range it moves the readings by < 1 sigma
         out.dropped.append((name, info, partners))
     return out
