@@ -122,19 +122,22 @@ def beam_angle_deg(mount: TransducerMount) -> float:
     return float(np.degrees(np.arcsin(min(1.0, s))))
 
 
-def check_observability(model: MeasurementModel, x: Array, J: Array | None = None
-                        ) -> list[str]:
+def check_observability(model: MeasurementModel, x: Array) -> list[str]:
     """Raise if the unknowns cannot be told apart at x (structurally: too few equations,
-    a near-coaxial beam, a direction no observation sees); return warnings. `J`: the
-    Jacobian at x, when the caller has it."""
+    a near-coaxial beam, a direction no observation sees); return warnings."""
+    return _check_at(model, x)[0]
+
+
+def _check_at(model: MeasurementModel, x: Array) -> tuple[list[str], tuple[Array, Array]]:
+    """check_observability, and the residuals and Jacobian at x it evaluated (for the
+    fit that starts there)."""
     warns = _check_structure(model)
-    if J is None:
-        _, J = model.evaluate(x)
-        assert J is not None
+    r, J = model.evaluate(x)
+    assert J is not None
     layout = model.layout
     report = analyse(J, layout.names, layout.prior())
     _raise_unobservable(report.unobservable, len(layout))
-    return warns
+    return warns, (r, J)
 
 
 def _check_structure(model: MeasurementModel) -> list[str]:
@@ -262,7 +265,10 @@ class _Fit:
 
 
 def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15,
-         step_tol: float = STEP_TOL_SIGMA) -> _Fit:
+         step_tol: float = STEP_TOL_SIGMA, at_x0: tuple[Array, Array] | None = None
+         ) -> _Fit:
+    """The least-squares fit from x0; `at_x0`: the residuals and Jacobian there, when
+    the caller has them (the observability check's)."""
     # scipy where a fit runs: the daemon imports this module but runs its fits in its
     # worker process (uscald.offload), and keeps scipy's ~75 MB out of its memory
     from scipy.optimize import least_squares
@@ -271,7 +277,7 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15,
     # the solution is one it evaluated: the residuals are evaluated with their Jacobian
     # (most of one evaluation's cost is the arm's frames, which both share) and the last
     # few points kept.
-    seen: list[tuple[Array, Array, Array]] = []
+    seen: list[tuple[Array, Array, Array]] = [] if at_x0 is None else [(x0, *at_x0)]
 
     def evaluate(x: Array) -> tuple[Array, Array]:
         for point in seen:
@@ -413,8 +419,8 @@ def _subset(model: MeasurementModel, keep: np.ndarray, face: np.ndarray | None =
 
 def _refit_passes(model: MeasurementModel) -> tuple[bool, _Fit | None]:
     try:
-        check_observability(model, model.initial_guess())
-        f = _fit(model, model.initial_guess())
+        x0 = model.initial_guess()
+        f = _fit(model, x0, at_x0=_check_at(model, x0)[1])
     except IdentificationError:
         return False, None
     return _tests(f, model.layout.options.gross_error_alpha).passed, f
@@ -589,8 +595,8 @@ def _identify_extended(model: MeasurementModel, start: CalibrationResult | None 
     full = _rebuild(model, full_opts)
     if start is None or not start.identifiable:
         plain = _rebuild(model, replace(o, extended=False))
-        check_observability(plain, plain.initial_guess())
-        x = _fit(plain, plain.initial_guess(), PLAIN_TOL, PLAIN_STEP_TOL_SIGMA).x
+        x0 = plain.initial_guess()
+        x = _fit(plain, x0, PLAIN_TOL, PLAIN_STEP_TOL_SIGMA, _check_at(plain, x0)[1]).x
         src = plain
         opts, fixed = _reduce(model, full, _transfer(src, x, full))
     else:
@@ -672,8 +678,8 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     n = len(layout)
     x0 = model.initial_guess() if x0 is None else x0
     if fit is None:
-        warns = check_observability(model, x0)
-        fit = _fit(model, x0)
+        warns, at_x0 = _check_at(model, x0)
+        fit = _fit(model, x0, at_x0=at_x0)
     else:
         # a given fit ends at x0: the check at x0 is the one at the solution below
         warns = _check_structure(model)
@@ -731,11 +737,11 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         )
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sigma, sigma)
-    pairs: list[tuple[str, str, float]] = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > CORRELATION_REPORTED:
-                pairs.append((layout.names[i], layout.names[j], float(corr[i, j])))
+    iu, ju = np.triu_indices(n, 1)  # (row by row, as the pairs are listed)
+    c = corr[iu, ju]
+    high = np.isfinite(c) & (np.abs(c) > CORRELATION_REPORTED)
+    pairs = [(layout.names[i], layout.names[j], float(v))
+             for i, j, v in zip(iu[high], ju[high], c[high], strict=True)]
     if not sol.success:
         warns.append(f"solver stopped without converging: {sol.message}")
     params = [
