@@ -212,7 +212,7 @@ def identify_with_redundancy(
     """`identify`'s result, with the whitened residuals (3m,) at its solution and the
     redundancy of each, 1 - h_ii (h the hat matrix of the whitened problem, J (J^T J)^+
     J^T): what identification.weighting estimates the sigmas from, the fit's own
-    (it evaluated the model there again before)."""
+    (weighting evaluated the model there once more before, issue 21)."""
     options = options or IdentificationOptions()
     model = build_model(robot, mount, block, observations, options)
     with warnings.catch_warnings(record=True) as caught:

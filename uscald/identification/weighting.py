@@ -50,9 +50,9 @@ def identify_weighted(
 
     `warm`: each fit after the first starts from the previous one's result (`identify`'s
     `start`: its estimate and, extended, its identifiable set), where the former path
-    (`warm=False`, kept as the reference of tests/test_solver_warm.py) solved each
-    afresh from the nominal start; the same results within the fits' own noise, in
-    about half the time (issue 21)."""
+    (`warm=False`, kept for tests/test_solver_warm.py to hold the two to each other)
+    solved each afresh from the nominal start: the same results within the fits' own
+    noise, a re-estimation's fit in 5 to 10 model evaluations instead of 16 (issue 21)."""
     final = options or IdentificationOptions()
     # A single bad observation (an outlier, a mislabelled face) is named with the assumed
     # sigmas, before it could inflate the estimated ones; a misfit of the whole set may
