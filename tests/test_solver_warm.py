@@ -1,8 +1,9 @@
-"""The daemon's weighted solve with its warm starts (issue 21) held to the former path.
+"""The daemon's weighted solve, fast (issue 21), held to the former implementation.
 
 identify_weighted estimates the sigmas by refitting until they settle; each refit now
-starts from the previous result (its estimate and identifiable set) instead of afresh.
-The results of the former implementation on six whole dry runs of the daemon's procedure
+starts from the previous result (its estimate and identifiable set) instead of afresh,
+and each fit is Gauss-Newton's instead of MINPACK's. The results of the former
+implementation (commit 8682395) on six whole dry runs of the daemon's procedure
 and on two of them with one reading made wrong (a gross error named, then the solve
 without it) are stored in tests/data/dry_runs.json (tests/data/make_dry_runs.py); the
 current one must return the same: the offsets within 1e-6 deg, every other unknown
