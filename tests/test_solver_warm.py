@@ -3,7 +3,8 @@
 identify_weighted estimates the sigmas by refitting until they settle; each refit now
 starts from the previous result (its estimate and identifiable set) instead of afresh,
 and each fit is Gauss-Newton's instead of MINPACK's. The results of the former
-implementation (commit 8682395) on six whole dry runs of the daemon's procedure
+implementation (main at commit 636d915, its squints' priors and lost motion with it) on
+six whole dry runs of the daemon's procedure
 and on two of them with one reading made wrong (a gross error named, then the solve
 without it) are stored in tests/data/dry_runs.json (tests/data/make_dry_runs.py); the
 current one must return the same: the offsets within 1e-6 deg, every other unknown
@@ -35,7 +36,8 @@ SIGMA_RTOL = 1e-6
 
 
 def _observations(run: str) -> list[Observation]:
-    return [Observation(np.array(o["joints_deg"]), o["face"], o["water_path_mm"])
+    return [Observation(np.array(o["joints_deg"]), o["face"], o["water_path_mm"],
+                        o.get("holder", 0))
             for o in DATA["runs"][run]["observations"]]
 
 
@@ -90,7 +92,7 @@ def test_a_gross_error_is_named_as_before_and_its_removal_solves_as_before(  # t
     i = case["observation"]
     q = obs[i].joints_deg.copy()
     q[case["joint"]] += case["deg"]
-    obs[i] = Observation(q, obs[i].face, obs[i].water_path_mm)
+    obs[i] = Observation(q, obs[i].face, obs[i].water_path_mm, obs[i].holder)
     for warm in (True, False):
         with pytest.raises(GrossError) as exc:
             identify_weighted(robot, mount, block, obs, OPTIONS, warm=warm)

@@ -7,9 +7,11 @@ benchmarks/solver_timing.py's problem) for seeds 1 to 6, with the cell's extende
 identification options; ~15 s a run. `results`: the daemon's solve of each
 (identify_weighted with those options) and of GROSS, one reading of a run made wrong:
 the GrossError it raises, and the solve with the named observation left out. Made with
-the implementation before the weighted fit's warm starts (issue 21), which
-tests/test_solver_warm.py holds the current one to; rerun `results` only when a change of
-the results is intended, and say so in the commit.
+the implementation before the weighted fit's warm starts (issue 21): main at 636d915,
+the cold MINPACK path with the squints' priors and the lost motion (the beam-direction
+and lost-motion merges), both parts rerun there when the solver branch was merged with
+it; tests/test_solver_warm.py holds the current one to it. Rerun `results` only when a
+change of the results is intended, and say so in the commit.
 
 Usage: PYTHONPATH=<the implementation> python tests/data/make_dry_runs.py observations|results
 """
@@ -33,9 +35,10 @@ from solver_timing import run_observations  # noqa: E402
 
 SEEDS = range(1, 7)
 # (run, observation, joint index, deg added to its reading): found with the estimated
-# sigmas only (the final fit: 0.02 deg of joint 6 turns the beam, 8 of their sigmas and
-# 2 of the assumed), and found with the assumed ones (joint 4: a water path 8 sigma long)
-GROSS = [("1", 10, 5, 0.02), ("1", 40, 3, 0.02)]
+# sigmas only (the final fit: 0.02 deg of joint 6 turns the beam, 7 of their sigmas and
+# 2 of the assumed), and found with the assumed ones (the first fit: 0.05 deg of joint
+# 4, a water path 6 sigma long)
+GROSS = [("1", 10, 5, 0.02), ("1", 40, 3, 0.05)]
 FILE = HERE / "dry_runs.json"
 
 
@@ -45,7 +48,8 @@ def observations() -> None:
         obs, opt, truth = asyncio.run(run_observations(seed))
         runs[str(seed)] = {
             "observations": [{"joints_deg": [float(v) for v in o.joints_deg],
-                              "face": int(o.face), "water_path_mm": float(o.water_path_mm)}
+                              "face": int(o.face), "water_path_mm": float(o.water_path_mm),
+                              "holder": int(o.holder)}
                              for o in obs],
             "true_offsets_deg": [float(v) for v in truth],
         }
@@ -79,7 +83,8 @@ def results() -> None:
                 "distance_sigma_mm": used.distance_sigma_mm}
 
     def observations_of(run: str) -> list[Observation]:
-        return [Observation(np.array(o["joints_deg"]), o["face"], o["water_path_mm"])
+        return [Observation(np.array(o["joints_deg"]), o["face"], o["water_path_mm"],
+                            o.get("holder", 0))
                 for o in data["runs"][run]["observations"]]
 
     for run, entry in data["runs"].items():
@@ -90,7 +95,7 @@ def results() -> None:
         obs = observations_of(run)
         q = obs[i].joints_deg.copy()
         q[joint] += deg
-        obs[i] = Observation(q, obs[i].face, obs[i].water_path_mm)
+        obs[i] = Observation(q, obs[i].face, obs[i].water_path_mm, obs[i].holder)
         try:
             identify_weighted(robot, mount, block, obs, opts)
             raise SystemExit(f"run {run}, observation {i}: no gross error")

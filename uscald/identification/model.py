@@ -20,7 +20,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from uscald.geometry import CalibrationBlock, TransducerMount, tilt_matrix, tilt_rates
+from uscald.compliance import lost_motion_flank
+from uscald.geometry import (
+    CalibrationBlock,
+    TransducerMount,
+    holder_turn,
+    tilt_matrix,
+    tilt_rates,
+)
 from uscald.identification.observations import ObservationSet
 from uscald.kinematics import (
     CONTROLLER_CORRECTION_LIMIT_DEG,
@@ -43,8 +50,10 @@ class IdentificationOptions:
     """Which unknowns the exact method estimates, and the noise it weighs residuals by.
 
     The six joint offsets and the offsets of the observed faces are always estimated.
-    `estimate_squint_out_of_plane` and a block tilt about base z are offered so that
-    the solver can show why they cannot be estimated with the offsets (docs/method.md).
+    `estimate_squint_out_of_plane` with its tolerance (`squint_out_of_plane_tol_deg` > 0)
+    is estimated with it as its prior (docs/method.md, section 13); without one, it and
+    a block tilt about base z are offered so that the solver can show why they cannot be
+    estimated with the offsets (docs/method.md, section 6).
 
     `extended=True` is the paper's "other parameters" (section 5.2): the D-H deltas,
     the block's levelling, the squint and the sound speed with the offsets, reduced at
@@ -68,6 +77,12 @@ class IdentificationOptions:
     # `compliance_tol` of it (compliance_prior_deg_knm where none is stated).
     compliance_nominal_deg_knm: tuple[float, ...] = ()
     compliance_tol: float = 0.5
+    # Joints (1-6) whose lost motion is estimated: after a unidirectional approach the
+    # gear sits on the flank s_j(q) = uscald.compliance.lost_motion_flank (gravity's where
+    # the robot model's torque gives one), the link at q + b_j s_j(q), b_j half the lost
+    # motion. Only a joint whose flank changes between the observations sees it (a
+    # constant flank is the offset's): the extended reduction drops the others.
+    estimate_lost_motion: tuple[int, ...] = ()
     angle_sigma_deg: float = 0.01
     distance_sigma_mm: float = 0.015
     # Prior ranges: how far each unknown may plausibly be from nominal. They scale the
@@ -82,12 +97,24 @@ class IdentificationOptions:
     # a joint's twist per kN m: 0.05 deg/kNm is a stiffness of 1.1e6 N m/rad (a TX90L-class
     # arm's joints 2 and 3 are stiffer)
     compliance_prior_deg_knm: float = 0.05
+    lost_motion_prior_deg: float = 0.01  # half a TX90L-class joint's lost motion
     # Known only within a tolerance (the holder's certificate, the block's fixture) and
     # invisible to these measurements: each enters the offsets' sigmas as a systematic
     # term, the fit's sensitivity times tolerance / sqrt(3) (CellConfig's
-    # transducer.squint_out_of_plane_tol_deg and block.yaw_tol_deg).
+    # transducer.squint_out_of_plane_tol_deg and block.yaw_tol_deg). A squint that is
+    # estimated (estimate_squint_*) takes its tolerance as its prior instead: a
+    # pseudo-observation squint = 0 with the sigma tolerance / sqrt(3) (uniform within
+    # it), which determines the direction the measurements leave open (joint 6 with the
+    # out-of-plane squint: docs/method.md, section 13) and nothing else; 0: no prior.
     squint_out_of_plane_tol_deg: float = 0.0
+    squint_in_plane_tol_deg: float = 0.0
     block_yaw_tol_deg: float = 0.0
+    # The holder's second orientation the observations with holder = 1 were measured in
+    # (geometry.REVERSALS): "transducer" (turned 180 deg in its holder about its axis:
+    # the squint reverses, which separates it from joint 6) or "flange" (the holder
+    # indexed 180 deg on the flange: it turns about joint 6's own axis and separates
+    # nothing, section 13).
+    reversal: str = "transducer"
     # Refusals (docs/method.md, section 10).
     max_offset_sigma_deg: float = 0.1  # an offset known worse than this is not returned
     min_beam_angle_deg: float = 5.0  # beam to joint 6's axis: below this joint 6 is blind
@@ -122,6 +149,10 @@ class ParameterLayout:
             if j not in range(1, 7):
                 raise ValueError(f"estimate_compliance: joint {j!r} is not one of 1 .. 6")
         names += [f"compliance_j{j}" for j in sorted(set(options.estimate_compliance))]
+        for j in options.estimate_lost_motion:
+            if j not in range(1, 7):
+                raise ValueError(f"estimate_lost_motion: joint {j!r} is not one of 1 .. 6")
+        names += [f"lost_motion_j{j}" for j in sorted(set(options.estimate_lost_motion))]
         self.names = names
         self.index = {n: i for i, n in enumerate(names)}
         self._prior: Array | None = None
@@ -162,6 +193,8 @@ class ParameterLayout:
                 out.append(np.radians(o.dh_angle_prior_deg))
             elif name.startswith("dh_"):
                 out.append(o.dh_length_prior_mm)
+            elif name.startswith("lost_motion_"):
+                out.append(np.radians(o.lost_motion_prior_deg))
             elif name.startswith("compliance_"):
                 c0 = _nominal_compliance(o)[int(name[len("compliance_j"):]) - 1]
                 out.append(np.radians(o.compliance_tol * c0 if c0 > 0
@@ -169,6 +202,17 @@ class ParameterLayout:
             else:
                 out.append(np.radians(o.block_tilt_prior_deg))
         return np.array(out, dtype=float)
+
+    def prior_rows(self) -> tuple[np.ndarray, Array]:
+        """The parameters with a prior (the squints estimated with a stated tolerance):
+        their columns and prior sigmas (rad); the prior's mean is nominal (0)."""
+        o = self.options
+        tol = {"squint_in_plane": o.squint_in_plane_tol_deg,
+               "squint_out_of_plane": o.squint_out_of_plane_tol_deg}
+        rows = [(self.index[n], float(np.radians(t) / np.sqrt(3.0))) for n, t in tol.items()
+                if n in self.index and t > 0]
+        return (np.array([i for i, _ in rows], dtype=int),
+                np.array([sg for _, sg in rows], dtype=float))
 
     def report_scale(self, name: str) -> float:
         """Factor from the internal unit (rad, mm, 1) to the reported one."""
@@ -247,6 +291,16 @@ class MeasurementModel:
                  for i, col, kind in self.dh if kind != "alpha"]
         self._rot, self._trans = _index_columns(rot), _index_columns(trans)
         self._squint = any(n.startswith("squint_") for n in layout.names)
+        # a second holder orientation (a reversal): each observation's holder turn in the
+        # flange, R_k and the face centre c_k + R_k (f - c_k) (geometry.holder_turn)
+        h = obs.holders
+        self.turned = bool(np.any(h))
+        self._Rk = np.repeat(np.eye(3)[None], len(obs), axis=0)
+        self._face_k = np.repeat(np.asarray(mount.face_mm, dtype=float)[None], len(obs), axis=0)
+        if self.turned:
+            R, c = holder_turn(mount, layout.options.reversal)
+            self._Rk[h == 1] = R
+            self._face_k[h == 1] = c + R @ (mount.face_mm - c)
         self._tilt = [(i, layout.index[f"block_tilt_{a}"]) for i, a in enumerate(BLOCK_TILT_AXES)
                       if f"block_tilt_{a}" in layout.index]
         o = layout.options
@@ -265,6 +319,11 @@ class MeasurementModel:
                 raise ValueError(f"estimate_compliance {o.estimate_compliance}: the robot "
                                  f"model {robot.name!r} has no masses ([[masses]])")
             self.tau_knm = robot.gravity.torques_nm(robot, self.q_rad) * 1e-3
+        # lost motion: (joint index, column) and the flank at each reading
+        self.lost_motion = [(j - 1, layout.index[f"lost_motion_j{j}"])
+                            for j in sorted(set(o.estimate_lost_motion))]
+        self.flank = (lost_motion_flank(robot, self.q_rad) if self.lost_motion
+                      else np.zeros((len(obs), 6)))
         self.w = np.array(
             [1.0 / np.radians(o.angle_sigma_deg), 1.0 / np.radians(o.angle_sigma_deg),
              1.0 / o.distance_sigma_mm]
@@ -315,7 +374,7 @@ class MeasurementModel:
         """The nominal values with the faces fitted to the data."""
         x = self.nominal()
         F = self.robot.flange(self.q_rad)
-        p = F[:, :3, 3] + F[:, :3, :3] @ self.mount.face_mm
+        p = F[:, :3, 3] + np.einsum("mij,mj->mi", F[:, :3, :3], self._face_k)
         n = self.block.face_normals[self.obs.face]
         d = np.einsum("ij,ij->i", n, p) - self.obs.water_path_mm
         for k in self.layout.faces:
@@ -336,11 +395,18 @@ class MeasurementModel:
         q = self.q_rad + dq + self.c0 * self.tau_knm
         for j, col in self.compliance:
             q[:, j] += x[col] * self.tau_knm[:, j]
+        for j, col in self.lost_motion:
+            q[:, j] += x[col] * self.flank[:, j]
         F = self._frames(x, q)
         R6 = F[:, 6, :3, :3]
         beam_f = self.mount.squinted_beam(psi, chi)
-        u = R6 @ beam_f
-        p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
+        if self.turned:
+            R6 = R6 @ self._Rk  # the holder's frame: the squint turns with it
+            u = R6 @ beam_f
+            p = F[:, 6, :3, 3] + np.einsum("mij,mj->mi", F[:, 6, :3, :3], self._face_k)
+        else:
+            u = R6 @ beam_f
+            p = F[:, 6, :3, 3] + R6 @ self.mount.face_mm
         # nominal normals, tilted by the estimate
         N = self.block.normals @ tilt_matrix(tilt).T if self._tilt else self.block.normals
         B = N[self._faces3]  # (m, 3, 3): t1, t2, n
@@ -368,6 +434,8 @@ class MeasurementModel:
         J[self._rows, 2, self.face_col] = -w2
         for j, col in self.compliance:  # d(link angle)/dc_j = tau_j
             J[:, :, col] = J[:, :, j] * self.tau_knm[:, j, None]
+        for j, col in self.lost_motion:  # d(link angle)/db_j = s_j
+            J[:, :, col] = J[:, :, j] * self.flank[:, j, None]
         idx = self.layout.index
         if self._squint:
             # the beam turns about R6 w (squint_rates' exact axes), the face stays
