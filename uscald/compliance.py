@@ -92,23 +92,26 @@ class GravityModel:
         return GravityModel(tuple(out), self.stiffness_nm_rad, self.stiffness_tol)
 
 
-def approach_direction(robot: RobotModel, q_rad: Array) -> Array:
+def approach_direction(robot: RobotModel, q_rad: Array, tau_nm: Array | None = None
+                       ) -> Array:
     """(..., 6): the direction (+1 / -1) each joint's last motion takes at q in a
     unidirectional approach (metrology's, uscald.search): against its gravity torque where
     the robot model's masses give one (the motor then leaves the gear on the flank
     gravity holds it against, whatever the gear's friction: one flank, not two), else
-    upwards. Upwards everywhere for a robot model without masses."""
+    upwards. Upwards everywhere for a robot model without masses. `tau_nm`: the gravity
+    torques at q, where the caller has them."""
     q = np.asarray(q_rad, dtype=float)
     if robot.gravity is None:
         return np.ones(q.shape)
-    tau = robot.gravity.torques_nm(robot, q)
+    tau = robot.gravity.torques_nm(robot, q) if tau_nm is None else tau_nm
     out: Array = np.where(np.abs(tau) > APPROACH_TORQUE_NM, -np.sign(tau), 1.0)
     return out
 
 
-def lost_motion_flank(robot: RobotModel, q_rad: Array) -> Array:
+def lost_motion_flank(robot: RobotModel, q_rad: Array, tau_nm: Array | None = None
+                      ) -> Array:
     """(..., 6): the flank (+1 / -1) each joint's gear sits on after that approach: the
     link trails its motor by half the lost motion, q_link = q_encoder + (b / 2) s with
     s = -direction (the regressor of a joint's lost motion, identification.model)."""
-    out: Array = -approach_direction(robot, q_rad)
+    out: Array = -approach_direction(robot, q_rad, tau_nm)
     return out

@@ -627,10 +627,9 @@ def _kept_options(model: MeasurementModel, full: MeasurementModel, kept: set[str
 def _gravity_held(model: MeasurementModel, j: int) -> bool:
     """Whether the robot model's gravity torque holds joint j's gear on one flank at
     every observation (uscald.compliance.APPROACH_TORQUE_NM and more, one sign)."""
-    g = model.robot.gravity
-    if g is None:
+    if model.robot.gravity is None:
         return False
-    tau = g.torques_nm(model.robot, model.q_rad)[:, j]
+    tau = model.gravity_torques_nm()[:, j]
     return bool(np.all(np.abs(tau) > APPROACH_TORQUE_NM)
                 and (np.all(tau > 0) or np.all(tau < 0)))
 
@@ -712,8 +711,11 @@ def fitted_options(options: IdentificationOptions, result: CalibrationResult
 
 
 def _rebuild(model: MeasurementModel, options: IdentificationOptions) -> MeasurementModel:
+    # (the gravity torques at the readings, for the lost motion's flanks and the sag:
+    # once for all the layouts of one solve)
+    tau = None if model.robot.gravity is None else model.gravity_torques_nm()
     return MeasurementModel(model.robot, model.mount, model.block, model.obs,
-                            ParameterLayout(model.layout.faces, options))
+                            ParameterLayout(model.layout.faces, options), torques_nm=tau)
 
 
 def _systematic(model: MeasurementModel, fit: _Fit, sources: dict[str, float]

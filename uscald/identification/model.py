@@ -254,13 +254,18 @@ class MeasurementModel:
         block: CalibrationBlock,
         obs: ObservationSet,
         layout: ParameterLayout,
+        *,
+        torques_nm: Array | None = None,
     ) -> None:
+        """`torques_nm`: the robot model's gravity torques at these readings, where the
+        caller has them (another layout's model of the same observations)."""
         self.robot = robot
         self.mount = mount
         self.block = block
         self.obs = obs
         self.layout = layout
         self.q_rad = np.radians(obs.joints_deg)
+        self.known_torques_nm = torques_nm
         self.dh = [(i, layout.index[f"dh_{kind}_{i + 1}"], kind) for i in range(6)
                    for kind in DH_KINDS if f"dh_{kind}_{i + 1}" in layout.index]
         # the nominal D-H rows as arrays, and where each estimated delta adds to them
@@ -318,12 +323,14 @@ class MeasurementModel:
             if robot.gravity is None:
                 raise ValueError(f"estimate_compliance {o.estimate_compliance}: the robot "
                                  f"model {robot.name!r} has no masses ([[masses]])")
-            self.tau_knm = robot.gravity.torques_nm(robot, self.q_rad) * 1e-3
+            self.tau_knm = self.gravity_torques_nm() * 1e-3
         # lost motion: (joint index, column) and the flank at each reading
         self.lost_motion = [(j - 1, layout.index[f"lost_motion_j{j}"])
                             for j in sorted(set(o.estimate_lost_motion))]
-        self.flank = (lost_motion_flank(robot, self.q_rad) if self.lost_motion
-                      else np.zeros((len(obs), 6)))
+        self.flank = np.zeros((len(obs), 6))
+        if self.lost_motion:
+            self.flank = lost_motion_flank(robot, self.q_rad, None if robot.gravity is None
+                                           else self.gravity_torques_nm())
         self.w = np.array(
             [1.0 / np.radians(o.angle_sigma_deg), 1.0 / np.radians(o.angle_sigma_deg),
              1.0 / o.distance_sigma_mm]
@@ -358,6 +365,14 @@ class MeasurementModel:
         rows[kind, link] += x[col]
         return dh_frames(q, self._theta_off, rows[0], rows[1], np.cos(rows[2]),
                          np.sin(rows[2]))
+
+    def gravity_torques_nm(self) -> Array:
+        """The robot model's gravity torques (N m) at the readings (m, 6), computed once
+        (a third of an extended solve's time when each rebuilt model took them again)."""
+        if self.known_torques_nm is None:
+            assert self.robot.gravity is not None
+            self.known_torques_nm = self.robot.gravity.torques_nm(self.robot, self.q_rad)
+        return self.known_torques_nm
 
     def nominal(self) -> Array:
         """Zero offsets, unit sound speed, no squint or tilt, the compliance at its stated
