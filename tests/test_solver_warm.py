@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+import uscald.identification.exact as exact
 from uscald.identification.model import IdentificationOptions
 from uscald.identification.observations import CalibrationResult, GrossError, Observation
 from uscald.identification.weighting import identify_weighted
@@ -102,3 +103,22 @@ def test_a_gross_error_is_named_as_before_and_its_removal_solves_as_before(  # t
                                                           rel=SIGMA_RTOL)
     rest = obs[:i] + obs[i + 1:]
     _assert_same(_solve(robot, mount, block, rest), case["without"])
+
+
+def test_gauss_newton_solves_every_fit_with_the_priors_rows(  # type: ignore[no-untyped-def]
+        robot, mount, block, monkeypatch) -> None:
+    # MINPACK's fallback gives the same results (the tests above pass without the priors'
+    # rows in Gauss-Newton's steps: joint 6 with the out-of-plane squint then makes the
+    # Jacobian rank-deficient and MINPACK takes over every fit, at twice the cost)
+    settled = []
+    real = exact._gauss_newton
+
+    def spy(*a, **k):  # type: ignore[no-untyped-def]
+        out = real(*a, **k)
+        settled.append(out is not None)
+        return out
+
+    monkeypatch.setattr(exact, "_gauss_newton", spy)
+    identify_weighted(robot, mount, block, _observations("1"), OPTIONS)
+    assert OPTIONS.squint_out_of_plane_tol_deg > 0 and OPTIONS.estimate_squint_out_of_plane
+    assert settled and all(settled), settled
