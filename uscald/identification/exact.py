@@ -24,7 +24,9 @@ are too few for a sigma; when an offset is beyond the controller's correction li
 
 from __future__ import annotations
 
+import functools
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -67,10 +69,16 @@ CORRELATION_REPORTED = 0.9
 # A measured water path may exceed the transducer's nominal range by the sound-speed
 # error and the noise (the range is on the true path); beyond this it is no reading.
 WATER_PATH_MARGIN_MM = 1.0
+# Gauss-Newton's stop (_fit): the step below this fraction of every unknown's a-priori
+# sigma (the fits to 1e-15 before moved their estimate by up to 6e-6 sigma when their
+# start moved by 1e-9: their stop was the cost's rounding, not the estimate's)
+STEP_TOL_SIGMA = 1e-9
 # The extended identification's first fit, of the plain model, only gives the point at
-# which the set is reduced and the start of the reduced fits (which converge to 1e-15):
-# 1e-10 moves that point by ~1e-10 of itself and saves a fifth of the weighted solve's
-# model evaluations.
+# which the set is reduced and the start of the reduced fits (which converge to
+# STEP_TOL_SIGMA): within 1e-3 of its sigmas that point is the solution's for the
+# reduction (its information |R_kk| moves by far less than its margin to the threshold)
+# and saves two of its six evaluations; MINPACK's tolerance, should it take over.
+PLAIN_STEP_TOL_SIGMA = 1e-3
 PLAIN_TOL = 1e-10
 
 
@@ -120,6 +128,24 @@ def beam_angle_deg(mount: TransducerMount) -> float:
 def check_observability(model: MeasurementModel, x: Array) -> list[str]:
     """Raise if the unknowns cannot be told apart at x (structurally: too few equations,
     a near-coaxial beam, a direction no observation sees); return warnings."""
+    return _check_at(model, x)[0]
+
+
+def _check_at(model: MeasurementModel, x: Array) -> tuple[list[str], tuple[Array, Array]]:
+    """check_observability, and the residuals and Jacobian at x it evaluated (for the
+    fit that starts there)."""
+    warns = _check_structure(model)
+    r, J = model.evaluate(x)
+    assert J is not None
+    layout = model.layout
+    report = analyse(with_prior_rows(layout, J), layout.names, layout.prior())
+    _raise_unobservable(report.unobservable, len(layout))
+    return warns, (r, J)
+
+
+def _check_structure(model: MeasurementModel) -> list[str]:
+    """check_observability's tests that need no Jacobian: the equations' count, the
+    beam's angle to joint 6."""
     layout = model.layout
     opts = layout.options
     n = len(layout)
@@ -142,10 +168,6 @@ def check_observability(model: MeasurementModel, x: Array) -> list[str]:
             f"{opts.min_beam_angle_deg:g} deg minimum)",
             ["offset_j6"],
         )
-    _, J = model.evaluate(x)
-    assert J is not None
-    report = analyse(with_prior_rows(layout, J), layout.names, layout.prior())
-    _raise_unobservable(report.unobservable, n)
     return []
 
 
@@ -174,25 +196,58 @@ def identify(
     block: CalibrationBlock,
     observations: list[Observation] | ObservationSet,
     options: IdentificationOptions | None = None,
+    *,
+    start: CalibrationResult | None = None,
 ) -> CalibrationResult:
     """Joint offsets (and the block, squint, sound speed) from normal-incidence observations.
 
     `mount` and `block` are the nominal ones (the holder drawing, the block's nominal
     orientation); the block's position is always estimated.
+
+    `start`: a result of these observations with the same unknowns and other sigmas
+    (identification.weighting's re-estimations), where the fit starts instead of the
+    nominal start; with the extended model, its identifiable set is where the reduction
+    starts instead of the plain model's fit (_identify_extended). The same minimum and
+    the same settled set are reached, at about a third of the cost.
     """
+    return identify_with_redundancy(robot, mount, block, observations, options,
+                                    start=start)[0]
+
+
+def identify_with_redundancy(
+    robot: RobotModel,
+    mount: TransducerMount,
+    block: CalibrationBlock,
+    observations: list[Observation] | ObservationSet,
+    options: IdentificationOptions | None = None,
+    *,
+    start: CalibrationResult | None = None,
+) -> tuple[CalibrationResult, Array, Array]:
+    """`identify`'s result, with the whitened residuals (3m,) at its solution and the
+    redundancy of each, 1 - h_ii (h the hat matrix of the whitened problem, J (J^T J)^+
+    J^T, the observations' J without the priors' rows, as weighting took it): what
+    identification.weighting estimates the sigmas from, the fit's own (weighting
+    evaluated the model there once more before, issue 21)."""
     options = options or IdentificationOptions()
     model = build_model(robot, mount, block, observations, options)
     with warnings.catch_warnings(record=True) as caught:
         # Numeric warnings (overflow in a trial step, ...) become one line of the
         # result's warnings, not numpy's text on stderr.
         warnings.simplefilter("always")
-        result = _identify_extended(model) if options.extended else _identify(model)
+        if options.extended:
+            result, fit = _identify_extended(model, start)
+        else:
+            result, fit = _identify(model, None if start is None
+                                    else _start_vector(model, start))
     numeric = [w for w in caught if issubclass(w.category, RuntimeWarning)]
     if numeric:
         result.warnings.append(
             f"{len(numeric)} numeric warning(s) during the solve, first: {numeric[0].message}"
         )
-    return result
+    U, sv, _ = fit.svd
+    keep = sv**2 > 1e-15 * sv[0] ** 2  # (the cutoff of pinv(J^T J), the former way)
+    redundancy = 1.0 - np.einsum("ij,ij->i", U[:, keep], U[:, keep])
+    return result, fit.r, redundancy
 
 
 @dataclass
@@ -201,6 +256,7 @@ class _Fit:
     r: Array
     J: Array
     sol: OptimizeResult
+    P: Array  # the priors' whitened rows (k, n), k = 0 without priors
 
     @property
     def dof(self) -> int:
@@ -210,8 +266,35 @@ class _Fit:
     def variance_factor(self) -> float:
         return float(self.r @ self.r) / self.dof if self.dof > 0 else float("nan")
 
+    @functools.cached_property
+    def svd(self) -> tuple[Array, Array, Array]:
+        """J = U S V^T (thin), once for the tests, the covariance and the sensitivities."""
+        U, sv, Vt = np.linalg.svd(self.J, full_matrices=False)
+        return U, sv, Vt
 
-def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
+    @functools.cached_property
+    def svd_with_priors(self) -> tuple[Array, Array, Array]:
+        """[J; P] = U S V^T: the fit's own system, the priors' rows below J (its SVD
+        without priors)."""
+        if not self.P.shape[0]:
+            return self.svd
+        U, sv, Vt = np.linalg.svd(np.vstack([self.J, self.P]), full_matrices=False)
+        return U, sv, Vt
+
+    def solve(self, B: Array) -> Array:
+        """The least-squares solution of [J; P] X = [B; 0], the fit's response to B
+        (np.linalg.lstsq's, with its cutoff)."""
+        U, sv, Vt = self.svd_with_priors
+        keep = sv > np.finfo(float).eps * max(U.shape[0], Vt.shape[1]) * sv[0]
+        out: Array = (Vt[keep].T / sv[keep]) @ (U[:B.shape[0], keep].T @ B)
+        return out
+
+
+def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15,
+         step_tol: float = STEP_TOL_SIGMA, at_x0: tuple[Array, Array] | None = None
+         ) -> _Fit:
+    """The least-squares fit from x0; `at_x0`: the residuals and Jacobian there, when
+    the caller has them (the observability check's)."""
     # scipy where a fit runs: the daemon imports this module but runs its fits in its
     # worker process (uscald.offload), and keeps scipy's ~75 MB out of its memory
     from scipy.optimize import least_squares
@@ -220,7 +303,7 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
     # the solution is one it evaluated: the residuals are evaluated with their Jacobian
     # (most of one evaluation's cost is the arm's frames, which both share) and the last
     # few points kept.
-    seen: list[tuple[Array, Array, Array]] = []
+    seen: list[tuple[Array, Array, Array]] = [] if at_x0 is None else [(x0, *at_x0)]
 
     def evaluate(x: Array) -> tuple[Array, Array]:
         for point in seen:
@@ -233,26 +316,82 @@ def _fit(model: MeasurementModel, x0: Array, tol: float = 1e-15) -> _Fit:
         return r, J
 
     m3, n = 3 * len(model.obs), len(model.layout)
+    # The priors (the squints' certificates): pseudo-observations x_i / sigma_i = 0 below
+    # the observations' rows, in every step's residuals and Jacobian (_Fit keeps the
+    # observations' alone: the tests, the variance factor and the redundancies are theirs)
     idx, sg = model.layout.prior_rows()
     P = np.zeros((idx.size, n))
     P[np.arange(idx.size), idx] = 1.0 / sg
 
-    def residuals(x: Array) -> Array:
-        # (copies to MINPACK: the kept arrays stay the model's); the priors' rows below
-        return np.concatenate([evaluate(x)[0], x[idx] / sg]) if idx.size else evaluate(x)[0].copy()
+    def with_priors(x: Array) -> tuple[Array, Array]:
+        r, J = evaluate(x)
+        if not idx.size:
+            return r, J
+        return np.concatenate([r, x[idx] / sg]), np.vstack([J, P])
 
-    def jacobian(x: Array) -> Array:
-        return np.vstack([evaluate(x)[1], P]) if idx.size else evaluate(x)[1].copy()
-
-    sol = least_squares(
-        residuals, x0, jac=jacobian,
-        method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=200 * n,
-        x_scale="jac",
-    )
+    sol = _gauss_newton(with_priors, x0, step_tol) if m3 > n else None
+    if sol is None:
+        sol = least_squares(
+            # (copies to MINPACK: the kept arrays stay the model's)
+            lambda x: with_priors(x)[0].copy(), x0, jac=lambda x: with_priors(x)[1].copy(),
+            method="lm" if m3 >= n else "trf", xtol=tol, ftol=tol, gtol=tol,
+            max_nfev=200 * n, x_scale="jac",
+        )
     x = np.array(sol.x)
-    x[:6] = _wrap_rad(x[:6])
+    if np.any(np.abs(x[:6]) > np.pi):
+        # (only then: the wrap moves the last bit of every angle, and the point is then
+        # one not evaluated)
+        x[:6] = _wrap_rad(x[:6])
     r, J = evaluate(x)
-    return _Fit(x, r, J, sol)
+    return _Fit(x, r, J, sol, P)
+
+
+def _gauss_newton(evaluate: Callable[[Array], tuple[Array, Array]], x0: Array,
+                  step_tol: float, max_steps: int = 30) -> OptimizeResult | None:
+    """Gauss-Newton steps from x0 until the step is below `step_tol` of every unknown's
+    a-priori sigma (`evaluate`: the fit's whole system, the priors' rows with it, whose
+    cost each step must not raise); None, for MINPACK's Levenberg-Marquardt to take over,
+    when a step raises the cost, the Jacobian is rank-deficient or the steps do not
+    settle. A departure from the former fits (issue 21), MINPACK's from the start with
+    its tolerances at 1e-15: the same minimum (tests/test_solver_reference.py), in about
+    half the evaluations, since near it (a warm start, or the nominal start of this
+    mildly nonlinear model) each full step gains an order of magnitude or more and none
+    is rejected."""
+    from scipy.optimize import OptimizeResult  # (where used: see _fit)
+
+    x = np.array(x0, dtype=float)
+    r, J = evaluate(x)
+    cost, nfev = float(r @ r), 1
+    for _ in range(max_steps):
+        # The normal equations of the unit-norm columns, by Cholesky (a fifth of an SVD's
+        # time): their error only slows the steps, the minimum is where J^T r vanishes.
+        d = np.linalg.norm(J, axis=0)
+        if not np.all(d > 0):
+            return None
+        Js = J / d
+        try:
+            Linv = np.linalg.inv(np.linalg.cholesky(Js.T @ Js))
+        except np.linalg.LinAlgError:
+            return None
+        y = Linv @ (Js.T @ r)
+        dx = -(Linv.T @ y) / d
+        sigma = np.sqrt(np.einsum("ki,ki->i", Linv, Linv)) / d  # diag (J^T J)^-1
+        if not np.all(np.isfinite(dx)):
+            return None
+        if np.max(np.abs(dx) / sigma) < step_tol:
+            return OptimizeResult(x=x, nfev=nfev, njev=nfev, success=True, status=1,
+                                  message=f"Gauss-Newton: the step below {step_tol:g} of "
+                                          "the sigmas")
+        x_new = x + dx
+        r, J = evaluate(x_new)
+        nfev += 1
+        new_cost = float(r @ r)
+        # (near the minimum the cost's rounding is ~1e-12 of it: whitened residuals of
+        # ~1 are differences of terms of ~1e5; whether it is reached is the step's test)
+        if not new_cost <= cost * (1.0 + 1e-9):
+            return None
+        x, cost = x_new, new_cost
+    return None
 
 
 def _wrap_rad(a: Array) -> Array:
@@ -277,26 +416,36 @@ class _Tests:
                     and np.max(self.per_observation) <= self.per_observation_limit)
 
 
-def _tests(fit: _Fit, alpha: float) -> _Tests:
-    from scipy.stats import chi2  # (where used: see _fit)
+def _chi2_ppf(p: float, dof: float) -> float:
+    """scipy.stats.chi2.ppf(p, dof), the function it calls (a hundredth of its time)."""
+    from scipy.special import gammaincinv  # (where used: see _fit)
 
+    return float(2.0 * gammaincinv(0.5 * dof, p))
+
+
+def _tests(fit: _Fit, alpha: float) -> _Tests:
     dof = fit.dof
     m = fit.J.shape[0] // 3
     # The residuals' cofactor is I - H, H = U U^T (J = U S V^T); each observation's three
     # residuals tested together against their 3x3 block (Baarda's data snooping, the
     # multivariate form), at alpha / m so that the m tests share the false-alarm rate.
-    U, sv, _ = np.linalg.svd(fit.J, full_matrices=False)
+    U, sv, _ = fit.svd
     U = U[:, sv > sv[0] * 1e-12]
     r = fit.r.reshape(m, 3)
     Ub = U.reshape(m, 3, -1)
     Q = np.eye(3)[None] - Ub @ Ub.transpose(0, 2, 1)
-    T = np.einsum("ni,nij,nj->n", r, np.linalg.pinv(Q, rcond=1e-9, hermitian=True), r)
+    # r^T Q^+ r, Q^+ as np.linalg.pinv(Q, rcond=1e-9, hermitian=True) takes it (the
+    # eigenvalues below 1e-9 of the block's largest dropped), without forming it
+    w, V = np.linalg.eigh(Q)
+    keep = np.abs(w) > 1e-9 * np.max(np.abs(w), axis=1, keepdims=True)
+    y = np.einsum("nij,ni->nj", V, r)
+    T = np.sum(np.where(keep, y * y / np.where(keep, w, 1.0), 0.0), axis=1)
     return _Tests(
         variance_factor=fit.variance_factor,
-        upper=float(chi2.ppf(1 - alpha, dof) / dof),
-        lower=float(chi2.ppf(alpha, dof) / dof),
+        upper=_chi2_ppf(1 - alpha, dof) / dof,
+        lower=_chi2_ppf(alpha, dof) / dof,
         per_observation=T,
-        per_observation_limit=float(chi2.ppf(1 - alpha / m, 3)),
+        per_observation_limit=_chi2_ppf(1 - alpha / m, 3),
     )
 
 
@@ -310,8 +459,8 @@ def _subset(model: MeasurementModel, keep: np.ndarray, face: np.ndarray | None =
 
 def _refit_passes(model: MeasurementModel) -> tuple[bool, _Fit | None]:
     try:
-        check_observability(model, model.initial_guess())
-        f = _fit(model, model.initial_guess())
+        x0 = model.initial_guess()
+        f = _fit(model, x0, at_x0=_check_at(model, x0)[1])
     except IdentificationError:
         return False, None
     return _tests(f, model.layout.options.gross_error_alpha).passed, f
@@ -414,6 +563,15 @@ def _transfer(src: MeasurementModel, x: Array, dst: MeasurementModel) -> Array:
     return y
 
 
+def _start_vector(model: MeasurementModel, start: CalibrationResult) -> Array:
+    """`start`'s estimate in `model`'s layout (internal units)."""
+    values = {p.name: p.value for p in start.parameters}
+    names = model.layout.names
+    if not set(names) <= set(values):
+        raise ValueError(f"start: the result has no {sorted(set(names) - set(values))}")
+    return np.array([values[n] / model.layout.report_scale(n) for n in names])
+
+
 def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
             ) -> tuple[IdentificationOptions, _Fixed]:
     """The identifiable set at x_full: offsets first, then the block, tool and water
@@ -428,20 +586,7 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
     _, J = full.evaluate(x_full)
     assert J is not None
     ident = identifiable_set(J, names, full.layout.prior(), stages)
-    kept = set(ident.kept)
-    o = full.layout.options
-    opts = replace(
-        model.layout.options, extended=False,
-        dh_parameters=tuple(n for n in ALL_DH if n in kept),
-        estimate_block_tilt=tuple(a for a in o.estimate_block_tilt if f"block_tilt_{a}" in kept),
-        estimate_squint_in_plane=o.estimate_squint_in_plane and (
-            "squint_in_plane" in kept or "squint_in_plane" in with_prior),
-        estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
-        estimate_compliance=tuple(j for j in o.estimate_compliance
-                                  if f"compliance_j{j}" in kept),
-        estimate_lost_motion=tuple(j for j in o.estimate_lost_motion
-                                   if f"lost_motion_j{j}" in kept),
-    )
+    opts = _kept_options(model, full, set(ident.kept))
     prior = dict(zip(names, full.layout.prior(), strict=True))
     top = int(np.argmax(model.block.normals[:, 2]))
     fixed = _Fixed(kept=ident.kept)
@@ -459,35 +604,73 @@ def _reduce(model: MeasurementModel, full: MeasurementModel, x_full: Array
     return opts, fixed
 
 
+def _kept_options(model: MeasurementModel, full: MeasurementModel, kept: set[str]
+                  ) -> IdentificationOptions:
+    """The plain options of the extended model's unknowns reduced to `kept` (a squint
+    with a prior is kept whatever the pivoting: _reduce does not pivot it)."""
+    o = full.layout.options
+    with_prior = {full.layout.names[i] for i in full.layout.prior_rows()[0]}
+    return replace(
+        model.layout.options, extended=False,
+        dh_parameters=tuple(n for n in ALL_DH if n in kept),
+        estimate_block_tilt=tuple(a for a in o.estimate_block_tilt if f"block_tilt_{a}" in kept),
+        estimate_squint_in_plane=o.estimate_squint_in_plane and (
+            "squint_in_plane" in kept or "squint_in_plane" in with_prior),
+        estimate_sound_speed=o.estimate_sound_speed and "sound_speed_scale" in kept,
+        estimate_compliance=tuple(j for j in o.estimate_compliance
+                                  if f"compliance_j{j}" in kept),
+        estimate_lost_motion=tuple(j for j in o.estimate_lost_motion
+                                   if f"lost_motion_j{j}" in kept),
+    )
+
+
 def _gravity_held(model: MeasurementModel, j: int) -> bool:
     """Whether the robot model's gravity torque holds joint j's gear on one flank at
     every observation (uscald.compliance.APPROACH_TORQUE_NM and more, one sign)."""
-    g = model.robot.gravity
-    if g is None:
+    if model.robot.gravity is None:
         return False
-    tau = g.torques_nm(model.robot, model.q_rad)[:, j]
+    tau = model.gravity_torques_nm()[:, j]
     return bool(np.all(np.abs(tau) > APPROACH_TORQUE_NM)
                 and (np.all(tau > 0) or np.all(tau < 0)))
 
 
-def _identify_extended(model: MeasurementModel) -> CalibrationResult:
+def _identify_extended(model: MeasurementModel, start: CalibrationResult | None = None
+                       ) -> tuple[CalibrationResult, _Fit]:
     """The offsets with every D-H delta, the levelling, the squint and the sound speed,
     reduced to what these observations identify (docs/method.md, section 11): a first
     fit of the plain model gives the point; there the prior-scaled Jacobian of the whole
     set is pivoted (identification.observability.identifiable_set); the kept set is
-    fitted, and the reduction repeated once at that solution."""
+    fitted, and the reduction repeated once at that solution.
+
+    With `start` (a result of an extended identification of these observations: the
+    weights' re-estimation), its identifiable set and estimate replace the plain fit's
+    set and point: the reduction is then judged at the solution of that set, as the
+    cold path's second reduction is, and the set refitted only if it changes. A
+    departure from the cold path (issue 21): that one's plain fit and first reduced fit
+    only lead to the settled set; the weights' re-estimations move the minimum little
+    (a few of its sigmas), so the previous set's fit from the previous estimate is
+    already the settled one's (tests/test_solver_warm.py holds the two to each other).
+    The plain model's observability check is then not repeated (these observations
+    passed it; the reduced set's is checked at its solution, _identify).
+    """
     o = model.layout.options
     tilt = tuple(a for a in ("x", "y") if a not in o.estimate_block_tilt)
     full_opts = replace(o, extended=False, dh_parameters=ALL_DH,
                         estimate_block_tilt=o.estimate_block_tilt + tilt)
     full = _rebuild(model, full_opts)
-    # (the plain model without the lost motion: a joint approached on one flank
-    # throughout makes it the offset's, which only the reduction can tell)
-    plain = _rebuild(model, replace(o, extended=False, estimate_lost_motion=()))
-    check_observability(plain, plain.initial_guess())
-    x = _fit(plain, plain.initial_guess(), PLAIN_TOL).x
-    src = plain
-    opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    if start is None or not start.identifiable:
+        # (the plain model without the lost motion: a joint approached on one flank
+        # throughout makes it the offset's, which only the reduction can tell)
+        plain = _rebuild(model, replace(o, extended=False, estimate_lost_motion=()))
+        x0 = plain.initial_guess()
+        x = _fit(plain, x0, PLAIN_TOL, PLAIN_STEP_TOL_SIGMA, _check_at(plain, x0)[1]).x
+        src = plain
+        opts, fixed = _reduce(model, full, _transfer(src, x, full))
+    else:
+        # (the previous set: its lost motions and its squints with their priors)
+        opts = _kept_options(model, full, set(start.identifiable))
+        src = _rebuild(model, opts)
+        x = _start_vector(src, start)
     fit: _Fit | None = None
     for _ in range(2):
         reduced = _rebuild(model, opts)
@@ -501,7 +684,8 @@ def _identify_extended(model: MeasurementModel) -> CalibrationResult:
         fit = None
     # the set settled: its fit is the solution (fitting it again from there moved the
     # estimate by 1e-10 of a sigma, and cost a tenth of the solve)
-    reduced = _rebuild(model, opts)
+    if fit is None:
+        reduced = _rebuild(model, opts)
     return _identify(reduced, _transfer(src, x, reduced), fixed, fit)
 
 
@@ -527,11 +711,14 @@ def fitted_options(options: IdentificationOptions, result: CalibrationResult
 
 
 def _rebuild(model: MeasurementModel, options: IdentificationOptions) -> MeasurementModel:
+    # (the gravity torques at the readings, for the lost motion's flanks and the sag:
+    # once for all the layouts of one solve)
+    tau = None if model.robot.gravity is None else model.gravity_torques_nm()
     return MeasurementModel(model.robot, model.mount, model.block, model.obs,
-                            ParameterLayout(model.layout.faces, options))
+                            ParameterLayout(model.layout.faces, options), torques_nm=tau)
 
 
-def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, float]
+def _systematic(model: MeasurementModel, fit: _Fit, sources: dict[str, float]
                 ) -> dict[str, Array]:
     """Each source's effect on the parameters (rad, mm, 1: all of the layout's; the
     offsets are the first six) when it sits at its tolerance's standard deviation
@@ -552,24 +739,28 @@ def _systematic(model: MeasurementModel, x: Array, J: Array, sources: dict[str, 
         dh_parameters=tuple(n for n in ALL_DH if n in o.dh_parameters or n in names),
         estimate_compliance=tuple(sorted(set(o.estimate_compliance) | joints)),
         estimate_lost_motion=tuple(sorted(set(o.estimate_lost_motion) | lost))))
-    _, Js = sup.evaluate(_transfer(model, x, sup))
+    _, Js = sup.evaluate(_transfer(model, fit.x, sup))
     assert Js is not None
     cols = Js[:, [sup.layout.index[n] for n in names]]
-    Ja = with_prior_rows(model.layout, J)
-    cols = np.vstack([cols, np.zeros((Ja.shape[0] - J.shape[0], cols.shape[1]))])
-    sens = -np.linalg.lstsq(Ja, cols, rcond=None)[0]  # d(parameters)/d(source)
+    sens = -fit.solve(cols)  # d(parameters)/d(source), the priors' rows with it
     return {n: sens[:, i] * sources[n] / np.sqrt(3.0) for i, n in enumerate(names)}
 
 
 def _identify(model: MeasurementModel, x0: Array | None = None,
-              fixed: _Fixed | None = None, fit: _Fit | None = None) -> CalibrationResult:
-    """The result of the fit from x0 (or of `fit`, one of this layout ending at x0)."""
+              fixed: _Fixed | None = None, fit: _Fit | None = None
+              ) -> tuple[CalibrationResult, _Fit]:
+    """The result of the fit from x0 (or of `fit`, one of this layout ending at x0), and
+    that fit."""
     layout = model.layout
     o = layout.options
     n = len(layout)
     x0 = model.initial_guess() if x0 is None else x0
-    warns = check_observability(model, x0)
-    fit = _fit(model, x0) if fit is None else fit
+    if fit is None:
+        warns, at_x0 = _check_at(model, x0)
+        fit = _fit(model, x0, at_x0=at_x0)
+    else:
+        # a given fit ends at x0: the check at x0 is the one at the solution below
+        warns = _check_structure(model)
     x, J, sol = fit.x, fit.J, fit.sol
     # Observability where it matters: at the solution, with the prior ranges (and the
     # priors' information).
@@ -592,16 +783,18 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     # With priors (the squints' tolerances): the information of the observations, at
     # their variance factor, plus the priors' (known absolutely, not scaled by it):
     # C = (J^T J / s^2 + P)^-1 (Koch, Parameter Estimation and Hypothesis Testing in
-    # Linear Models, 1999, section 3.4, prior information). Without: s^2 (J^T J)^-1.
-    Pd = np.zeros(n)
-    Pd[idx] = 1.0 / sg**2
-    N = J.T @ J
-    info: Array = N / s2 + np.diag(Pd)
+    # Linear Models, 1999, section 3.4, prior information). Without: s^2 (J^T J)^-1,
+    # from the SVD the tests took.
+    info: Array | None = None
     if idx.size:
+        Pd = np.zeros(n)
+        Pd[idx] = 1.0 / sg**2
+        N = J.T @ J
+        info = N / s2 + np.diag(Pd)
         cov: Array = np.asarray(np.linalg.inv(info), dtype=float)
         cov_ref: Array = np.asarray(np.linalg.inv(N / max(s2, 1.0) + np.diag(Pd)), dtype=float)
     else:
-        _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+        _, sv, Vt = fit.svd
         cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
         cov = cov_unit * s2
         cov_ref = cov_unit * max(s2, 1.0)
@@ -628,7 +821,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         sources["block_tilt_z"] = float(np.radians(o.block_yaw_tol_deg))
     if fixed is not None:
         sources.update(fixed.priors)
-    full_effects = _systematic(model, x, J, sources)
+    full_effects = _systematic(model, fit, sources)
     effects = {k: v[:6] for k, v in full_effects.items()}
     effects.update(prior_effects)
     sys_rad = np.sqrt(sum((e**2 for e in effects.values()), np.zeros(6)))
@@ -652,11 +845,11 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         )
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sigma, sigma)
-    pairs: list[tuple[str, str, float]] = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > CORRELATION_REPORTED:
-                pairs.append((layout.names[i], layout.names[j], float(corr[i, j])))
+    iu, ju = np.triu_indices(n, 1)  # (row by row, as the pairs are listed)
+    c = corr[iu, ju]
+    high = np.isfinite(c) & (np.abs(c) > CORRELATION_REPORTED)
+    pairs = [(layout.names[i], layout.names[j], float(v))
+             for i, j, v in zip(iu[high], ju[high], c[high], strict=True)]
     if not sol.success:
         warns.append(f"solver stopped without converging: {sol.message}")
     params = [
@@ -691,7 +884,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         condition_number=unit_norm.condition_number,
         prior_condition_number=report.condition_number,
         correlations=pairs,
-        residuals=model.physical_residuals(x),
+        residuals=model.physical(fit.r),  # (the fit's: those at x)
         variance_factor=s2,
         warnings=warns,
         n_observations=len(model.obs),
@@ -707,7 +900,7 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         beam=beam,
         beam_offsets_deg=beam_offsets,
         beam_offset_sigma_deg=beam_sigma,
-    )
+    ), fit
 
 
 def beam_azimuth_rad(mount: TransducerMount, in_plane_rad: float, out_of_plane_rad: float
