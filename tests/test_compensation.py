@@ -159,6 +159,12 @@ def test_the_daemon_compensates_for_its_correction(robot, cal, poses, tmp_path, 
         await store.insert_run({"id": "r1", "state": "succeeded", "options": {},
                                 "created_at": 1.0})
         await store.update_run("r1", result=stored_result(robot, cc))
+        # its correction: a manual apply is a job that re-solves the run's observations
+        # and measures on the block (tests/test_service_apply.py); this run is made up, so
+        # its correction is recorded as the last good one, which `restore` writes back,
+        # and the run is named in the requests (none was applied)
+        held = [float(v) for v in cal.held_deg - cal.measured_on_deg]  # (model angles)
+        await store.saw_correction(1, held)
         await store.close()
 
     asyncio.run(seed())
@@ -173,7 +179,9 @@ def test_the_daemon_compensates_for_its_correction(robot, cal, poses, tmp_path, 
     r = c.post("/compensate", json=body)
     assert r.status_code == 409 and "no calibration applied yet" in r.json()["message"]
     assert c.post("/compensate", json={"targets": [{"name": "x"}]}).status_code == 422
-    assert c.post("/calibrations/r1/apply", json={"why": "test"}).status_code == 200
+    r = c.post("/offsets/restore", json={"why": "test"})
+    assert r.status_code == 200 and r.json()["version"] == 1, r.text
+    body = {**body, "run_id": "r1"}
     r = c.post("/compensate", json=body)
     assert r.status_code == 200, r.text
     out = r.json()
