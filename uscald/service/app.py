@@ -269,17 +269,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     # async (as runner_of): FastAPI runs a plain-def dependency in a worker thread, a
     # thread hop per request that stalls the loop when the machine is busy
     async def authorized(request: Request) -> str:
-        # the peer's address, or the client's a trusted proxy names (uvicorn's
-        # proxy headers, only from server.trusted_proxies)
-        client = request.client.host if request.client else "?"
-        auth = request.headers.get("authorization", "")
-        scheme, _, given = auth.partition(" ")
-        if scheme.lower() != "bearer" or not given:
-            raise _UnauthorizedError("Authorization: missing; send 'Authorization: Bearer <token>'")
-        if not secrets.compare_digest(given.strip().encode(), token.encode()):
-            raise _UnauthorizedError("Authorization: the bearer token is not the daemon's")
-        request.state.who = f"token@{client}"
-        return request.state.who  # type: ignore[no-any-return]
+        return _authorized(request, token)
 
     Who = Annotated[str, Depends(authorized)]
 
@@ -532,6 +522,23 @@ def create_app(settings: ServiceSettings) -> FastAPI:
 
 class _UnauthorizedError(Exception):
     pass
+
+
+def _authorized(request: Request, token: str) -> str:
+    """Who made `request`, if it carries the daemon's `token` as its bearer token; else
+    _UnauthorizedError (a 401). At module level, not in create_app: mutation testing
+    (benchmarks/mutants.py) reaches a module's functions, not the ones nested in them."""
+    # the peer's address, or the client's a trusted proxy names (uvicorn's proxy
+    # headers, only from server.trusted_proxies)
+    client = request.client.host if request.client else "?"
+    auth = request.headers.get("authorization", "")
+    scheme, _, given = auth.partition(" ")
+    if scheme.lower() != "bearer" or not given:
+        raise _UnauthorizedError("Authorization: missing; send 'Authorization: Bearer <token>'")
+    if not secrets.compare_digest(given.strip().encode(), token.encode()):
+        raise _UnauthorizedError("Authorization: the bearer token is not the daemon's")
+    request.state.who = f"token@{client}"
+    return request.state.who  # type: ignore[no-any-return]
 
 
 def _check_routes(api: APIRouter, Who: Any, C: Any, posting: dict[int | str, Any],
