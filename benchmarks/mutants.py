@@ -20,6 +20,8 @@ Usage (nice it: it loads a core):
 from __future__ import annotations
 
 import argparse
+import fnmatch
+import json
 import re
 import shutil
 import subprocess
@@ -27,14 +29,92 @@ import sys
 import tempfile
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-MODULES = ["uscald/protocols/simple_message.py"]
-TESTS = ["tests/test_simple_message.py", "tests/test_controller.py"]
 
 
-def scratch(tests_from: str | None, modules: list[str], tests: list[str]) -> Path:
+@dataclass(frozen=True)
+class Scope:
+    """A module, the functions of it to mutate (mutmut's names: `x_f` for a function,
+    `xǁClassǁmethod` for a method) and the tests that reach them."""
+
+    module: str
+    functions: tuple[str, ...]
+    tests: tuple[str, ...]
+
+    def patterns(self) -> list[str]:
+        dotted = self.module.removesuffix(".py").replace("/", ".")
+        return [f"{dotted}.{f}__mutmut_*" for f in self.functions]
+
+
+_CTL = "xǁStaubliControllerǁ"
+SCOPES = {
+    # the decoder of the controller's wire: what accepts or refuses a received frame
+    "wire": Scope("uscald/protocols/simple_message.py",
+                  ("x_unseal", "x_frame_crc", "x__open", "x__known", "xǁReplyǁparse",
+                   "xǁRequestǁparse", "xǁUscaldStateǁparse"),
+                  ("tests/test_simple_message.py", "tests/test_controller.py")),
+    # the correction's write, read-back, rollback and persist, and its limit
+    "correction": Scope("uscald/devices/controller.py",
+                        tuple(_CTL + f for f in (
+                            "write_correction", "rollback_correction", "persist_correction",
+                            "read_correction", "_read_back", "_check_correction",
+                            "_correction")),
+                        ("tests/test_controller.py", "tests/test_controller_faults.py",
+                         "tests/test_joint_convention.py")),
+    # a move's checks before anything is sent (ranges, speed cap, tool), and the stops of
+    # a move whose state stream or motion link falls silent
+    "motion": Scope("uscald/devices/controller.py",
+                    tuple(_CTL + f for f in (
+                        "check_motion", "_check_speed", "move_joints", "rotate_tool",
+                        "set_tool", "_motion")),
+                    ("tests/test_controller.py", "tests/test_controller_faults.py")),
+    # the digitizer's and the pulser's requests checked, and the one retry policy
+    "devices": Scope("uscald/devices/*.py",
+                     ("xǁDigitizerǁconfigure_gate", "xǁDigitizerǁacquire",
+                      "xǁDigitizerǁ_control", "xǁDigitizerǁ_gate_request",
+                      "xǁPulserReceiverǁset", "xǁPulserReceiverǁquery",
+                      "xǁPulserReceiverǁ_known", "xǁPulserReceiverǁtransact",
+                      "xǁPulserReceiverǁ_transact_blocking", "x__identity",
+                      "xǁRetryPolicyǁ__post_init__", "xǁLinkLatencyǁtimeout_s",
+                      "x_retried", "x_link_lost"),
+                     ("tests/test_digitizer.py", "tests/test_pulser.py",
+                      "tests/test_resilience_retry.py")),
+    # the gross-error tests: the chi-square limits, the screening's leave-one-out loop,
+    # the refusal of an offset the observations leave unknown
+    "exact": Scope("uscald/identification/exact.py",
+                   ("x__tests", "x__screen", "x__refit_passes", "x__refuse_unknown_offsets"),
+                   ("tests/test_gross_errors.py", "tests/test_identification.py")),
+    # the API's bearer-token check
+    "auth": Scope("uscald/service/app.py", ("x__authorized",),
+                  ("tests/test_service_unit.py",)),
+    # the run's checks before a correction is written, the write, and the correction put
+    # back after a failure
+    "calibration": Scope("uscald/calibration.py",
+                         ("xǁ_Runǁvalidate", "xǁ_Runǁapply", "x__persist", "x__restore",
+                          "x__restore_unverified"),
+                         ("tests/test_calibration.py",)),
+}
+
+
+def _present(tests: list[str], root: Path) -> tuple[list[str], list[str]]:
+    """The tests of `tests` found under `root` (a file, or a test function in it), and
+    the others: an older ref may lack a file or a test."""
+    kept, absent = [], []
+    for t in tests:
+        path, _, name = t.partition("::")
+        f = root / path
+        base = name.split("[")[0]
+        ok = f.is_file() and (not base or re.search(rf"def {re.escape(base)}\b",
+                                                    f.read_text()) is not None)
+        (kept if ok else absent).append(t)
+    return kept, absent
+
+
+def scratch(tests_from: str | None, modules: list[str], tests: list[str],
+            deselect: list[str]) -> tuple[Path, list[str], list[str]]:
     tmp = Path(tempfile.mkdtemp(prefix="uscald-mutants-"))
     for d in ("uscald", "config", "drivers"):
         shutil.copytree(ROOT / d, tmp / d, ignore=shutil.ignore_patterns("__pycache__"))
@@ -45,54 +125,104 @@ def scratch(tests_from: str | None, modules: list[str], tests: list[str]) -> Pat
         archive = subprocess.run(["git", "archive", tests_from, "tests"], cwd=ROOT,
                                  check=True, capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", str(tmp)], input=archive, check=True)
+    tests, absent = _present(tests, tmp)
     text = (ROOT / "pyproject.toml").read_text()
     text = text.split("[tool.mutmut]")[0]
-    lst = ", ".join(f'"{x}"' for x in tests)
+    args = ["-p", "no:cacheprovider", "-n", "0", "-q", "-x",
+            *(a for d in deselect for a in ("--deselect", d))]
+    # (a JSON list of strings is a TOML array)
     text += ("[tool.mutmut]\nsource_paths = [\"uscald\"]\n"
-             f"only_mutate = [{', '.join(repr(m).replace(chr(39), chr(34)) for m in modules)}]\n"
+             f"only_mutate = {json.dumps(modules)}\n"
              'also_copy = ["tests", "config", "drivers"]\n'
-             'pytest_add_cli_args = ["-p", "no:cacheprovider", "-n", "0", "-q", "-x"]\n'
-             f"pytest_add_cli_args_test_selection = [{lst}]\n")
+             f"pytest_add_cli_args = {json.dumps(args)}\n"
+             f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n")
     (tmp / "pyproject.toml").write_text(text)
-    return tmp
+    return tmp, tests, absent
+
+
+_KILLED = ("killed", "timeout")  # a timeout: the tests hung, or ran 30x their time
+_UNTRIED = ("not checked", "skipped")
+
+
+def _natural(name: str) -> tuple[str, int]:
+    f, _, n = name.rpartition("__mutmut_")
+    return f, int(n) if n.isdigit() else 0
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scope", choices=sorted(SCOPES), default="wire",
+                    help="a named set of functions and their tests (default wire)")
     ap.add_argument("--tests-from", help="a git ref: its tests/ instead of this checkout's")
-    ap.add_argument("--module", action="append", help=f"default {MODULES}")
-    ap.add_argument("--test", action="append", help=f"default {TESTS}")
+    ap.add_argument("--module", action="append", help="instead of the scope's module")
+    ap.add_argument("--test", action="append", help="instead of the scope's tests")
     ap.add_argument("--only", action="append", default=[],
-                    help="mutant name patterns, as `mutmut run` takes them")
+                    help="mutant name patterns, as `mutmut run` takes them, instead of the "
+                         "scope's functions")
+    ap.add_argument("--deselect", action="append", default=[],
+                    help="a test id left out (one the older tests' ref fails on this code)")
+    ap.add_argument("--max-children", type=int, help="mutmut's workers (default: the cores)")
+    ap.add_argument("--show", action="store_true", help="print each survivor's diff")
     ap.add_argument("--keep", action="store_true", help="keep the scratch copy")
     args = ap.parse_args()
-    modules, tests = args.module or MODULES, args.test or TESTS
+    scope = SCOPES[args.scope]
+    modules = args.module or [scope.module]
+    only = args.only or ([] if args.module else scope.patterns())
     mutmut = Path(sys.executable).with_name("mutmut")
-    tmp = scratch(args.tests_from, modules, tests)
+    tmp, tests, absent = scratch(args.tests_from, modules, args.test or list(scope.tests),
+                                 args.deselect)
     t0 = time.perf_counter()
     try:
-        run = subprocess.run([str(mutmut), "run", *args.only], cwd=tmp,
+        children = [] if args.max_children is None else ["--max-children",
+                                                         str(args.max_children)]
+        run = subprocess.run([str(mutmut), "run", *children, *only], cwd=tmp,
                              capture_output=True, text=True)
         res = subprocess.run([str(mutmut), "results", "--all", "true"], cwd=tmp,
                              capture_output=True, text=True)
-        if run.returncode != 0 or res.returncode != 0:
+        # mutmut stops before the first mutant when no selected test reaches any
+        no_tests = "could not find any test case for any mutant" in run.stdout
+        if (run.returncode != 0 and not no_tests) or res.returncode != 0:
             print(run.stdout[-3000:], run.stderr[-3000:], res.stderr[-2000:])
             return 1
+        outcome = dict(re.findall(r"^\s+(\S+): (.+)$", res.stdout, re.M))
+        if no_tests:
+            outcome = {k: "no tests" if any(fnmatch.fnmatch(k, p) for p in only) else v
+                       for k, v in outcome.items()}
+        diffs = {name: subprocess.run([str(mutmut), "show", name], cwd=tmp,
+                                      capture_output=True, text=True).stdout
+                 for name, status in outcome.items()
+                 if args.show and status not in _KILLED + _UNTRIED}
     finally:
-        if not args.keep:
+        if args.keep:
+            print(f"kept: {tmp}")
+        else:
             shutil.rmtree(tmp, ignore_errors=True)
-    outcome = dict(re.findall(r"^\s+(\S+): (.+)$", res.stdout, re.M))
     tally = Counter(outcome.values())
-    tried = sum(n for s, n in tally.items() if s not in ("not checked", "skipped"))
-    killed = tally.get("killed", 0)
+    tried = sum(n for s, n in tally.items() if s not in _UNTRIED)
+    killed = sum(tally.get(s, 0) for s in _KILLED)
     print(f"modules: {' '.join(modules)}\ntests ({args.tests_from or 'this checkout'}): "
           f"{' '.join(tests)}")
+    if absent or args.deselect:
+        print(f"  not at that ref: {' '.join(absent) or '-'}; deselected: "
+              f"{' '.join(args.deselect) or '-'}")
     print(f"mutants: {len(outcome)}  " + "  ".join(f"{s}: {n}" for s, n in sorted(tally.items())))
     print(f"score: {killed} killed of {tried} tried = {100 * killed / max(tried, 1):.1f} %  "
-          f"({time.perf_counter() - t0:.0f} s)")
-    for name, status in sorted(outcome.items()):
-        if status not in ("killed", "not checked", "skipped"):
+          f"(timeouts counted as killed; {time.perf_counter() - t0:.0f} s)")
+    by_function: dict[str, Counter[str]] = {}
+    for name, status in outcome.items():
+        if status not in _UNTRIED:
+            f = name.rpartition("__mutmut_")[0]
+            by_function.setdefault(f, Counter())[status] += 1
+    for f, c in sorted(by_function.items()):
+        k = c["killed"] + c["timeout"]
+        print(f"  {k:4d} of {sum(c.values()):4d}  {f}")
+    for name, status in sorted(outcome.items(), key=lambda kv: _natural(kv[0])):
+        if status not in _KILLED + _UNTRIED:
             print(f"  {status:10s} {name}")
+            if name in diffs:
+                print("".join(f"      {line}\n" for line in diffs[name].splitlines()
+                              if line.startswith(("-", "+")) and line[:3] not in ("---", "+++")),
+                      end="")
     return 0
 
 
