@@ -13,6 +13,7 @@ import asyncio
 import collections
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 from collections.abc import AsyncIterator, Callable
@@ -32,13 +33,21 @@ from uscald.calibration import (
     Phase,
     ProgressEvent,
     RunOptions,
+    _persist,
+    _restore,
+    _restore_unverified,
+    _Run,
     close_devices,
     open_devices,
     run_calibration,
 )
 from uscald.config import CellConfig, load_cell
+from uscald.devices.controller import Correction, CorrectionWrite
+from uscald.errors import RobotConnectionError
 from uscald.geometry import CalibrationBlock
+from uscald.identification.observations import CalibrationResult
 from uscald.kinematics import RobotModel
+from uscald.offload import in_thread
 from uscald.service.children import Worker
 from uscald.sim.cell import EmulatedCell
 from uscald.verification import block_seen_with_tool, estimated_block, top_face, verify
@@ -414,3 +423,237 @@ async def test_a_correction_not_stored_as_written_fails_the_run(robot, cell) -> 
         np.testing.assert_array_equal(emu.controller.correction, np.zeros(6))
         assert emu.controller.persisted_version == 0  # never saved on the controller
         assert not emu.world.arm.moving
+
+
+# ------------------------------------------------------------------ the steps alone
+# What the run decides between the solve and the verification, each step given a result
+# and a stand-in controller: the whole runs above reach these only through the emulated
+# cell (a minute each), which cannot put a figure on each side of each limit.
+
+def _before(version: int = 3, values: tuple[float, ...] = (1.0, -2.0, 0.5, 0.0, 0.0, 3.0)
+            ) -> Correction:
+    return Correction(version, 0, version, values, values)
+
+
+class _Controller:
+    """The controller's correction requests, recorded in order; `fails` names those
+    that raise `error` (a device fault)."""
+
+    def __init__(self, held: Correction, fails: tuple[str, ...] = (),
+                 error: Exception | None = None) -> None:
+        self.held = held
+        self.fails = fails
+        self.error = error or RobotConnectionError("controller: link lost")
+        self.calls: list[tuple[Any, ...]] = []
+
+    def _call(self, *call: Any) -> None:
+        self.calls.append(call)
+        if call[0] in self.fails:
+            raise self.error
+
+    async def read_correction(self) -> Correction:
+        self._call("read")
+        return self.held
+
+    async def write_correction(self, values: Any) -> CorrectionWrite:
+        self._call("write", tuple(float(v) for v in values))
+        before, self.held = self.held, Correction(self.held.version + 1, 0,
+                                                  self.held.persisted_version,
+                                                  tuple(values), tuple(values))
+        return CorrectionWrite(before, self.held)
+
+    async def persist_correction(self) -> Correction:
+        self._call("persist")
+        self.held = dataclasses.replace(self.held, persisted_version=self.held.version)
+        return self.held
+
+    async def rollback_correction(self, to_version: int | None = None) -> Correction:
+        self._call("rollback", to_version)
+        self.held = Correction(self.held.version + 1, 0, self.held.persisted_version,
+                               (0.0,) * 6, (0.0,) * 6)
+        return self.held
+
+
+def _steps(cell: CellConfig, robot: RobotModel, controller: Any = None, **checks: float
+           ) -> Any:
+    """A run's steps (calibration._Run) on `cell` with `checks` changed."""
+    if checks:
+        cell = cell.model_copy(update={"checks": cell.checks.model_copy(update=checks)})
+    return _Run(robot, cell, CellDevices(controller, None, None),  # type: ignore[arg-type]
+                RunOptions(), None, None, in_thread)
+
+
+def _result(residuals: Any = (0.003, -0.004, 0.02), **kw: Any) -> CalibrationResult:
+    """A result within the default checks; `kw` changes its figures."""
+    base: dict[str, Any] = {
+        "method": "exact", "offsets_deg": np.zeros(6), "offset_sigma_deg": np.full(6, 0.002),
+        "residuals": np.tile(np.asarray(residuals, dtype=float), (30, 1)),
+        "variance_factor": 1.5, "condition_number": 120.0,
+        "offset_sigma_random_deg": np.full(6, 0.002),
+        "offset_sigma_systematic_deg": np.zeros(6)}
+    return CalibrationResult(**{**base, **kw})
+
+
+def test_validate_reports_each_check_on_the_correction_as_it_will_be_written(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Each check's figure and limit, as the report shows them: the residuals' RMS per
+    kind, the fit's figures, each joint's sigma, and each joint's correction as it will
+    be written (the one held plus the offsets: beyond the limit in sum, not alone)."""
+    run = _steps(cell, robot)
+    sigma = np.array([0.001, 0.002, 0.003, 0.004, 0.005, 0.006])
+    offsets = np.array([0.5, 0.5, -1.0, 0.0, 0.0, -4.0])
+    checks = run.validate(_result(offset_sigma_deg=sigma), _before(), offsets)
+    c = cell.checks
+    want = {"residual RMS of the angles (deg)": (np.sqrt((0.003**2 + 0.004**2) / 2),
+                                                 c.max_residual_rms_deg),
+            "residual RMS of the water paths (mm)": (0.02, c.max_residual_rms_mm),
+            "variance factor": (1.5, c.max_variance_factor),
+            "condition number": (120.0, c.max_condition_number)}
+    for j, new in enumerate([1.5, -1.5, -0.5, 0.0, 0.0, -1.0]):
+        want[f"J{j + 1} offset sigma (deg)"] = (sigma[j], c.max_offset_sigma_deg)
+        want[f"J{j + 1} new correction (deg)"] = (abs(new), c.max_correction_deg)
+    assert {k.name: (pytest.approx(k.value, rel=1e-12), k.limit) for k in checks} == want
+    assert len(checks) == len(want) and all(k.passed for k in checks)
+    assert run.phase == Phase.VALIDATE
+
+
+# Limits that are powers of two: a figure computed at its limit is exactly at it.
+_AT = 2.0**-6
+
+
+@pytest.mark.parametrize(("check", "limits", "figures"), [
+    ("residual RMS of the angles (deg)", {"max_residual_rms_deg": _AT},
+     lambda x: {"residuals": (x, -x, 0.0)}),
+    ("residual RMS of the water paths (mm)", {"max_residual_rms_mm": _AT},
+     lambda x: {"residuals": (0.0, 0.0, -x)}),
+    ("variance factor", {"max_variance_factor": _AT}, lambda x: {"variance_factor": x}),
+    ("condition number", {"max_condition_number": 2 + _AT},
+     lambda x: {"condition_number": 2 + x}),
+    ("J4 offset sigma (deg)", {"max_offset_sigma_deg": _AT},
+     lambda x: {"offset_sigma_deg": np.where(np.arange(6) == 3, x, 0.0)}),
+    ("J2 new correction (deg)", {"max_correction_deg": 4 * _AT},
+     lambda x: {"offsets": np.array([0.0, 4 * x - 1.0, 0.0, 0.0, 0.0, -1.0])}),
+    ("J6 new correction (deg)", {"max_correction_deg": 4 * _AT},
+     lambda x: {"offsets": np.array([0.0, -1.0, 0.0, 0.0, 0.0, -4 * x - 1.0])}),
+], ids=["angles-rms", "paths-rms", "variance-factor", "condition", "sigma-j4",
+        "correction-j2", "correction-j6-negative"])
+def test_validate_passes_a_figure_at_its_limit_and_refuses_it_just_above(
+        robot, cell, check: str, limits: dict[str, float],
+        figures: Callable[[float], dict[str, Any]]) -> None:  # type: ignore[no-untyped-def]
+    """Each check alone: at its limit the run goes on, just above it the run fails at
+    VALIDATE naming the check and saying nothing was written. (The correction checked is
+    the one held, 1 deg on J2 and J6 here, plus the offsets: the offsets that take the
+    held 1 deg back to 0 are not over the limit.)"""
+    held = _before(values=(0.0, 1.0, 0.0, 0.0, 0.0, 1.0))
+    run = _steps(cell, robot, **limits)
+    for x, passes in ((_AT, True), (_AT * (1 + 1e-6), False)):
+        f = figures(x)
+        offsets = f.pop("offsets", np.zeros(6))
+        result = _result(**f)
+        if passes:
+            checks = run.validate(result, held, offsets)
+            assert next(k for k in checks if k.name == check).passed
+            assert all(k.passed for k in checks)
+        else:
+            with pytest.raises(CalibrationFailedError) as err:
+                run.validate(result, held, offsets)
+            assert err.value.phase == Phase.VALIDATE
+            failed = err.value.reason.removeprefix(
+                "the identification does not meet the cell's checks: ")
+            assert failed.endswith("; no correction was written"), err.value
+            # that check alone, its figure above its limit
+            assert failed.startswith(f"{check} ") and failed.count(";") == 1, err.value
+            assert " > " in failed, err.value
+
+
+def test_a_joint_the_tolerances_hide_is_checked_on_both_parts_and_named_once(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """A joint whose sigma is mostly a stated tolerance's (J6: the squint out of plane)
+    is checked on its measured part against max_offset_sigma_deg and on the tolerance's
+    against max_tolerance_sigma_deg, each failing alone; the sentence naming it is noted
+    once however often the run validates."""
+    run = _steps(cell, robot)
+    c = cell.checks
+    sys_ = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.05])
+    src = {"squint_out_of_plane": [float(v) for v in sys_]}
+
+    def result(random_j6: float, sys_j6: float) -> CalibrationResult:
+        rnd = np.where(np.arange(6) == 5, random_j6, 0.002)
+        sy = np.where(np.arange(6) == 5, sys_j6, 0.0)
+        return _result(offset_sigma_deg=np.hypot(rnd, sy), offset_sigma_random_deg=rnd,
+                       offset_sigma_systematic_deg=sy, systematic_sources_deg=src)
+
+    for _ in range(2):
+        checks = {k.name: (k.value, k.limit) for k in run.validate(result(0.002, 0.05),
+                                                                  _before(), np.zeros(6))}
+    assert checks["J6 offset sigma (deg), measured"] == (0.002, c.max_offset_sigma_deg)
+    assert checks["J6 offset sigma from the stated tolerances (deg)"] == (
+        0.05, c.max_tolerance_sigma_deg)
+    assert "J6 offset sigma (deg)" not in checks and "J5 offset sigma (deg)" in checks
+    assert [n for n in run.notes if n.startswith("J6's zero is known to 0.05 deg")] == [
+        n for n in run.notes if "J6" in n] and len(run.notes) == 1, run.notes
+    for figures, failing in (((0.0101, 0.05), "J6 offset sigma (deg), measured"),
+                             ((0.002, 0.301), "J6 offset sigma from the stated tolerances")):
+        with pytest.raises(CalibrationFailedError, match=re.escape(failing)) as err:
+            run.validate(result(*figures), _before(), np.zeros(6))
+        assert err.value.reason.count(" > ") == 1, err.value
+
+
+async def test_apply_writes_the_held_correction_plus_the_offsets(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    ctl = _Controller(_before())
+    run = _steps(cell, robot, ctl)
+    offsets = np.array([0.5, 0.5, -1.0, 0.25, 0.0, -4.0])
+    written = await run.apply(offsets, _before())
+    assert ctl.calls == [("write", (1.5, -1.5, -0.5, 0.25, 0.0, -1.0))]
+    assert written == ctl.held and written.version == 4  # what the controller holds now
+    assert run.phase == Phase.APPLY
+
+
+async def test_persist_saves_or_puts_back_the_version_found() -> None:
+    """A correction verified is saved; one the controller fails to save is not left
+    there: the version the run found is restored (as a new version), and the run fails
+    at APPLY saying so."""
+    ctl = _Controller(dataclasses.replace(_before(4), persisted_version=3))
+    saved = await _persist(ctl, _before(3))  # type: ignore[arg-type]
+    assert ctl.calls == [("persist",)] and saved.persisted_version == 4
+    ctl = _Controller(_before(4), fails=("persist",))
+    with pytest.raises(CalibrationFailedError) as err:
+        await _persist(ctl, _before(3))  # type: ignore[arg-type]
+    assert ctl.calls == [("persist",), ("rollback", 3)]
+    assert err.value.phase == Phase.APPLY
+    assert "could not be saved" in str(err.value), err.value
+    assert "version 3's values restored as version 5" in str(err.value), err.value
+
+
+@pytest.mark.parametrize("phase", list(Phase))
+async def test_a_failed_run_puts_back_what_it_found_only_once_it_may_have_written(
+        robot, cell, phase: Phase) -> None:  # type: ignore[no-untyped-def]
+    """After APPLY began (a write whose read-back failed, a lost link, a failed
+    verification) the correction the run found is restored, as a new version; before it,
+    nothing is asked of the controller."""
+    ctl = _Controller(_before(4, (0.0,) * 6))  # another correction than the one found
+    run = _steps(cell, robot, ctl)
+    run.correction_before, run.phase = _before(3), phase
+    said = await _restore_unverified(ctl, run)  # type: ignore[arg-type]
+    if phase in (Phase.APPLY, Phase.VERIFY):
+        assert ctl.calls == [("read",), ("rollback", 3)]
+        assert said == "version 3's values restored as version 5"
+    else:
+        assert ctl.calls == [] and said is None
+
+
+async def test_restore_undoes_only_what_differs_and_says_when_it_cannot(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    run = _steps(cell, robot)
+    ctl = _Controller(_before(4))  # the values found, as a later version: nothing to undo
+    assert await _restore(ctl, run) is None and ctl.calls == []  # type: ignore[arg-type]
+    run.correction_before = _before(3)
+    assert await _restore(ctl, run) is None  # type: ignore[arg-type]
+    assert ctl.calls == [("read",)]
+    for fails, error in ((("read",), RobotConnectionError("link lost")),
+                         (("rollback",), RobotConnectionError("link lost")),
+                         (("read",), OSError("no route to host"))):
+        ctl = _Controller(_before(4, (0.0,) * 6), fails=fails, error=error)
+        said = await _restore(ctl, run)  # type: ignore[arg-type]
+        assert said is not None and said.startswith(
+            "the controller's correction could not be put back to version 3"), said
+        assert str(error) in said and "check it" in said, said
