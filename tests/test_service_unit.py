@@ -298,8 +298,63 @@ async def test_only_the_whole_token_byte_for_byte_is_authorized(tmp_path: Path, 
         right = await c.get("/api/v1/calibrations", headers={"Authorization": f"Bearer {TOKEN}"})
     assert wrong.status_code == 401, (given, wrong.text)
     assert wrong.json()["field"] == "Authorization"
+    if given:  # a token given and not the daemon's: said so, not "missing"
+        assert "token" in wrong.json()["message"] and "missing" not in wrong.json()["message"]
     # authorized: on to the runner (absent: the app was not started)
     assert right.status_code != 401 and "devices are not connected yet" in right.text
+
+
+@pytest.mark.parametrize("header", [
+    None, "", "Bearer", "Bearer ", TOKEN, "Basic " + TOKEN, "Token " + TOKEN,
+    "Bearer" + TOKEN,
+], ids=["no-header", "empty", "scheme-alone", "scheme-and-space", "token-alone",
+        "basic-scheme", "token-scheme", "no-space"])
+async def test_the_token_under_another_scheme_or_none_is_refused(tmp_path: Path,
+                                                                 header: str | None) -> None:
+    """Only the Bearer scheme carries the token: the daemon's own token under another
+    scheme, or without one, and a request without the header at all are refused 401
+    (never a 500), saying what to send."""
+    app = create_app(ServiceSettings.model_validate(
+        {"state": {"directory": str(tmp_path / "state")}, "server": {"token": TOKEN}}))
+    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                 base_url="http://127.0.0.1") as c:
+        r = await c.get("/api/v1/calibrations",
+                        headers={} if header is None else {"Authorization": header})
+    assert r.status_code == 401, (header, r.text)
+    assert r.headers["www-authenticate"] == "Bearer"
+    assert r.json()["field"] == "Authorization"
+    assert "Authorization: Bearer <token>" in r.json()["message"], r.text
+
+
+@pytest.mark.parametrize("header", ["bearer " + TOKEN, "BEARER " + TOKEN, "Bearer  " + TOKEN,
+                                    "Bearer " + TOKEN + " "],
+                         ids=["lower-case-scheme", "upper-case-scheme", "two-spaces",
+                              "trailing-space"])
+async def test_the_scheme_in_any_case_and_spaces_after_it_are_the_standards(
+        tmp_path: Path, header: str) -> None:
+    """RFC 7235: the scheme's name is case-insensitive; RFC 6750: one or more spaces
+    after it (`"Bearer" 1*SP b64token`). A client that sends either is authorized."""
+    app = create_app(ServiceSettings.model_validate(
+        {"state": {"directory": str(tmp_path / "state")}, "server": {"token": TOKEN}}))
+    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                 base_url="http://127.0.0.1") as c:
+        r = await c.get("/api/v1/calibrations", headers={"Authorization": header})
+    assert r.status_code != 401 and "devices are not connected yet" in r.text, r.text
+
+
+@pytest.mark.parametrize("client", [("10.1.2.3", 50123), None], ids=["peer", "no-peer"])
+def test_who_the_audit_records_is_the_token_at_the_peers_address(
+        client: tuple[str, int] | None) -> None:
+    """An authorized request's who (the audit log's column, request.state.who) names the
+    token and the address it came from; "?" where the server knows none (a Unix socket)."""
+    from starlette.requests import Request
+
+    from uscald.service.app import _authorized
+
+    request = Request({"type": "http", "method": "GET", "path": "/", "client": client,
+                       "headers": [(b"authorization", f"Bearer {TOKEN}".encode())]})
+    who = _authorized(request, TOKEN)
+    assert who == request.state.who == ("token@10.1.2.3" if client else "token@?")
 
 
 async def test_a_subscriber_joining_mid_run_gets_the_current_phase_first() -> None:
