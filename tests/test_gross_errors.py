@@ -8,6 +8,7 @@ outlier gave offsets with exit 0.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -158,6 +159,11 @@ def test_optimistic_sigmas_are_a_misfit_naming_no_observation(robot, block, moun
                        r"factor [\d.]+ above the chi-square limit") as exc:
         identify(robot, mount, block, rep.observations, opts)
     assert exc.value.observation is None and exc.value.kind == "misfit"
+    # the figures it carries are the fit's: the variance factor and its limit
+    _, t = _fit_tests(robot, mount, block, rep.observations, opts)
+    assert exc.value.variance_factor == pytest.approx(t.variance_factor, rel=1e-9)
+    assert exc.value.limit == pytest.approx(t.upper, rel=1e-12)
+    assert exc.value.variance_factor > exc.value.limit
 
 
 def test_pessimistic_sigmas_only_warn(robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
@@ -273,3 +279,105 @@ def test_one_path_just_above_its_limit_is_an_outlier_below_not(robot, block, mou
                 assert exc.value.observation == i and exc.value.kind == "outlier"
             else:
                 identify(robot, mount, block, _shifted(obs, i, d), opts)
+
+
+def test_each_observations_statistic_weighs_its_residuals_by_their_own_cofactor(
+        robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    """Baarda's statistic, computed here from the hat matrix H = J (J^T J)^-1 J^T:
+    T_i = r_i^T (I - H_ii)^-1 r_i, H_ii observation i's 3x3 block. The leverage raises it
+    above |r_i|^2 (a point the fit leans on hides part of its error in the fit): without
+    it, a gross error just above its limit would pass."""
+    for _, _, rep in runs[:2]:
+        fit, t = _fit_tests(robot, mount, block, rep.observations, IdentificationOptions())
+        J, r = fit.J, fit.r
+        H = J @ np.linalg.solve(J.T @ J, J.T)
+        want = []
+        for i in range(len(rep.observations)):
+            b = slice(3 * i, 3 * i + 3)
+            want.append(r[b] @ np.linalg.solve(np.eye(3) - H[b, b], r[b]))
+        np.testing.assert_allclose(t.per_observation, want, rtol=1e-6)
+        assert np.all(t.per_observation > (r.reshape(-1, 3) ** 2).sum(axis=1))
+
+
+def test_the_screening_tries_each_suspect_until_one_explains_the_failure(
+        robot, block, mount, runs) -> None:  # type: ignore[no-untyped-def]
+    """The observations are left out in turn, most suspect first: when the first suspect
+    is not the one (here an innocent observation's statistic is made the largest), the
+    next are tried, and the 5 mm outlier is still found and named."""
+    _, _, rep = runs[0]
+    obs = list(rep.observations)
+    i = 11
+    obs[i] = Observation(obs[i].joints_deg, obs[i].face, obs[i].water_path_mm + 5.0)
+    opts = IdentificationOptions()
+    model = exact.build_model(robot, mount, block, obs, opts)
+    fit = exact._fit(model, model.initial_guess())
+    t = exact._tests(fit, opts.gross_error_alpha)
+    assert int(np.argmax(t.per_observation)) == i and not t.passed
+    per = t.per_observation.copy()
+    per[3] = 2 * per.max()  # an innocent one, first in the screening's order
+    err = exact._screen(model, fit, dataclasses.replace(t, per_observation=per))
+    assert err.observation == i and err.kind == "outlier", err
+
+
+# _refuse_unknown_offsets on a cofactor of our own: joint 3's sigma at a chosen share of
+# the limit, the others well within it.
+NAMES = [f"offset_j{j + 1}" for j in range(6)] + ["dh_a_2", "face_0_offset"]
+LIMIT_DEG = 0.01
+
+
+def _cofactor(j3_share: float) -> np.ndarray:
+    """The a-priori cofactor giving joint 3 a sigma of `j3_share` x the limit at a
+    variance factor of 1 (rad^2, the fit's internal units)."""
+    d = np.full(len(NAMES), np.radians(0.1 * LIMIT_DEG) ** 2)
+    d[2] = np.radians(j3_share * LIMIT_DEG) ** 2
+    return np.diag(d)
+
+
+def _report(weak: list[list[str]]) -> object:
+    from uscald.identification.observability import ObservabilityReport
+
+    return ObservabilityReport(np.ones(len(NAMES)), 1.0, weak=weak,
+                               weak_fraction=[0.5] * len(weak))
+
+
+@pytest.mark.parametrize(("share", "s2", "refused"), [
+    (0.9, 0.25, False),  # a variance factor below 1 counts as 1: not below, not above
+    (1.1, 0.25, True),   # ...so luck of the draw does not pass an offset the design leaves
+    (0.9, 1.0, False),
+    (0.6, 4.0, True),    # above 1, it scales the sigma: 0.6 x 2 = 1.2 x the limit
+    (0.45, 4.0, False),  # 0.9 x the limit
+])
+def test_an_offset_is_refused_on_its_sigma_at_a_variance_factor_of_at_least_one(
+        share: float, s2: float, refused: bool) -> None:
+    report = _report([])
+    if not refused:
+        exact._refuse_unknown_offsets(NAMES, _cofactor(share), s2, report, LIMIT_DEG)  # type: ignore[arg-type]
+        return
+    sigma = share * LIMIT_DEG * np.sqrt(max(s2, 1.0))
+    with pytest.raises(UnobservableError, match=rf"joint 3's offset \(sigma {sigma:.3g} deg\), "
+                       rf"above the limit of {LIMIT_DEG:g} deg") as err:
+        exact._refuse_unknown_offsets(NAMES, _cofactor(share), s2, report, LIMIT_DEG)  # type: ignore[arg-type]
+    assert err.value.parameters == ["offset_j3"]
+
+
+def test_an_offset_at_its_limit_is_accepted() -> None:
+    """The limit is the largest sigma allowed: a sigma equal to it passes."""
+    c = _cofactor(1.0)
+    at = float(np.degrees(np.sqrt(c[2, 2])))  # joint 3's sigma, as the refusal computes it
+    exact._refuse_unknown_offsets(NAMES, c, 1.0, _report([]), at)  # type: ignore[arg-type]
+    with pytest.raises(UnobservableError):
+        exact._refuse_unknown_offsets(NAMES, c, 1.0, _report([]), at * (1 - 1e-12))  # type: ignore[arg-type]
+
+
+def test_a_refused_offset_is_explained_by_its_own_weak_group_only() -> None:
+    """The refusal names the parameters the refused offset goes with and says why, not
+    those of another weak group."""
+    from uscald.identification.observability import explain
+
+    own, other = ["offset_j3", "dh_a_2"], ["offset_j5", "face_0_offset"]
+    with pytest.raises(UnobservableError) as err:
+        exact._refuse_unknown_offsets(NAMES, _cofactor(1.5), 1.0, _report([other, own]),  # type: ignore[arg-type]
+                                      LIMIT_DEG)
+    assert err.value.parameters == ["dh_a_2", "offset_j3"]
+    assert explain(own, coaxial_tool=False) in str(err.value)
+    assert explain(other, coaxial_tool=False) not in str(err.value)
