@@ -333,6 +333,11 @@ def _cofactor(j3_share: float) -> np.ndarray:
     return np.diag(d)
 
 
+def _at(cofactor: np.ndarray, s2: float) -> np.ndarray:
+    """The covariance the refusal is judged on, as the identification scales it."""
+    return cofactor * exact.refusal_variance_factor(s2)
+
+
 def _report(weak: list[list[str]]) -> object:
     from uscald.identification.observability import ObservabilityReport
 
@@ -351,12 +356,12 @@ def test_an_offset_is_refused_on_its_sigma_at_a_variance_factor_of_at_least_one(
         share: float, s2: float, refused: bool) -> None:
     report = _report([])
     if not refused:
-        exact._refuse_unknown_offsets(NAMES, _cofactor(share), s2, report, LIMIT_DEG)  # type: ignore[arg-type]
+        exact._refuse_unknown_offsets(NAMES, _at(_cofactor(share), s2), report, LIMIT_DEG)  # type: ignore[arg-type]
         return
     sigma = share * LIMIT_DEG * np.sqrt(max(s2, 1.0))
     with pytest.raises(UnobservableError, match=rf"joint 3's offset \(sigma {sigma:.3g} deg\), "
                        rf"above the limit of {LIMIT_DEG:g} deg") as err:
-        exact._refuse_unknown_offsets(NAMES, _cofactor(share), s2, report, LIMIT_DEG)  # type: ignore[arg-type]
+        exact._refuse_unknown_offsets(NAMES, _at(_cofactor(share), s2), report, LIMIT_DEG)  # type: ignore[arg-type]
     assert err.value.parameters == ["offset_j3"]
 
 
@@ -364,9 +369,9 @@ def test_an_offset_at_its_limit_is_accepted() -> None:
     """The limit is the largest sigma allowed: a sigma equal to it passes."""
     c = _cofactor(1.0)
     at = float(np.degrees(np.sqrt(c[2, 2])))  # joint 3's sigma, as the refusal computes it
-    exact._refuse_unknown_offsets(NAMES, c, 1.0, _report([]), at)  # type: ignore[arg-type]
+    exact._refuse_unknown_offsets(NAMES, _at(c, 1.0), _report([]), at)  # type: ignore[arg-type]
     with pytest.raises(UnobservableError):
-        exact._refuse_unknown_offsets(NAMES, c, 1.0, _report([]), at * (1 - 1e-12))  # type: ignore[arg-type]
+        exact._refuse_unknown_offsets(NAMES, _at(c, 1.0), _report([]), at * (1 - 1e-12))  # type: ignore[arg-type]
 
 
 def test_a_refused_offset_is_explained_by_its_own_weak_group_only() -> None:
@@ -376,8 +381,8 @@ def test_a_refused_offset_is_explained_by_its_own_weak_group_only() -> None:
 
     own, other = ["offset_j3", "dh_a_2"], ["offset_j5", "face_0_offset"]
     with pytest.raises(UnobservableError) as err:
-        exact._refuse_unknown_offsets(NAMES, _cofactor(1.5), 1.0, _report([other, own]),  # type: ignore[arg-type]
-                                      LIMIT_DEG)
+        exact._refuse_unknown_offsets(NAMES, _at(_cofactor(1.5), 1.0),  # type: ignore[arg-type]
+                                      _report([other, own]), LIMIT_DEG)
     assert err.value.parameters == ["dh_a_2", "offset_j3"]
     assert explain(own, coaxial_tool=False) in str(err.value)
     assert explain(other, coaxial_tool=False) not in str(err.value)

@@ -213,7 +213,11 @@ def test_a_spoofed_forwarded_for_is_not_recorded(daemon: Daemon) -> None:
     r = httpx.post(daemon.base + API + "/offsets/rollback", json={"version": 99},
                    headers={**AUTH, "X-Forwarded-For": "10.9.8.7"})
     assert r.status_code == 422
-    rows = [row for row in _audit(daemon) if row[2] == f"{API}/offsets/rollback"]
+    # (the audit row is written once the answer is sent: waited for, not raced)
+    deadline = time.monotonic() + 30.0
+    while not (rows := [row for row in _audit(daemon) if row[2] == f"{API}/offsets/rollback"]):
+        assert time.monotonic() < deadline, "no audit row for the rollback"
+        time.sleep(0.05)
     assert rows[-1][0] == "token@127.0.0.1", rows[-1]  # the peer, no proxy is trusted
     assert not any("10.9.8.7" in row[0] for row in rows)
 

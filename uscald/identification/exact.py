@@ -792,12 +792,13 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
         N = J.T @ J
         info = N / s2 + np.diag(Pd)
         cov: Array = np.asarray(np.linalg.inv(info), dtype=float)
-        cov_ref: Array = np.asarray(np.linalg.inv(N / max(s2, 1.0) + np.diag(Pd)), dtype=float)
+        cov_ref: Array = np.asarray(np.linalg.inv(N / refusal_variance_factor(s2)
+                                                  + np.diag(Pd)), dtype=float)
     else:
         _, sv, Vt = fit.svd
         cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor
         cov = cov_unit * s2
-        cov_ref = cov_unit * max(s2, 1.0)
+        cov_ref = cov_unit * refusal_variance_factor(s2)
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     # Prior-limited: a parameter the observations narrow less than MIN_INFORMATION-fold
     # below its prior (the out-of-plane squint beside joint 6, without a reversal). The
@@ -1020,6 +1021,13 @@ def beam_sentence(beam: BeamEstimate) -> str:
     return head + (f"joint 6's mechanical zero alone is known to {beam.j6_zero_sigma_deg:.2g} "
                    "deg only (1 sigma: the squint's certificate, which these observations "
                    f"cannot tell from joint 6); {fix}")
+
+
+def refusal_variance_factor(s2: float) -> float:
+    """The variance factor the refusal of an offset on its sigma is judged at: at least 1
+    (one below 1 may be luck of the draw, and must not pass an offset the design cannot
+    determine); above 1 the estimate's own."""
+    return max(float(s2), 1.0)
 
 
 def _refuse_unknown_offsets(names: list[str], cov_ref: Array,
