@@ -22,8 +22,10 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -43,6 +45,7 @@ class Scope:
     module: str
     functions: tuple[str, ...]
     tests: tuple[str, ...]
+    deselect: tuple[str, ...] = ()  # slow tests of the files that reach none of them
 
     def patterns(self) -> list[str]:
         dotted = self.module.removesuffix(".py").replace("/", ".")
@@ -70,23 +73,32 @@ SCOPES = {
                     tuple(_CTL + f for f in (
                         "check_motion", "_check_speed", "move_joints", "rotate_tool",
                         "set_tool", "_motion")),
-                    ("tests/test_controller.py", "tests/test_controller_faults.py")),
-    # the digitizer's and the pulser's requests checked, and the one retry policy
-    "devices": Scope("uscald/devices/*.py",
-                     ("xǁDigitizerǁconfigure_gate", "xǁDigitizerǁacquire",
-                      "xǁDigitizerǁ_control", "xǁDigitizerǁ_gate_request",
-                      "xǁPulserReceiverǁset", "xǁPulserReceiverǁquery",
-                      "xǁPulserReceiverǁ_known", "xǁPulserReceiverǁtransact",
-                      "xǁPulserReceiverǁ_transact_blocking", "x__identity",
-                      "xǁRetryPolicyǁ__post_init__", "xǁLinkLatencyǁtimeout_s",
-                      "x_retried", "x_link_lost"),
-                     ("tests/test_digitizer.py", "tests/test_pulser.py",
-                      "tests/test_resilience_retry.py")),
+                    ("tests/test_controller.py", "tests/test_controller_faults.py",
+                     "tests/test_joint_convention.py")),
+    # the digitizer's requests: a gate configuration verified, a burst's count checked
+    "digitizer": Scope("uscald/devices/digitizer.py",
+                       ("xǁDigitizerǁconfigure_gate", "xǁDigitizerǁ_gate_request",
+                        "xǁDigitizerǁacquire", "xǁDigitizerǁ_control"),
+                       ("tests/test_digitizer.py",)),
+    # the pulser's settings: known, written, verified by query; its replies checked
+    "pulser": Scope("uscald/devices/pulser.py",
+                    ("xǁPulserReceiverǁset", "xǁPulserReceiverǁquery",
+                     "xǁPulserReceiverǁ_known", "xǁPulserReceiverǁtransact",
+                     "xǁPulserReceiverǁ_transact_blocking", "x__identity"),
+                    ("tests/test_pulser.py",)),
+    # the one retry policy: what is sent again, how often, how long it waits
+    "retry": Scope("uscald/devices/retry.py",
+                   ("xǁRetryPolicyǁ__post_init__", "xǁLinkLatencyǁtimeout_s", "x_retried",
+                    "x_link_lost"),
+                   ("tests/test_resilience_retry.py", "tests/test_digitizer.py"),
+                   ("tests/test_resilience_retry.py::test_a_gate_ack_1_s_late",
+                    "tests/test_resilience_retry.py::test_a_burst_gone_quiet")),
     # the gross-error tests: the chi-square limits, the screening's leave-one-out loop,
     # the refusal of an offset the observations leave unknown
     "exact": Scope("uscald/identification/exact.py",
                    ("x__tests", "x__screen", "x__refit_passes", "x__refuse_unknown_offsets"),
-                   ("tests/test_gross_errors.py", "tests/test_identification.py")),
+                   ("tests/test_gross_errors.py",),
+                   ("tests/test_gross_errors.py::test_near_coaxial_holder_is_refused",)),
     # the API's bearer-token check
     "auth": Scope("uscald/service/app.py", ("x__authorized",),
                   ("tests/test_service_unit.py",)),
@@ -95,14 +107,33 @@ SCOPES = {
     "calibration": Scope("uscald/calibration.py",
                          ("xǁ_Runǁvalidate", "xǁ_Runǁapply", "x__persist", "x__restore",
                           "x__restore_unverified"),
-                         ("tests/test_calibration.py",)),
+                         # each run a minute of CPU here: the runs that fail a check,
+                         # are cancelled after the write, or fail it, and the steps alone
+                         tuple(f"tests/test_calibration.py::{t}" for t in (
+                             "test_a_failed_check_writes_no_offset[0]",
+                             "test_cancel_after_the_write_puts_the_old_correction_back",
+                             "test_a_correction_not_stored_as_written_fails_the_run",
+                             "test_an_echo_lost_at_verification_puts_the_old_correction_back"
+                             "[-33]",
+                             "test_validate_reports_each_check_on_the_correction_as_it_will_"
+                             "be_written",
+                             "test_validate_passes_a_figure_at_its_limit_and_refuses_it_just"
+                             "_above",
+                             "test_a_joint_the_tolerances_hide_is_checked_on_both_parts_and_"
+                             "named_once",
+                             "test_apply_writes_the_held_correction_plus_the_offsets",
+                             "test_persist_saves_or_puts_back_the_version_found",
+                             "test_a_failed_run_puts_back_what_it_found_only_once_it_may_have_"
+                             "written",
+                             "test_restore_undoes_only_what_differs_and_says_when_it_cannot"))),
 }
 
 
 def _present(tests: list[str], root: Path) -> tuple[list[str], list[str]]:
     """The tests of `tests` found under `root` (a file, or a test function in it), and
     the others: an older ref may lack a file or a test."""
-    kept, absent = [], []
+    kept: list[str] = []
+    absent: list[str] = []
     for t in tests:
         path, _, name = t.partition("::")
         f = root / path
@@ -140,6 +171,27 @@ def scratch(tests_from: str | None, modules: list[str], tests: list[str],
     return tmp, tests, absent
 
 
+def _run_within(cmd: list[str], cwd: Path, budget_s: float | None
+                ) -> subprocess.CompletedProcess[str]:
+    """`cmd`'s run; cut (its whole process group stopped) after `budget_s`, returncode
+    None then."""
+    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=budget_s)
+        return subprocess.CompletedProcess(cmd, p.returncode, out, err)
+    except BaseException as exc:  # the budget spent, or this script stopped: mutmut too
+        os.killpg(p.pid, signal.SIGTERM)
+        if not isinstance(exc, subprocess.TimeoutExpired):
+            raise
+        try:
+            out, err = p.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            out, err = p.communicate()
+        return subprocess.CompletedProcess(cmd, None, out, err)  # type: ignore[arg-type]
+
+
 _KILLED = ("killed", "timeout")  # a timeout: the tests hung, or ran 30x their time
 _UNTRIED = ("not checked", "skipped")
 
@@ -162,32 +214,41 @@ def main() -> int:
     ap.add_argument("--deselect", action="append", default=[],
                     help="a test id left out (one the older tests' ref fails on this code)")
     ap.add_argument("--max-children", type=int, help="mutmut's workers (default: the cores)")
+    ap.add_argument("--budget-s", type=float,
+                    help="stop mutmut after this long; the mutants not tried by then are "
+                         "left out of the score (mutmut tries those with the fastest tests "
+                         "first: the cut is not a sample)")
     ap.add_argument("--show", action="store_true", help="print each survivor's diff")
     ap.add_argument("--keep", action="store_true", help="keep the scratch copy")
     args = ap.parse_args()
+    # stopped (kill PID): mutmut's workers and the scratch copy go with this script
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     scope = SCOPES[args.scope]
     modules = args.module or [scope.module]
     only = args.only or ([] if args.module else scope.patterns())
     mutmut = Path(sys.executable).with_name("mutmut")
+    deselect = [*(() if args.test else scope.deselect), *args.deselect]
     tmp, tests, absent = scratch(args.tests_from, modules, args.test or list(scope.tests),
-                                 args.deselect)
+                                 deselect)
     t0 = time.perf_counter()
     try:
         children = [] if args.max_children is None else ["--max-children",
                                                          str(args.max_children)]
-        run = subprocess.run([str(mutmut), "run", *children, *only], cwd=tmp,
-                             capture_output=True, text=True)
+        run = _run_within([str(mutmut), "run", *children, *only], tmp, args.budget_s)
         res = subprocess.run([str(mutmut), "results", "--all", "true"], cwd=tmp,
                              capture_output=True, text=True)
         # mutmut stops before the first mutant when no selected test reaches any
         no_tests = "could not find any test case for any mutant" in run.stdout
-        if (run.returncode != 0 and not no_tests) or res.returncode != 0:
+        cut = run.returncode is None
+        if (run.returncode not in (0, None) and not no_tests) or res.returncode != 0:
             print(run.stdout[-3000:], run.stderr[-3000:], res.stderr[-2000:])
             return 1
         outcome = dict(re.findall(r"^\s+(\S+): (.+)$", res.stdout, re.M))
+        if only:  # the scope's mutants (mutmut lists the module's)
+            outcome = {k: v for k, v in outcome.items()
+                       if any(fnmatch.fnmatch(k, p) for p in only)}
         if no_tests:
-            outcome = {k: "no tests" if any(fnmatch.fnmatch(k, p) for p in only) else v
-                       for k, v in outcome.items()}
+            outcome = dict.fromkeys(outcome, "no tests")
         diffs = {name: subprocess.run([str(mutmut), "show", name], cwd=tmp,
                                       capture_output=True, text=True).stdout
                  for name, status in outcome.items()
@@ -202,10 +263,12 @@ def main() -> int:
     killed = sum(tally.get(s, 0) for s in _KILLED)
     print(f"modules: {' '.join(modules)}\ntests ({args.tests_from or 'this checkout'}): "
           f"{' '.join(tests)}")
-    if absent or args.deselect:
+    if absent or deselect:
         print(f"  not at that ref: {' '.join(absent) or '-'}; deselected: "
-              f"{' '.join(args.deselect) or '-'}")
+              f"{' '.join(deselect) or '-'}")
     print(f"mutants: {len(outcome)}  " + "  ".join(f"{s}: {n}" for s, n in sorted(tally.items())))
+    if cut:
+        print(f"cut after {args.budget_s:g} s: {tally['not checked']} mutants not tried")
     print(f"score: {killed} killed of {tried} tried = {100 * killed / max(tried, 1):.1f} %  "
           f"(timeouts counted as killed; {time.perf_counter() - t0:.0f} s)")
     by_function: dict[str, Counter[str]] = {}
