@@ -4,6 +4,7 @@ the fault-injecting proxy."""
 from __future__ import annotations
 
 import asyncio
+import math
 import struct
 from collections.abc import AsyncIterator
 
@@ -20,6 +21,7 @@ from uscald.errors import (
     RobotStateStaleError,
     RobotTimeoutError,
 )
+from uscald.kinematics import CONTROLLER_CORRECTION_LIMIT_DEG
 from uscald.protocols.simple_message import Frame, MsgType, Result, checksum
 from uscald.sim.controller import ControllerEmulator
 from uscald.sim.world import CellWorld
@@ -130,6 +132,42 @@ async def test_correction_guards(link) -> None:  # type: ignore[no-untyped-def]
     reply = await client._request(MsgType.WRITE_CORRECTION, (0, 12345, *([0.1] * 6)))
     assert reply.result == Result.CHECKSUM_MISMATCH
     assert (await client.read_correction()).version == 0
+
+
+@pytest.mark.parametrize("values", [
+    [0.1] * 5, [0.1] * 7, [0.1, 0.1, math.nan, 0.1, 0.1, 0.1],
+    [0.1, 0.1, 0.1, math.inf, 0.1, 0.1], [-math.inf, 0.0, 0.0, 0.0, 0.0, 0.0],
+], ids=["five", "seven", "nan", "inf", "minus-inf"])
+async def test_a_correction_not_six_finite_values_is_refused_before_sending(link, values) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    with pytest.raises(MotionLimitError, match=r"needs six finite values \(deg\)"):
+        await client.write_correction(np.array(values))
+    assert emu.version == 0
+
+
+async def test_a_correction_at_the_controllers_limit_is_written_beyond_it_refused(link) -> None:  # type: ignore[no-untyped-def]
+    """The limit is the largest correction allowed, either sign (the controller's own
+    check is the same: PROTOCOL.md); the next float above it is refused before sending."""
+    world, emu, client = link
+    lim = CONTROLLER_CORRECTION_LIMIT_DEG
+    at = np.array([0.0, -lim, 0.0, lim, 0.0, 0.0])
+    w = await client.write_correction(at)
+    assert w.written.values_deg == tuple(at) and emu.version == 1
+    beyond = at.copy()
+    beyond[3] = math.nextafter(lim, math.inf)
+    with pytest.raises(MotionLimitError, match=r"J4 = \+10\.0000 deg beyond the controller"):
+        await client.write_correction(beyond)
+    assert emu.version == 1
+
+
+async def test_a_rollback_restores_the_version_before_the_current(link) -> None:  # type: ignore[no-untyped-def]
+    world, emu, client = link
+    a = np.array([0.5, -0.25, 1.0, -2.0, 0.125, 3.0])
+    await client.write_correction(a)
+    await client.write_correction(a + 1.0)
+    back = await client.rollback_correction()
+    assert back.version == 3 and back.values_deg == tuple(a)
+    assert tuple(client.conv.delta_to_model(emu.correction)) == tuple(a)
 
 
 async def test_unknown_and_malformed_requests(link) -> None:  # type: ignore[no-untyped-def]

@@ -23,7 +23,7 @@ from uscald.errors import (
     RobotRejectedError,
     RobotTimeoutError,
 )
-from uscald.protocols.simple_message import checksum
+from uscald.protocols.simple_message import Result, checksum
 from uscald.sim.controller import ControllerEmulator
 from uscald.sim.world import CellWorld
 
@@ -313,6 +313,7 @@ async def test_a_correction_write_cut_at_any_byte_is_decided_and_rolls_back(robo
             except CorrectionNotAppliedError as exc:
                 outcomes["not applied"] += 1
                 assert (emu.version, held(emu)) == (1, first) and exc.version == 1
+                assert "WRITE_CORRECTION not applied" in str(exc), exc
                 w = await client.write_correction(np.array(new))  # the retry
                 assert w.written.version == 2 and held(emu) == new
             pm.faults.cut_after_bytes = None
@@ -410,5 +411,222 @@ async def test_a_version_made_by_another_writer_fails_the_read_back(robot, cell,
                            match=r"read back as version 3 .* wrote version 2"):
             await client.write_correction(new)
         assert emu.version == 3 and np.allclose(held(emu), new, atol=1e-12)
+    finally:
+        await teardown(emu, client, tp)
+
+
+async def _exchange_bytes(robot, cell, written, request) -> int:  # type: ignore[no-untyped-def]
+    """The bytes of `request`'s whole exchange (its read, the request, any read back),
+    after the corrections `written` were written."""
+    world, emu, client, pm, _ = await rig(robot, cell)
+    assert pm is not None
+    try:
+        for values in written:
+            await client.write_correction(np.array(values))
+        pm.cut_after(10**9)
+        await request(client)
+        return pm.forwarded
+    finally:
+        await teardown(emu, client, pm)
+
+
+async def test_a_persist_cut_at_any_byte_is_decided_by_reading_back(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Cut the link at every byte of persist_correction's exchange: afterwards the client
+    has said what the controller saved (returned: version 1 persisted;
+    CorrectionNotAppliedError: nothing saved, persisted_version still 0), and a retry
+    saves it."""
+    first = (0.1, 0.2, -0.3, 0.0, 0.05, -0.1)
+    total = await _exchange_bytes(robot, cell, [first], lambda c: c.persist_correction())
+    outcomes: Counter[str] = Counter()
+
+    async def one(n: int) -> None:
+        world, emu, client, pm, _ = await rig(robot, cell)
+        assert pm is not None
+        try:
+            await client.write_correction(np.array(first))
+            pm.cut_after(n)
+            try:
+                saved = await client.persist_correction()
+                outcomes["saved"] += 1
+                assert (saved.version, saved.persisted_version, emu.persisted_version) == (
+                    1, 1, 1)
+            except CorrectionNotAppliedError as exc:
+                outcomes["not saved"] += 1
+                assert emu.persisted_version == 0 and exc.version == 1
+                assert "PERSIST_CORRECTION of version 1 not applied" in str(exc), exc
+                pm.faults.cut_after_bytes = None
+                assert (await client.persist_correction()).persisted_version == 1
+            assert emu.version == 1  # a persist makes no version
+        finally:
+            await teardown(emu, client, pm)
+
+    await each_concurrently(range(total + 1), one)
+    print(f"\npersist cut at each of {total + 1} byte positions:", dict(outcomes))
+    assert outcomes["saved"] > 0 and outcomes["not saved"] > 0
+
+
+async def test_a_rollback_cut_at_any_byte_is_decided_by_reading_back(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """Cut the link at every byte of rollback_correction's exchange (version 2 back to
+    version 1's values): returned, the controller holds version 3 with them;
+    CorrectionNotAppliedError: it still holds version 2, and a retry lands it once."""
+    first, second = (0.1, 0.2, -0.3, 0.0, 0.05, -0.1), (0.7, -0.3, 0.2, 0.1, -0.4, 0.9)
+
+    total = await _exchange_bytes(robot, cell, [first, second],
+                                  lambda c: c.rollback_correction(to_version=1))
+    outcomes: Counter[str] = Counter()
+
+    async def one(n: int) -> None:
+        world, emu, client, pm, _ = await rig(robot, cell)
+        assert pm is not None
+        try:
+            await client.write_correction(np.array(first))
+            await client.write_correction(np.array(second))
+            pm.cut_after(n)
+            try:
+                back = await client.rollback_correction(to_version=1)
+                outcomes["applied"] += 1
+                assert (back.version, back.values_deg) == (3, first) == (emu.version, held(emu))
+            except CorrectionNotAppliedError as exc:
+                outcomes["not applied"] += 1
+                assert (emu.version, held(emu)) == (2, second) and exc.version == 2
+                assert "ROLLBACK_CORRECTION to version 1 not applied" in str(exc), exc
+                pm.faults.cut_after_bytes = None
+                back = await client.rollback_correction(to_version=1)  # the retry
+                assert (back.version, held(emu)) == (3, first)
+            assert emu.version == 3  # never applied twice
+        finally:
+            await teardown(emu, client, pm)
+
+    await each_concurrently(range(total + 1), one)
+    print(f"\nrollback cut at each of {total + 1} byte positions:", dict(outcomes))
+    assert outcomes["applied"] > 0 and outcomes["not applied"] > 0
+
+
+@pytest.mark.parametrize("name", ["WRITE_CORRECTION", "ROLLBACK_CORRECTION",
+                                  "PERSIST_CORRECTION"])
+async def test_a_correction_request_whose_read_back_fails_says_its_outcome_is_unknown(
+        robot, cell, name) -> None:  # type: ignore[no-untyped-def]
+    """The link cut inside the request and the controller not reachable again: neither
+    applied nor not applied can be said, and the error says so, naming the request and
+    the fault (never a CorrectionNotAppliedError: that would be a guess)."""
+    world, emu, client, pm, _ = await rig(robot, cell)
+    assert pm is not None
+    request = {"WRITE_CORRECTION": lambda: client.write_correction(np.array([0.3] * 6)),
+               "ROLLBACK_CORRECTION": lambda: client.rollback_correction(),
+               "PERSIST_CORRECTION": lambda: client.persist_correction()}[name]
+    try:
+        await client.write_correction(np.array([0.1] * 6))  # version 1
+        pm.cut_after(10**9)
+        await client.read_correction()  # each request starts with one
+        pm.cut_after(pm.forwarded + 8)  # 8 bytes into the request's frame
+        pm.refuse = True
+        with pytest.raises(RobotConnectionError,
+                           match=rf"{name}: controller \S+: link lost: .*; outcome unknown, "
+                                 r"read-back failed: ") as err:
+            await request()
+        assert not isinstance(err.value, CorrectionNotAppliedError)
+    finally:
+        await teardown(emu, client, pm)
+
+
+async def _emulated(robot, cell, emulator: type[ControllerEmulator]):  # type: ignore[no-untyped-def]
+    world = CellWorld.build(robot, cell, seed=1)
+    emu = emulator(world)
+    mport, sport = await emu.start()
+    s = ControllerSettings(motion_port=mport, state_port=sport)
+    client = StaubliController(robot, s)
+    await client.connect()
+    return emu, client, s
+
+
+class _RollsBackToZeros(ControllerEmulator):
+    """A rollback that restores the factory's zeros whatever version it is asked for (an
+    application that indexes its history wrong)."""
+
+    def _rollback(self, f):  # type: ignore[no-untyped-def]
+        result, fields = super()._rollback(f)
+        if result == Result.OK:
+            self.correction = np.zeros(6)
+            self.history[self.version] = self.correction.copy()
+            fields = self._correction_fields()
+        return result, fields
+
+
+class _RollsBackTwice(ControllerEmulator):
+    """A rollback applied twice: the controller makes two versions of it."""
+
+    def _rollback(self, f):  # type: ignore[no-untyped-def]
+        result, fields = super()._rollback(f)
+        if result == Result.OK:
+            self._new_version(self.correction)
+            fields = self._correction_fields()
+        return result, fields
+
+
+A = (0.5, -0.25, 0.125, 1.0, -2.0, 0.75)
+B = (0.25, 0.5, -1.0, 0.0, 1.5, -0.5)
+
+
+@pytest.mark.parametrize("to_version", [1, None], ids=["to-version-1", "the-one-before"])
+async def test_a_rollback_that_restores_other_values_is_refused(robot, cell, to_version) -> None:  # type: ignore[no-untyped-def]
+    """Asked for version 1's values (by number, or as the one before the current), the
+    controller restores others: refused, naming what it holds and what was expected."""
+    emu, client, _ = await _emulated(robot, cell, _RollsBackToZeros)
+    try:
+        w = await client.write_correction(np.array(A))
+        await client.write_correction(np.array(B))
+        with pytest.raises(CorrectionVerifyError) as err:
+            await client.rollback_correction(to_version)
+        msg = str(err.value)
+        assert "rollback to version 1 read back as version 3 " in msg, msg
+        assert f"expected version 3 {list(w.written.values_deg)}" in msg, msg
+    finally:
+        await teardown(emu, client)
+
+
+async def test_a_rollback_that_makes_another_version_is_refused(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The values right, the version not the next one (two made): refused, by this client
+    and by one that has not seen the target version's values (another daemon wrote it:
+    the values cannot be checked, the version still is)."""
+    emu, client, settings = await _emulated(robot, cell, _RollsBackTwice)
+    try:
+        await client.write_correction(np.array(A))
+        await client.write_correction(np.array(B))
+        with pytest.raises(CorrectionVerifyError, match=r"read back as version 4 .*, expected "
+                                                        r"version 3 \["):
+            await client.rollback_correction(to_version=1)
+        await client.close()
+        other = StaubliController(robot, settings)
+        await other.connect()
+        try:
+            with pytest.raises(CorrectionVerifyError, match=r"rollback to version 1 read back "
+                               r"as version 6 .*, expected version 5 \(values unknown\)"):
+                await other.rollback_correction(to_version=1)
+        finally:
+            await other.close()
+    finally:
+        await teardown(emu, client)
+
+
+@pytest.mark.parametrize("seed", range(2))
+async def test_a_write_whose_reply_is_lost_is_decided_by_reading_back(robot, cell, seed) -> None:  # type: ignore[no-untyped-def]
+    """The controller applies the write and its reply never reaches the client (the link
+    cut): read back, the write is returned as applied; if another writer's write landed
+    in between (one version more than written), refused."""
+    rng = np.random.default_rng(200 + seed)
+    emu, client, tp = await _tampered_rig(robot, cell, seed)
+    try:
+        tp.lose_reply = True
+        new = rng.uniform(-0.5, 0.5, 6)
+        w = await client.write_correction(new)
+        assert tp.tampered == 1 and w.written.version == emu.version == 1
+        assert np.allclose(w.written.values_deg, new, atol=1e-12)
+        tp.tampered = 0
+        tp.extra_version = True
+        new = rng.uniform(-0.5, 0.5, 6)
+        with pytest.raises(CorrectionVerifyError,
+                           match=r"read back as version 3 .* wrote version 2"):
+            await client.write_correction(new)
+        assert tp.tampered == 1 and emu.version == 3
     finally:
         await teardown(emu, client, tp)

@@ -7,6 +7,9 @@ WRITE_CORRECTION on the wire (the emulator itself stays as the spec says).
 - `extra_version`: once the controller has applied the write, another WRITE_CORRECTION of
   the same values reaches it before the client's read-back (another writer: the
   controller then holds one version more than the client made). Its reply is swallowed.
+- `lose_reply`: the write's reply (once the controller has applied it, and after the
+  other writer's write if `extra_version`) is swallowed and the client's link cut: the
+  client must decide the write's outcome by reading back.
 
 One-shot unless `every` is set; `tampered` counts the writes spoiled."""
 
@@ -35,6 +38,7 @@ class CorrectionTamperingProxy:
         self.port = 0
         self.other_values: Sequence[float] | None = None  # added to the written values
         self.extra_version = False
+        self.lose_reply = False
         self.every = False
         self.tampered = 0
         self._server: asyncio.Server | None = None
@@ -99,7 +103,8 @@ class CorrectionTamperingProxy:
                         reply = Reply.parse(frame)
                         if reply.request_id == INJECTED_ID:
                             continue
-                        if self.extra_version and self._armed() and reply.result == Result.OK:
+                        armed = self._armed()
+                        if self.extra_version and armed and reply.result == Result.OK:
                             # TCP keeps the order: this reaches the controller before
                             # the read-back the client sends once it has the reply
                             # reply fields: version, checksum, persisted_version, values
@@ -108,6 +113,11 @@ class CorrectionTamperingProxy:
                                              (f[0], f[1], *f[3:9])).frame().encode())
                             await up.drain()
                             self.tampered += 1
+                        if self.lose_reply and armed and reply.result == Result.OK:
+                            if not self.extra_version:  # (counted there already)
+                                self.tampered += 1
+                            w.close()  # (the controller's side stays up: it applied it)
+                            return
                     w.write(frame.encode())
                 await w.drain()
         except (ConnectionError, OSError):
