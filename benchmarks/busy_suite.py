@@ -18,6 +18,7 @@ import argparse
 import multiprocessing as mp
 import os
 import re
+import signal
 import statistics
 import subprocess
 import sys
@@ -49,6 +50,10 @@ def main() -> int:
     args, extra = ap.parse_known_args()  # the rest (-k EXPR, ...) goes to pytest
     if not args.tests and not args.suite:
         ap.error("name the tests, or --suite")
+    # Started in the background by a shell without job control, this process (and so its
+    # children) would ignore SIGINT, and the tests that send a CLI Ctrl-C would fail: a
+    # handler here is reset to the default at each child's exec, an ignored signal is not.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     cores = os.cpu_count() or 1
     busy = [] if args.no_busy else [mp.Process(target=spin, daemon=True) for _ in range(cores)]
     for p in busy:
