@@ -226,7 +226,8 @@ def on_normal(ref: ReferenceModel, arm: RobotModel, zero: ProvisionalZero, pred:
         if float(np.max(np.abs(rt[:2]))) < 1e-7:  # rad
             break
     F = arm.flange(np.radians(qt[0] + zero_deg))
-    beam = ref.mount.squinted_beam(zero.squint_in_plane_rad, 0.0)
+    beam = ref.mount.squinted_beam(zero.squint_in_plane_rad,
+                                     zero.value("squint_out_of_plane"))
     return replace(pred, joints_deg=qt[0], water_path_mm=float(rt[2]) / s,
                    beam=F[:3, :3] @ beam, face_point_mm=F[:3, 3] + F[:3, :3] @ ref.mount.face_mm)
 
@@ -279,12 +280,15 @@ def plan_check(arm: RobotModel, ref: ReferenceModel, correction_now_deg: Array,
     the joints from the block), within the joint limits less the planner's margin."""
     shift = ref.shift_deg(correction_now_deg)
     taught = [Observation(o.joints_deg + shift, o.face, o.water_path_mm) for o in ref.taught]
+    measured = tuple(Observation(o.joints_deg + shift, o.face, o.water_path_mm)
+                     for o in ref.measured)
     opts = replace(ref.options, dh_parameters=(), estimate_compliance=(),
                    estimate_block_tilt=(), extended=False, estimate_lost_motion=())
     plan = plan_poses(arm, ref.mount, ref.block, taught,
                       replace(CHECK_PLAN, n_poses=settings.poses - len(taught),
                               seed=settings.seed),
-                      opts, prior_offsets_deg=ref.offsets_now_deg(correction_now_deg))
+                      opts, prior_offsets_deg=ref.offsets_now_deg(correction_now_deg),
+                      candidates=measured)
     return ([(o.joints_deg, o.face, True) for o in taught]
             + [(p.joints_deg, p.face, False) for p in plan.poses])
 

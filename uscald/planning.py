@@ -151,13 +151,16 @@ def plan_poses(
     *,
     measured: tuple[Observation, ...] = (),
     prior_offsets_deg: Array | None = None,
+    candidates: tuple[Observation, ...] = (),
 ) -> PosePlan:
     """Choose `settings.n_poses` new measurement poses.
 
     The taught observations anchor the predictions (hit point, water path) of each
     face. `measured` observations already taken count towards the information, and
     `prior_offsets_deg` (a coarse identification) makes the predictions good enough for
-    larger perturbations: the coarse-then-fine scheme of the procedure.
+    larger perturbations: the coarse-then-fine scheme of the procedure. `candidates`
+    (readings with their water paths) are chosen from instead of poses drawn around the
+    taught ones: the zero check's, a calibration's own observations.
     """
     settings = settings or PlanSettings()
     options = replace(options or IdentificationOptions(), extended=False,
@@ -169,8 +172,9 @@ def plan_poses(
         raise ValueError(f"taught poses: need one per face 0, 1, 2; got faces {sorted(faces)}")
     rng = np.random.default_rng(settings.seed)
     prior = np.radians(np.zeros(6) if prior_offsets_deg is None else prior_offsets_deg)
-    cands: list[PlannedPose] = []
-    for t in taught:
+    cands = [PlannedPose(np.asarray(o.joints_deg, dtype=float), o.face, o.water_path_mm)
+             for o in candidates]
+    for t in taught if not candidates else ():
         cands += _candidates_around(robot, mount, block, t, settings, rng, prior)
     fixed = [
         PlannedPose(o.joints_deg, o.face, o.water_path_mm, True)

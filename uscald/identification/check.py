@@ -41,7 +41,7 @@ from enum import StrEnum
 import numpy as np
 
 from uscald.geometry import CalibrationBlock, TransducerMount
-from uscald.identification.exact import build_model, fitted_options
+from uscald.identification.exact import build_model, fitted_options, prior_information
 from uscald.identification.model import (
     IdentificationOptions,
     MeasurementModel,
@@ -89,6 +89,8 @@ class ReferenceModel:
     taught: tuple[Observation, ...]  # the calibration's taught observations (its frame)
     # its normal-incidence echo (%FSH, its first observation's), None where not known
     echo_amplitude_pct: float | None = None
+    # the calibration's other observations (its frame): where the check's poses are chosen
+    measured: tuple[Observation, ...] = ()
 
     def layout(self) -> ParameterLayout:
         return ParameterLayout(list(self.faces), self.options)
@@ -122,10 +124,13 @@ def reference_model(
 ) -> ReferenceModel:
     """The reference of a check from a calibration: its observations (the first `taught`
     of them the taught poses), the options with the sigmas it estimated
-    (identify_weighted's) and its result. The covariance is the fit's, s^2 (J^T J)^-1,
-    the noise's part only: what is known only within a tolerance (the out-of-plane squint,
-    the block's yaw) biases the check's predictions as it biases the calibration's
-    readings, and cancels."""
+    (identify_weighted's) and its result. The covariance is the fit's, the noise's part:
+    s^2 (J^T J)^-1, or with the squints' priors (J^T J / s^2 + P)^-1 as the fit took them
+    (exact.prior_information). Without the priors the direction joint 6 and the
+    out-of-plane squint share is unbounded, and the aim's estimate (prediction_zero)
+    wandered along it by degrees, its searches started that far off. What is known only
+    within a tolerance and not estimated (the block's yaw) biases the check's predictions
+    as it biases the calibration's readings, and cancels."""
     opts = fitted_options(weights, result)
     model = build_model(robot, mount, block, observations, opts)
     names = tuple(model.layout.names)
@@ -134,11 +139,15 @@ def reference_model(
     x = np.array([p.value / model.layout.report_scale(p.name) for p in result.parameters])
     _, J = model.evaluate(x)
     assert J is not None
-    cov: Array = np.asarray(np.linalg.pinv(J.T @ J), dtype=np.float64) * float(
-        result.variance_factor)
+    s2 = float(result.variance_factor)
+    cov: Array = (np.asarray(np.linalg.inv(prior_information(model.layout, J, s2)),
+                             dtype=np.float64)
+                  if model.layout.prior_rows()[0].size
+                  else np.asarray(np.linalg.pinv(J.T @ J), dtype=np.float64) * s2)
     return ReferenceModel(robot, mount, block, opts, tuple(model.layout.faces), names, x,
                           cov, np.asarray(correction_deg, dtype=float),
-                          tuple(observations[:taught]), echo_amplitude_pct)
+                          tuple(observations[:taught]), echo_amplitude_pct,
+                          tuple(observations[taught:]))
 
 
 def _aim_columns(ref: ReferenceModel) -> list[int]:

@@ -171,6 +171,19 @@ def _check_structure(model: MeasurementModel) -> list[str]:
     return []
 
 
+def prior_information(layout: ParameterLayout, J: Array, variance_factor: float) -> Array:
+    """The fit's information with the priors' (the squints' certificates): J^T J / s^2
+    + P, the observations' (whitened J, at their variance factor s^2) plus the priors',
+    known absolutely and not scaled by it (Koch, Parameter Estimation and Hypothesis
+    Testing in Linear Models, 1999, section 3.4, prior information); its inverse is the
+    parameters' covariance. Without priors, J^T J / s^2."""
+    idx, sg = layout.prior_rows()
+    Pd = np.zeros(J.shape[1])
+    Pd[idx] = 1.0 / sg**2
+    out: Array = J.T @ J / variance_factor + np.diag(Pd)
+    return out
+
+
 def with_prior_rows(layout: ParameterLayout, J: Array) -> Array:
     """J with the priors' whitened rows below it (one per parameter with a prior, 1 /
     sigma in its column): the information the fit has, for the observability analysis."""
@@ -787,13 +800,10 @@ def _identify(model: MeasurementModel, x0: Array | None = None,
     # from the SVD the tests took.
     info: Array | None = None
     if idx.size:
-        Pd = np.zeros(n)
-        Pd[idx] = 1.0 / sg**2
-        N = J.T @ J
-        info = N / s2 + np.diag(Pd)
+        info = prior_information(layout, J, s2)
         cov: Array = np.asarray(np.linalg.inv(info), dtype=float)
-        cov_ref: Array = np.asarray(np.linalg.inv(N / refusal_variance_factor(s2)
-                                                  + np.diag(Pd)), dtype=float)
+        cov_ref: Array = np.asarray(np.linalg.inv(
+            prior_information(layout, J, refusal_variance_factor(s2))), dtype=float)
     else:
         _, sv, Vt = fit.svd
         cov_unit = (Vt.T / sv**2) @ Vt  # a-priori (whitened) cofactor

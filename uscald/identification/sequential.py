@@ -162,7 +162,8 @@ def predict_normal_incidence(
     pose (its rows are the beam's tangential components and the water path). None if
     the wrist cannot aim there."""
     dq = zero.x[:6]
-    beam = mount.squinted_beam(zero.squint_in_plane_rad, 0.0)
+    # (the out-of-plane squint where the zero has it: the check's, from the last model)
+    beam = mount.squinted_beam(zero.squint_in_plane_rad, zero.value("squint_out_of_plane"))
     n = block.face_normals[face]
     t1, t2 = block.tangents(face)
     q_deg = np.asarray(q_deg, dtype=float)
