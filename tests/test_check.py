@@ -76,8 +76,11 @@ def _observed(robot, ref, twin: GeometricTwin, seed: int, change_deg: np.ndarray
     arm, _ = prediction_zero(ref, np.zeros(6), settings.change_sigma_deg)
     poses = plan_check(arm, ref, np.zeros(6), settings)
     assert len(poses) == settings.poses and sum(t for _, _, t in poses) == 3
-    for q, _, _ in poses:
+    measured = [(o.joints_deg, o.face) for o in (*ref.taught, *ref.measured)]
+    for q, face, _ in poses:
         assert not robot.limit_violations(q)
+        # where the calibration measured (its model fitted there, not extrapolated)
+        assert any(f == face and np.array_equal(m, q) for m, f in measured)
     obs: list[Observation] = []
     for q, face, _ in poses:
         with contextlib.suppress(NoEchoError):  # skipped, as the procedure skips it
@@ -122,8 +125,8 @@ def test_a_shifted_block_is_not_a_moved_joint(robot, calibrated) -> None:  # typ
 
 def test_a_block_shift_the_joints_mimic_is_not_a_moved_joint(robot, calibrated) -> None:  # type: ignore[no-untyped-def]
     """A 0.1 mm shift of the block across the floor changes only the water paths, which
-    small turns of J1 and J2 mimic: the joints' fit alone often explains it, with a
-    significant joint and a lower chi-square than the block's (it has more parameters).
+    small turns of J1 and J2 mimic: the joints' fit alone often passes its chi-square
+    with a significant joint (a wrong `moved`, had the check fitted the joints alone).
     Counted beside the block's shift, no joint is significant."""
     seed, twin, ref = calibrated[0]
     k = significance_k(0.01)
@@ -143,8 +146,7 @@ def test_a_block_shift_the_joints_mimic_is_not_a_moved_joint(robot, calibrated) 
         r, J = model.evaluate(ref.x)
         Vinv = np.linalg.inv(np.eye(len(r)) + J @ ref.covariance @ J.T)
         alone = _gls(model, ref.x, list(range(6)), Vinv, np.full(6, np.degrees(1.0)), 0.001)
-        mimicked += bool(alone.passed and np.max(np.abs(alone.change) / alone.sigma) > k
-                         and alone.statistic < res.block.statistic)
+        mimicked += bool(alone.passed and np.max(np.abs(alone.change) / alone.sigma) > k)
     assert mimicked >= 1  # the case the block's shift beside the joints is for
 
 
@@ -296,3 +298,49 @@ async def test_the_checks_search_approaches_each_reading_once_from_one_side(robo
         finally:
             await close_devices(devices)
             await emu.close()
+
+
+def test_the_aim_does_not_wander_along_joint_6_and_the_out_of_plane_squint(  # type: ignore[no-untyped-def]
+        robot, block, mount, cell) -> None:
+    """Joint 6 and the out-of-plane squint turn this holder's beam alike: the observations
+    leave their difference to the squint's prior (the certificate's tolerance). The
+    check's aim, the last model updated by each observation, must keep that prior:
+    without it (the reference's covariance without the priors' information) the aim's
+    estimate wandered along the difference by degrees, and the next searches started
+    that far from the echo (the realistic cell's side faces went without an echo)."""
+    from uscald.calibration import identification_options
+
+    opts = identification_options(cell)
+    assert opts.estimate_squint_out_of_plane and opts.squint_out_of_plane_tol_deg > 0
+    prior_deg = opts.squint_out_of_plane_tol_deg / np.sqrt(3.0)
+    for seed in SEEDS:
+        twin = make_twin(robot, block, mount, seed, "realistic")
+        obs = calibrate(robot, mount, block, teach_poses(cell), twin).observations
+        result, weights = identify_weighted(robot, mount, block, obs, opts)
+        ref = reference_model(robot, mount, block, obs, weights, result, np.zeros(6))
+        i6, iq = ref.names.index("offset_j6"), ref.names.index("squint_out_of_plane")
+        checked = _observed(robot, ref, twin, 6000 + seed, np.zeros(6))
+        for k in range(1, len(checked) + 1):
+            z = prediction_zero(ref, np.zeros(6), CheckSettings().change_sigma_deg,
+                                tuple(checked[:k]))[1]
+            assert abs(np.degrees(z.x[iq] - ref.x[iq])) <= 3 * prior_deg, (seed, k)
+            # joint 6 within the change the aim allows for (0.5 deg), far closer in fact
+            assert abs(np.degrees(z.x[i6] - ref.x[i6])) <= 0.05, (seed, k)
+
+
+def test_the_poses_are_the_calibrations_readings_in_the_frame_now(calibrated) -> None:  # type: ignore[no-untyped-def]
+    """After an apply (the controller holding another correction) the check's poses are
+    still the calibration's observed poses, their readings moved by the correction's
+    change; distinct, each face at least twice."""
+    _, _, ref = calibrated[0]
+    now = np.array([0.01, -0.02, 0.03, 0.0, 0.05, -0.04])
+    settings = CheckSettings(seed=7, poses=9)
+    arm, _ = prediction_zero(ref, now, settings.change_sigma_deg)
+    poses = plan_check(arm, ref, now, settings)
+    assert len(poses) == 9
+    seen = {(tuple(np.round(q, 9)), f) for q, f, _ in poses}
+    assert len(seen) == 9
+    moved = [(o.joints_deg + ref.shift_deg(now), o.face) for o in (*ref.taught, *ref.measured)]
+    for q, face, _ in poses:
+        assert any(f == face and np.allclose(m, q, atol=1e-12) for m, f in moved)
+    assert all(sum(f == face for _, f, _ in poses) >= 2 for face in range(3))
