@@ -5,22 +5,36 @@ correction written."""
 
 from __future__ import annotations
 
+import re
+import signal
 import sqlite3
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import test_service_apply
 from service_daemon import (
     API,
     AUTH,
     SHORT_RUN,
+    TOKEN,
     Daemon,
     apply_run,
     events,
     free_port,
     write_config,
 )
+from test_service_apply import _daemon_on
+from test_service_cli import HANG_S, _env, _Lines, sigint_ignored
 from test_service_metrics import samples, value
+
+from uscald.cli import EXIT_RUN_CANCELLED
+
+# the session's calibrated state directories (made once, shared with the apply's tests)
+calibrated = test_service_apply.calibrated
 
 
 def test_check_through_the_daemon_writes_nothing(tmp_path: Path, daemons: list[Daemon]) -> None:
@@ -77,3 +91,64 @@ def test_check_through_the_daemon_writes_nothing(tmp_path: Path, daemons: list[D
     assert db.execute("SELECT COUNT(*) FROM check_observations WHERE check_id=?",
                       (check_id,)).fetchone()[0] == row["observations"]
     assert [k for (k,) in db.execute("SELECT kind FROM offset_writes")] == ["apply"]
+
+
+def test_a_check_is_cancelled_by_rest_and_by_the_clis_ctrl_c(
+        tmp_path: Path, daemons: list[Daemon], calibrated: Callable[[int], Path]) -> None:
+    """A check moves the arm: it is cancelled as a run is, through its own route (the
+    calibrations' one says 404: no such run, and leaves it going) and by Ctrl-C on
+    `uscald check` (started with SIGINT ignored, the worst case); each time the check ends
+    cancelled, named so, and nothing is written. The emulated cell runs in real time, so
+    that a check lasts as long as on an arm (about 40 s), far longer than the cancel's way."""
+    d, c, _ = _daemon_on(calibrated, 0, tmp_path, daemons, real_time=True)
+    before = c.get("/offsets").json()
+
+    def moving(check_id: str) -> None:
+        deadline = time.monotonic() + HANG_S
+        while not ((row := c.get(f"/checks/{check_id}").json())["message"] or "").startswith(
+                "pose "):
+            assert row["state"] in ("queued", "running") and time.monotonic() < deadline, row
+            time.sleep(0.05)
+
+    chk = c.post("/checks", json={"why": "cancel test"}).json()["id"]
+    moving(chk)
+    r = c.post(f"/calibrations/{chk}/cancel", json={})
+    assert r.status_code == 404 and "no such run" in r.text, r.text
+    assert c.get(f"/checks/{chk}").json()["state"] == "running"
+    r = c.post(f"/checks/{chk}/cancel", json={})
+    assert r.status_code == 200, r.text
+    row = r.json()
+    assert row["state"] == "cancelled" and row["verdict"] is None, row
+    assert row["failure"].startswith("cancelled by token@"), row
+    r = c.post(f"/checks/{chk}/cancel", json={})
+    assert r.status_code == 409 and r.json()["state"] == "cancelled", r.text
+    assert c.get("/health").json()["active_run"] is None
+
+    with sigint_ignored():
+        p = subprocess.Popen([sys.executable, "-m", "uscald", "check", "--url", d.base],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=_env(USCALD_API_TOKEN=TOKEN))
+    assert p.stderr is not None and p.stdout is not None
+    err = _Lines(p.stderr)
+    try:
+        err.wait_for(("uscald: pose ",), "the check's arm moving")
+        m = re.search(r"zero check (chk-\w+) accepted", err.text())
+        assert m is not None, err.text()
+        p.send_signal(signal.SIGINT)
+        try:
+            code: int | None = p.wait(timeout=HANG_S)
+        except subprocess.TimeoutExpired:
+            code = None
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+    out = p.stdout.read()
+    said = f"exit {code}; standard error: {err.text()!r}; standard output: {out!r}"
+    assert code == EXIT_RUN_CANCELLED and "Traceback" not in err.text(), said
+    assert f"cancelling check {m.group(1)} (the arm stops)" in err.text(), said
+    assert f"zero check {m.group(1)}: cancelled" in out, said
+    assert c.get(f"/checks/{m.group(1)}").json()["state"] == "cancelled"
+    after = c.get("/offsets").json()
+    assert (after["version"], after["values_deg"], after["writes"]) == (
+        before["version"], before["values_deg"], before["writes"])

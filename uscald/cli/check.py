@@ -8,9 +8,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from typing import TYPE_CHECKING
 
-from uscald.cli.common import EXIT_RUN_CANCELLED, EXIT_RUN_FAILED, Parser
+from uscald.cli.common import EXIT_RUN_CANCELLED, EXIT_RUN_FAILED, Parser, ctrl_c_raises
+from uscald.cli.daemon import CANCEL_WAIT_S, LOOK_S, cancel_confirmed
 from uscald.identification.observations import JOINT_NAMES
+
+if TYPE_CHECKING:
+    from uscald.service.client import DaemonClient
+    from uscald.service.models import CheckOut
 
 EXIT_MOVED = 16
 EXIT_INCONCLUSIVE = 17
@@ -19,8 +25,9 @@ CHECK_HELP = "check the arm's zero against the last calibration (no write)"
 CHECK_DESCRIPTION = (
     "Run a zero check on the daemon: 6-9 poses measured with the calibration's search, "
     "tested against the last calibration (docs/check.md). Nothing is written to the "
-    "controller. Exit 0 unchanged, 16 moved, 17 inconclusive, 10 the check failed, 11 "
-    "cancelled, 12 refused (a run is active, or no calibration succeeded yet).")
+    "controller. Ctrl-C cancels the check (the arm stops). Exit 0 unchanged, 16 moved, "
+    "17 inconclusive, 10 the check failed, 11 cancelled, 12 refused (a run is active, or "
+    "no calibration succeeded yet).")
 
 
 def check_arguments(p: Parser) -> None:
@@ -30,6 +37,30 @@ def check_arguments(p: Parser) -> None:
     p.add_argument("--why", default=None, help="reason, kept in the audit log")
     p.add_argument("--no-follow", action="store_true",
                    help="print the check's id and return at once")
+
+
+def _follow_check(client: DaemonClient, check_id: str,
+                  cancel_wait_s: float = CANCEL_WAIT_S) -> CheckOut:
+    """The check's messages to its end, on standard error; Ctrl-C cancels it (the arm
+    stops) and waits for the daemon to say it has ended."""
+    last = ""
+    try:
+        with ctrl_c_raises():
+            while (c := client.check(check_id)).state in ("queued", "running"):
+                if c.message and c.message != last:
+                    last = c.message
+                    print(f"uscald: {c.message}", file=sys.stderr)
+                time.sleep(1.0)
+    except KeyboardInterrupt:
+        print(f"uscald: interrupted: cancelling check {check_id} (the arm stops)",
+              file=sys.stderr)
+        ended = cancel_confirmed(
+            f"check {check_id}", lambda: client.cancel_check(check_id, timeout_s=cancel_wait_s),
+            lambda: client.check(check_id, timeout_s=LOOK_S),
+            lambda c: f"it is {c.state}" if c.state in ("queued", "running") else None,
+            cancel_wait_s)
+        c = ended if ended is not None else client.check(check_id)
+    return c
 
 
 def check(args: argparse.Namespace) -> int:
@@ -43,15 +74,7 @@ def check(args: argparse.Namespace) -> int:
                   f"check {acc.id}: {acc.state}; see GET {acc.location}")
             return 0
         print(f"uscald: zero check {acc.id} accepted", file=sys.stderr)
-        last = ""
-        while True:
-            c = client.check(acc.id)
-            if c.state not in ("queued", "running"):
-                break
-            if c.message and c.message != last:
-                last = c.message
-                print(f"uscald: {c.message}", file=sys.stderr)
-            time.sleep(1.0)
+        c = _follow_check(client, acc.id)
     if args.json:
         print(c.model_dump_json())
     else:

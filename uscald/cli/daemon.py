@@ -8,8 +8,9 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 from uscald.cli.common import (
     EXIT_CONFLICT,
@@ -225,6 +226,7 @@ def _print_apply_verification(applied: dict[str, object]) -> None:
 # stopped, the end recorded: about a second on a loaded 2-core machine, issue 21's
 # busy_suite); past it, one look at where the run stands (LOOK_S at most), and the CLI
 # returns (docs/deploy.md).
+T = TypeVar("T")
 CANCEL_WAIT_S = 30.0
 LOOK_S = 5.0
 
@@ -266,10 +268,28 @@ def _cancel(client: DaemonClient, run_id: str, wait_s: float) -> RunOut | None:
     had ended by itself meanwhile (409). Not confirmed within `wait_s`: the run as the
     daemon then tells it if it has ended, else a ClientError saying where it stands (never
     "cancelled" before the daemon says so)."""
+
+    def where(run: RunOut) -> str | None:
+        applying = (run.applied or {}).get("state") == "running"  # (an apply's job)
+        if run.state not in ("queued", "running") and not applying:
+            return None
+        return (f"it is {run.state}" + (", its apply running" if applying else "")
+                + (f" (phase {run.phase})" if run.phase else ""))
+
+    return cancel_confirmed(f"run {run_id}", lambda: client.cancel(run_id, timeout_s=wait_s),
+                            lambda: client.run(run_id, timeout_s=LOOK_S), where, wait_s)
+
+
+def cancel_confirmed(what: str, cancel: Callable[[], T], look: Callable[[], T],
+                     going: Callable[[T], str | None], wait_s: float) -> T | None:
+    """A cancel through the daemon (a run's or a check's): `cancel()`'s answer once the
+    daemon has ended it; None when it had ended by itself (409). Not confirmed within
+    `wait_s`: `look()`'s answer if it has ended (`going` None), else a ClientError saying
+    where it stands (`going`'s words), never "cancelled" before the daemon says so."""
     from uscald.service.client import ClientError, DaemonError
 
     try:
-        return client.cancel(run_id, timeout_s=wait_s)
+        return cancel()
     except DaemonError as exc:
         if exc.status == 409:
             return None
@@ -277,17 +297,15 @@ def _cancel(client: DaemonClient, run_id: str, wait_s: float) -> RunOut | None:
     except ClientError as exc:
         problem = exc
     try:
-        run = client.run(run_id, timeout_s=LOOK_S)
+        seen = look()
     except ClientError:
-        where = "where it stands is unknown"
+        stands = "where it stands is unknown"
     else:
-        applying = (run.applied or {}).get("state") == "running"  # (an apply's job)
-        if run.state not in ("queued", "running") and not applying:
-            return run
-        where = (f"it is {run.state}" + (", its apply running" if applying else "")
-                 + (f" (phase {run.phase})" if run.phase else ""))
-    raise type(problem)(f"{problem}: the cancel of run {run_id} is not confirmed after "
-                        f"{wait_s:g} s; {where}; `uscald status` says when it has ended"
+        if (going_now := going(seen)) is None:
+            return seen
+        stands = going_now
+    raise type(problem)(f"{problem}: the cancel of {what} is not confirmed after "
+                        f"{wait_s:g} s; {stands}; `uscald status` says when it has ended"
                         ) from None
 
 

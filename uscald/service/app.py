@@ -422,6 +422,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     @api.post("/calibrations/{run_id}/cancel", response_model=RunOut, responses=posting)
     async def cancel(run_id: str, request: Request, who: Who, runner: R,
                      body: CancelRequest) -> RunOut:
+        await runner.get(run_id)  # (404 for a check: POST /checks/{id}/cancel)
         await runner.cancel(run_id, who)
         return _run_out(await runner.get(run_id))
 
@@ -588,6 +589,19 @@ def _check_routes(api: APIRouter, Who: Any, C: Any, posting: dict[int | str, Any
 
     @api.get("/checks/{check_id}", response_model=CheckOut)
     async def get_check(check_id: str, who: Who, checker: C) -> CheckOut:
+        return CheckOut(**await checker.get(check_id))
+
+    @api.post("/checks/{check_id}/cancel", response_model=CheckOut, responses=posting)
+    async def cancel_check(check_id: str, request: Request, who: Who, checker: C,
+                           body: CancelRequest) -> CheckOut:
+        """Cancel a queued or running check: answered once the arm has stopped and the
+        end is recorded (409 when it has ended)."""
+        row = await checker.get(check_id)  # (404 for a calibration run)
+        a = checker.runner.active
+        if a is None or a.id != check_id:
+            raise ConflictError(f"check {check_id} is {row['state']}: only a queued or "
+                                "running check can be cancelled", state=row["state"])
+        await checker.runner.cancel(check_id, who)
         return CheckOut(**await checker.get(check_id))
 
     @api.get("/checks/{check_id}/observations")

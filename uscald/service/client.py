@@ -269,8 +269,15 @@ class DaemonClient:
         return self._model(Accepted, self._request(
             "POST", "/checks", json=options.model_dump(exclude_none=True)))
 
-    def check(self, check_id: str) -> CheckOut:
-        return self._model(CheckOut, self._request("GET", f"/checks/{check_id}"))
+    def check(self, check_id: str, timeout_s: float | None = None) -> CheckOut:
+        kw: dict[str, Any] = {} if timeout_s is None else {"timeout": timeout_s}
+        return self._model(CheckOut, self._request("GET", f"/checks/{check_id}", **kw))
+
+    def cancel_check(self, check_id: str, timeout_s: float | None = None) -> CheckOut:
+        """The check once it has ended cancelled (the arm stopped, the end recorded)."""
+        kw: dict[str, Any] = {} if timeout_s is None else {"timeout": timeout_s}
+        return self._model(CheckOut, self._request("POST", f"/checks/{check_id}/cancel",
+                                                   json={}, **kw))
 
     def events(self, run_id: str, read_timeout_s: float = 60.0
                ) -> Iterator[tuple[str, dict[str, Any]]]:
