@@ -53,6 +53,7 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     seen = events(base, run_id)
     names = [n for n, _ in seen]
     assert names[0] == "state" and names[-1] == "end"
+    assert seen[-1][1]["state"] == "succeeded", seen[-1][1]["failure"]
     progress = [d["progress"] for n, d in seen if n == "progress"]
     assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
     phases = {d["phase"] for n, d in seen if n == "progress"}
@@ -67,7 +68,7 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
     n_obs = end["observations"]
     assert indices == set(range(n_obs)) and n_obs == end["result"]["n_observations"]
     if full:
-        assert n_obs >= 30  # 3 taught + 9 coarse + 20 fine, a few may be skipped
+        assert n_obs >= 33  # 3 taught + 9 coarse + 24 fine, a few may be skipped
 
     run = c.get(f"/calibrations/{run_id}").json()
     res = run["result"]
@@ -111,13 +112,15 @@ def calibrate_apply_rollback(base: str, full: bool) -> dict[str, Any]:
 
 
 def test_embedded_config_full_run_apply_rollback(tmp_path: Path, daemons: list[Daemon]) -> None:
-    """config/emulated.toml as shipped (the embedded cell) but for its fine round: 20
+    """config/emulated.toml as shipped (the embedded cell) but for its fine round: 24
     poses, not the 45 of the cell's plan (the whole 45-pose procedure is
-    tests/test_calibration.py's run through the wire; each pose is seconds of CPU)."""
+    tests/test_calibration.py's run through the wire; each pose is seconds of CPU). With
+    20, joints 2 and 3's sigmas sat at the 0.01 deg check's limit (0.01004 once, beside
+    busy loops: the emulated water and warm-up drift on with the host's time)."""
     port = free_port()
     d = Daemon(ROOT / "config" / "emulated.toml", port,
                env={"USCALD_SERVER__PORT": str(port), "STATE_DIRECTORY": str(tmp_path),
-                    "USCALD_CALIBRATION__FINE_POSES": "20"},
+                    "USCALD_CALIBRATION__FINE_POSES": "24"},
                log=tmp_path / "serve.log")
     daemons.append(d)
     d.wait_ready()
