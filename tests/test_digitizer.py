@@ -211,6 +211,33 @@ async def test_a_second_burst_while_one_runs_is_refused(rig) -> None:  # type: i
     assert len((await first).results) == 64
 
 
+async def test_a_burst_cancelled_midway_is_stopped_before_the_next_request(rig) -> None:  # type: ignore[no-untyped-def]
+    """A run cancelled while a burst fires (the operator's Ctrl-C, a check cancelled) leaves
+    the device firing: the next gate configuration is not refused BUSY, and the next burst
+    takes none of the cancelled one's frames (its pulses consecutive, all of them)."""
+    world, emu, client, relay = rig
+    cfg = GateConfig(30_000.0, 150_000.0, 12.5, 1)
+    await client.configure_gate(cfg)
+    first = asyncio.create_task(client.acquire(5000))
+    await eventually(lambda: client.counters.frames >= 10, "the burst firing")
+    first.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await first
+    assert await client.configure_gate(cfg) == cfg
+    burst = await client.acquire(20)
+    assert len(burst.results) == 20 and burst.missing == 0 and burst.repeated == 0
+    counters = [r.pulse_counter for r in burst.results]
+    assert counters == list(range(counters[0], counters[0] + 20))
+    # and an acquire right after a cancel, with no gate configured in between
+    second = asyncio.create_task(client.acquire(5000))
+    await eventually(lambda: emu.counter > counters[-1] + 10, "the second burst firing")
+    second.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await second
+    again = await client.acquire(20)
+    assert len(again.results) == 20 and again.missing == 0
+
+
 def test_cantools_choices_are_not_strings() -> None:
     """The trap our decoder avoids: cantools' choice values are NamedSignalValue."""
     raw = GateResult(1, 50.0, 1000.0, GateStatus.ECHO).encode()
@@ -327,6 +354,45 @@ async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_b
         counters = [r.pulse_counter for r in before + after]
         assert counters == list(range(1, len(counters) + 1))
         assert len(before) < 1000 and emu.counter == len(counters)
+    finally:
+        await asyncio.to_thread(notifier.stop)
+        await emu.close()
+        emu.bus.shutdown()
+        host.shutdown()
+
+
+async def test_a_burst_ends_with_its_last_gate_result(robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The emulator against DIGITIZER.md, in real time: a GateConfig sent the moment a
+    burst's last GateResult arrives is answered OK, not BUSY (it slept a pulse period
+    after the last pulse, and a check's next gate, set at once, was refused)."""
+    from uscald.sim.clock import SimClock
+
+    ch = f"dig-raw-{next(_ids)}"
+    HANG_S = 30.0
+    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    world.clock = SimClock(1.0)  # real time: a pulse period is 1 ms of the wall's
+    at_normal(world)
+    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=ch))
+    await emu.start()
+    host = can.Bus(interface="virtual", channel=ch)
+    reader = can.AsyncBufferedReader()
+    notifier = can.Notifier(host, [reader], loop=asyncio.get_running_loop())
+    gate_id, ack_id = frame_id("GateResult"), frame_id("GateConfigAck")
+    try:
+        for _ in range(3):
+            host.send(can.Message(arbitration_id=frame_id("Control"),
+                                  data=Control(Command.ACQUIRE, 4).encode(),
+                                  is_extended_id=False))
+            got = 0
+            while got < 4:
+                msg = await asyncio.wait_for(reader.get_message(), HANG_S)
+                got += msg.arbitration_id == gate_id
+            host.send(can.Message(arbitration_id=frame_id("GateConfig"),
+                                  data=emu.config.encode(), is_extended_id=False))
+            while (msg := await asyncio.wait_for(reader.get_message(), HANG_S)
+                   ).arbitration_id != ack_id:
+                pass
+            assert GateConfigAck.decode(bytes(msg.data)).status == AckStatus.OK
     finally:
         await asyncio.to_thread(notifier.stop)
         await emu.close()

@@ -437,6 +437,8 @@ class Digitizer:
         except cantools.database.EncodeError as exc:
             raise DigitizerError(f"{self.where}: gate configuration {cfg}: {exc}") from None
         want = GateConfig.decode(raw)  # the values as the DBC's scaling carries them
+        if self._stopped_open:  # a burst cut short: STOP it, so that this is not BUSY
+            await self._stop_burst()
         # idempotent: the same configuration sent again changes nothing
         ack = await retried(
             "gate configuration", lambda t: self._gate_request(raw, t, want),
@@ -526,10 +528,12 @@ class Digitizer:
         # or "complete" (the last pulse's frame arrived), "quiet", or "stopped" (failed
         # midway, then closed by the device's answer: _next is set by that)
         ended = "failed"
+        sent = False
         try:
             command = Command.ACQUIRE_STAMPED if stamped else Command.ACQUIRE
             await self._send("Control", self._control(command, count),
                              f"{command.name} {count}")
+            sent = True
             w.last_at = self._clock()
             wait = self.settings.watchdog_s
             # Only the watchdog's end wakes this loop, never a frame: it sleeps again for
@@ -554,6 +558,11 @@ class Digitizer:
             self._errors = 0
             if not w.done.done():
                 w.done.cancel()
+            if ended == "failed" and sent:
+                # cut short (cancelled: the run stopped mid-burst) with the device perhaps
+                # still firing: the next call stops it and waits for its end first, as
+                # after a failure (a GateConfig now would be answered BUSY)
+                self._stopped_open = True
             self._prev = (w.anchor, w.high) if w.anchor is not None else None
             # The device's next pulse is known after a burst whose last frame arrived, or
             # whose first pulse was known and which went quiet (the device fires them

@@ -229,6 +229,8 @@ class DigitizerEmulator:
             if stamped:
                 self._send("GateStamp", GateStamp(result.pulse_counter,
                                                   self.clock.us(fired_at), session).encode())
+            if i == count - 1:
+                break  # the burst ends with its last GateResult (DIGITIZER.md): not BUSY after
             await self.world.clock.sleep(1.0 / prf)
             if i % 32 == 31:
                 await asyncio.sleep(0)
