@@ -240,9 +240,8 @@ def test_one_motion_job_at_a_time_and_a_cancelled_apply_puts_the_correction_back
     check = c.post("/checks", json={}).json()["id"]
     r = c.post(f"/calibrations/{run_id}/apply", json={})
     assert r.status_code == 409 and r.json()["run_id"] == check, r.text
-    # (cancelled as a run is; the route answers with a run's record, none for a check)
-    c.post(f"/calibrations/{check}/cancel", json={})
-    assert c.get(f"/checks/{check}").json()["state"] == "cancelled"
+    r = c.post(f"/checks/{check}/cancel", json={})
+    assert r.status_code == 200 and r.json()["state"] == "cancelled", r.text
     assert c.get("/offsets").json()["writes"] == []
 
     # the apply holds it while it moves the arm: no run, no check, no second apply
