@@ -380,6 +380,31 @@ async def test_rotate_tool_turns_about_the_tool_origin(link, robot) -> None:  # 
         await client.rotate_tool(12.0, 0.0, 0.0, 20.0)
 
 
+async def test_target_rotation_tool_not_finite_or_over_bound_refused_before_sending(link) -> None:  # type: ignore[no-untyped-def]
+    """Each refused by the client, nothing sent (mutation testing, issue 21: these
+    refusals had no test; a rotation's bound only above 12 deg)."""
+    world, emu, client = link
+    here = world.arm.encoders_deg.copy()
+    for target in (here[:5], np.append(here[:5], math.nan)):
+        with pytest.raises(MotionLimitError, match=r"needs six finite values \(deg\)"):
+            await client.move_joints(target, 10.0)
+    for r in ((10.5, 0.0, 0.0), (0.0, -10.000001, 0.0)):
+        with pytest.raises(MotionLimitError, match=r"more than 10 deg per step"):
+            await client.rotate_tool(*r, 20.0)
+    for r in ((math.nan, 0.0, 0.0), (0.0, 0.0, -math.inf)):
+        with pytest.raises(MotionLimitError, match=r"deg refused: not finite"):
+            await client.rotate_tool(*r, 20.0)
+    tool = emu.tool.copy()
+    for xyz, rxyz in ((np.array([30.0, 0.0]), np.zeros(3)),
+                      (np.array([30.0, 0.0, 120.0]), np.array([0.0, math.nan, 0.0]))):
+        with pytest.raises(MotionLimitError, match=r"needs six finite values \(mm, deg\)"):
+            await client.set_tool(xyz, rxyz)
+    assert emu.moves == 0 and np.array_equal(emu.tool, tool)
+    assert np.array_equal(world.arm.encoders_deg, here)
+    await client.rotate_tool(10.0, 0.0, -10.0, 20.0)  # the bound itself is allowed
+    assert emu.moves == 1
+
+
 async def test_a_persisted_correction_survives_a_restart(robot, cell, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """PERSIST_CORRECTION saves the library's data (libSave), the application loads it at
     start (libLoad): a restarted controller holds the persisted version and its history;
