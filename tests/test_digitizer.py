@@ -16,6 +16,7 @@ from fakes.faulty_can import CountingVirtualBus, FaultyCanRelay, relayed_digitiz
 
 from uscald.acoustics import water_path_mm
 from uscald.devices.digitizer import (
+    Burst,
     Digitizer,
     DigitizerBusError,
     DigitizerError,
@@ -209,6 +210,39 @@ async def test_a_second_burst_while_one_runs_is_refused(rig) -> None:  # type: i
     with pytest.raises(DigitizerError, match=r"acquire\(8\) while a burst of 64 is running"):
         await client.acquire(8)
     assert len((await first).results) == 64
+
+
+async def test_gate_refused_or_applied_otherwise_fails_count_out_of_range_refused(rig) -> None:  # type: ignore[no-untyped-def]
+    """configure_gate's checks of the device's answer, and acquire's bounds on the count
+    (16 bits on the wire), each with the request's answer stood in for (mutation testing,
+    issue 21: none had a test; the emulator never answers so)."""
+    world, emu, client, relay = rig
+    cfg = GateConfig(30_000.0, 150_000.0, 12.5, 4)
+    other = GateConfig(30_000.0, 150_000.0, 12.5, 8)
+    for ack, what in ((GateConfigAck(AckStatus.BUSY, cfg, client.session),
+                       r"gate configuration .* refused: BUSY"),
+                      (GateConfigAck(AckStatus.OK, other, client.session),
+                       r"gate applied as .*averaging=8.*, sent .*averaging=4")):
+        async def answer(raw: bytes, timeout_s: float | None = None,
+                         want: GateConfig | None = None,
+                         ack: GateConfigAck = ack) -> GateConfigAck:
+            return ack
+
+        client._gate_request = answer
+        with pytest.raises(DigitizerError, match=what):
+            await client.configure_gate(cfg)
+    for count in (0, 65536):
+        with pytest.raises(DigitizerError, match=rf"pulse count {count}: must be 1\.\.65535"):
+            await client.acquire(count)
+    fired: list[tuple[int, bool]] = []
+
+    async def burst(count: int, stamped: bool = False) -> Burst:
+        fired.append((count, stamped))
+        return Burst([], count, 0)
+
+    client._burst = burst
+    assert (await client.acquire(65535, stamped=True)).missing == 65535
+    assert fired == [(65535, True)]
 
 
 def test_cantools_choices_are_not_strings() -> None:
