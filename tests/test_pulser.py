@@ -57,6 +57,20 @@ async def test_refusals_name_the_setting(rig) -> None:  # type: ignore[no-untype
     assert emu.answer(b"GN 1 2") == "ER 3"
 
 
+async def test_a_command_of_32_characters_is_sent_one_longer_refused_unsent(rig) -> None:  # type: ignore[no-untyped-def]
+    """The device's line is 32 characters at most (pulser_ascii.MAX_LINE): the bound itself
+    reaches it, one more is refused before sending (mutation testing, issue 21: the bound
+    had no test)."""
+    world, emu, flaky, client = rig
+    await client.open()
+    lines = emu.lines
+    assert await client.transact("ZZ " + "1" * 29) == "ER 1"  # sent: an unknown mnemonic
+    assert emu.lines == lines + 1
+    with pytest.raises(PulserError, match=r"command 'ZZ 1{30}' longer than 32 characters"):
+        await client.transact("ZZ " + "1" * 30)
+    assert emu.lines == lines + 1
+
+
 async def test_verify_catches_a_device_that_does_not_apply(rig, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     world, emu, flaky, client = rig
     await client.open()
