@@ -95,6 +95,8 @@ async def test_gate_config_round_trip(rig) -> None:  # type: ignore[no-untyped-d
                      and client.last_ack.status != AckStatus.OK, "the device's answer")
     assert client.last_ack is not None and client.last_ack.status == AckStatus.BAD_VALUE
     assert emu.config == cfg
+    # the gate in force is the one this client configured: its bursts run
+    assert len((await client.acquire(5)).results) == 5
 
 
 async def test_burst_measures_the_water_path(rig) -> None:  # type: ignore[no-untyped-def]
