@@ -79,7 +79,11 @@ SCOPES = {
     "digitizer": Scope("uscald/devices/digitizer.py",
                        ("xǁDigitizerǁconfigure_gate", "xǁDigitizerǁ_gate_request",
                         "xǁDigitizerǁacquire", "xǁDigitizerǁ_control"),
-                       ("tests/test_digitizer.py",)),
+                       # and the one seed of a stopped burst whose end is asked for
+                       # again: the GateConfig request's own timeout (3 s a run)
+                       ("tests/test_digitizer.py",
+                        "tests/test_digitizer_faults.py::test_a_stopped_burst_whose_end_is_"
+                        "not_answered_is_ended_by_the_next_call[200]")),
     # the pulser's settings: known, written, verified by query; its replies checked
     "pulser": Scope("uscald/devices/pulser.py",
                     ("xǁPulserReceiverǁset", "xǁPulserReceiverǁquery",
