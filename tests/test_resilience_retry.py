@@ -21,7 +21,11 @@ from uscald.calibration import (
     run_calibration,
 )
 from uscald.config import CellConfig
-from uscald.devices.retry import LinkLatency, RetryCounters, RetryPolicy, retried
+from uscald.devices import retry as retry_module
+from uscald.devices.digitizer import DigitizerLinkError
+from uscald.devices.pulser import PulserLinkError
+from uscald.devices.retry import LinkLatency, RetryCounters, RetryPolicy, link_lost, retried
+from uscald.errors import CorrectionNotAppliedError, RobotConnectionError
 from uscald.kinematics import RobotModel
 from uscald.sim.cell import EmulatedCell
 
@@ -83,6 +87,69 @@ async def test_retries_are_bounded_and_the_last_failure_says_so() -> None:
                       transient=(TimeoutError,))
     assert calls == [0.01, 0.02, 0.04]  # from the floor, growing
     assert (counters.attempts["q"], counters.retries["q"], counters.gave_up["q"]) == (3, 2, 1)
+
+
+async def test_the_budget_cuts_the_last_wait_and_ends_the_retries_on_its_clock(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a clock the calls advance by their whole wait (answers never come; binary
+    fractions, so the budget's edge is exact): a retry is sent while a floor's wait is
+    left (at the edge too), its wait cut to what is left; the figures of the last
+    failure, the counters across two requests and the latency of an answer are the
+    clock's (mutation testing, issue 21: only the attempts' bound had a test)."""
+    class Clock:
+        t = 100.0
+
+        def monotonic(self) -> float:
+            return self.t
+
+    clock = Clock()
+    monkeypatch.setattr(retry_module, "time", clock)
+    calls: list[float] = []
+
+    async def late(timeout_s: float) -> int:
+        calls.append(timeout_s)
+        clock.t += timeout_s
+        raise TimeoutError("no answer")
+
+    counters, policy = RetryCounters(), RetryPolicy(attempts=10, budget_s=1.0)
+    for n in (1, 2):
+        calls.clear()
+        with pytest.raises(TimeoutError, match=r"gave up after 3 attempts in 1\.00 s"):
+            await retried("q", late, where="dev", floor_s=0.25, latency=LinkLatency(),
+                          policy=policy, counters=counters, transient=(TimeoutError,))
+        # 0.25, then 0.5 (to 0.75 s: a floor's wait left), then the 0.25 s left, not 1 s
+        assert calls == [0.25, 0.5, 0.25]
+        assert (counters.attempts["q"], counters.gave_up["q"]) == (3 * n, n)
+
+    async def answers(timeout_s: float) -> int:
+        clock.t += 0.125
+        return 7
+
+    latency = LinkLatency()
+    assert await retried("q", answers, where="dev", floor_s=0.25, latency=latency,
+                         policy=policy, counters=counters, transient=(TimeoutError,)) == 7
+    assert latency.p90_s == 0.125
+
+
+@pytest.mark.parametrize("bad", [{"attempts": 0}, {"budget_s": 0.0}, {"growth": 0.99},
+                                 {"ceiling_s": 0.0}])
+def test_a_retry_policy_out_of_its_bounds_is_refused_at_its_bounds_accepted(bad) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match=r"attempts >= 1, budget_s > 0, growth >= 1 and "
+                                         r"ceiling_s > 0"):
+        RetryPolicy(**bad)
+    # each bound itself, and values between 0 and 1 or 2 where a bound is 0 or 1
+    RetryPolicy(attempts=1, budget_s=0.5, growth=1.0, ceiling_s=0.5)
+    RetryPolicy(growth=1.5)
+
+
+def test_a_link_lost_names_its_device_a_correction_never() -> None:
+    """What a run waits out (uscald.calibration) is a device's link lost; a correction
+    request whose link failed is decided by reading back, never waited out."""
+    assert link_lost(RobotConnectionError("controller: link lost")) == "controller"
+    assert link_lost(CorrectionNotAppliedError("not applied", 3)) is None
+    assert link_lost(PulserLinkError("pulser: link lost")) == "pulser"
+    assert link_lost(DigitizerLinkError("digitizer: cannot send")) == "digitizer"
+    assert link_lost(TimeoutError("late")) is None
 
 
 def test_the_wait_follows_the_measured_latency_above_its_floor() -> None:
