@@ -9,12 +9,14 @@ tests that reach the mutated function. Prints the counts by outcome and the scor
 survivors are accepted and why.
 
 The project's [tool.mutmut] (pyproject.toml) is the whole set, for `mutmut run` by hand
-(hours on a shared 2-core machine). The default here is the subset that finishes in
-about ten minutes: the simple_message codec, its tests and the controller's.
+(hours on a shared 2-core machine). Here, one named scope (SCOPES, --scope; default
+wire: the simple_message decoder, its tests and the controller's), a few minutes each;
+docs/testing.md has each scope's scores and the commands.
 
 Usage (nice it: it loads a core):
-    nice -n 10 python benchmarks/mutants.py [--tests-from main] [--module M ...]
-        [--test T ...] [--only PATTERN ...]
+    nice -n 15 python benchmarks/mutants.py [--scope S] [--tests-from REF]
+        [--max-children 1] [--budget-s B] [--show] [--module M ...] [--test T ...]
+        [--only PATTERN ...]
 """
 
 from __future__ import annotations
