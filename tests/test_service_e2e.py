@@ -264,7 +264,9 @@ def test_sd_notify_ready_watchdog_stopping_and_sigterm_cancels(
     sock_path = tmp_path / "notify.sock"
     ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     ns.bind(str(sock_path))
-    ns.settimeout(30.0)
+    # a deadline for a hang only (as Daemon.wait_ready's): a loaded 2-core machine starts
+    # the daemon in 20-40 s, and beside busy loops and a suite once in more than 30
+    ns.settimeout(180.0)
     port = free_port()
     cfg = write_config(tmp_path / "n.toml", tmp_path / "state", port, fine_poses=None)
     d = Daemon(cfg, port, env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "400000"})
@@ -292,7 +294,7 @@ def test_sd_notify_ready_watchdog_stopping_and_sigterm_cancels(
         got = []
         while "STOPPING=1" not in got:
             got.append(ns.recv(4096).decode())
-        assert d.p.wait(timeout=20) == 0
+        assert d.p.wait(timeout=120) == 0  # (a hang: the stop itself is the run cancelled)
     finally:
         ns.close()
     db = sqlite3.connect(tmp_path / "state" / "uscald.sqlite3")
