@@ -17,6 +17,7 @@ from typing import Any
 
 import httpx
 import pytest
+from conftest import eventually
 
 from uscald.cli import EXIT_UNREACHABLE
 from uscald.cli.common import ctrl_c_raises
@@ -260,15 +261,21 @@ def test_loop_lag_monitor_measures_a_blocked_loop_and_what_blocked_it() -> None:
     async def main() -> tuple[Any, Any]:
         m = LoopLagMonitor()
         task = asyncio.create_task(m.run())
-        await asyncio.sleep(0.05)
-        assert m.snapshot().samples >= 1
+
+        async def sampled(more: int) -> None:
+            # a state, not a window: the monitor's next samples taken (the stall's among
+            # them), however late a busy machine lets it run
+            n = m.snapshot().samples
+            await eventually(lambda: m.snapshot().samples >= n + more, "the monitor's samples")
+
+        await sampled(1)
         time.sleep(0.08)  # the loop held, but off the CPU (as when the machine is busy)
-        await asyncio.sleep(0.05)
+        await sampled(2)
         waited = m.snapshot()
         c0 = time.thread_time()
         while time.thread_time() - c0 < 0.08:  # the loop held computing, as a solver would
             pass
-        await asyncio.sleep(0.05)
+        await sampled(2)
         task.cancel()
         return waited, m.snapshot()
 
