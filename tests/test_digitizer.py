@@ -4,9 +4,10 @@ directly and through the faulty relay."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 
 import can
 import numpy as np
@@ -34,6 +35,7 @@ from uscald.protocols.digitizer_can import (
     database,
     frame_id,
 )
+from uscald.sim.clock import SimClock
 from uscald.sim.digitizer import DigitizerEmulator
 from uscald.sim.echo import echo_geometry
 from uscald.sim.world import CellWorld
@@ -352,27 +354,44 @@ async def test_over_udp_multicast(robot, cell) -> None:  # type: ignore[no-untyp
         emu.bus.shutdown()
 
 
-async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_behind_it(
-        robot, cell) -> None:  # type: ignore[no-untyped-def]
-    """The emulator against DIGITIZER.md, frames sent by hand: STOP, GateConfig and
-    ACQUIRE back to back in a running burst. The GateConfig is answered OK (not BUSY),
-    every GateResult of the stopped burst comes before that answer, and the ACQUIRE fires
-    its pulses, consecutive from where the stopped burst ended."""
+@contextlib.asynccontextmanager
+async def raw_frames(robot, cell, seed: int = 2, real_time: bool = False  # type: ignore[no-untyped-def]
+                     ) -> AsyncIterator[tuple[DigitizerEmulator, Callable[[str, bytes], None],
+                                              can.AsyncBufferedReader]]:
+    """The emulator on a virtual bus and a host that sends frames by hand: (emulator,
+    send(message name, data), the host's reader of every frame on the bus)."""
     ch = f"dig-raw-{next(_ids)}"
-    HANG_S = 30.0  # the waits only catch a hang: the frames come, however late
-    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
+    world = CellWorld.build(robot, cell, seed=seed, noise="realistic")
+    if real_time:
+        world.clock = SimClock(1.0)  # a pulse period is 1 ms of the wall's
     at_normal(world)
     emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=ch))
     await emu.start()
     host = can.Bus(interface="virtual", channel=ch)
     reader = can.AsyncBufferedReader()
     notifier = can.Notifier(host, [reader], loop=asyncio.get_running_loop())
-    gate_id, ack_id = frame_id("GateResult"), frame_id("GateConfigAck")
 
     def send(name: str, data: bytes) -> None:
         host.send(can.Message(arbitration_id=frame_id(name), data=data, is_extended_id=False))
 
     try:
+        yield emu, send, reader
+    finally:
+        await asyncio.to_thread(notifier.stop)
+        await emu.close()
+        emu.bus.shutdown()
+        host.shutdown()
+
+
+async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_behind_it(
+        robot, cell) -> None:  # type: ignore[no-untyped-def]
+    """The emulator against DIGITIZER.md, frames sent by hand: STOP, GateConfig and
+    ACQUIRE back to back in a running burst. The GateConfig is answered OK (not BUSY),
+    every GateResult of the stopped burst comes before that answer, and the ACQUIRE fires
+    its pulses, consecutive from where the stopped burst ended."""
+    HANG_S = 30.0  # the waits only catch a hang: the frames come, however late
+    gate_id, ack_id = frame_id("GateResult"), frame_id("GateConfigAck")
+    async with raw_frames(robot, cell) as (emu, send, reader):
         send("Control", Control(Command.ACQUIRE, 1000).encode())
         first = await asyncio.wait_for(reader.get_message(), HANG_S)
         assert first.arbitration_id == gate_id
@@ -390,47 +409,24 @@ async def test_stop_ends_a_burst_at_once_and_its_frames_come_before_the_answer_b
         counters = [r.pulse_counter for r in before + after]
         assert counters == list(range(1, len(counters) + 1))
         assert len(before) < 1000 and emu.counter == len(counters)
-    finally:
-        await asyncio.to_thread(notifier.stop)
-        await emu.close()
-        emu.bus.shutdown()
-        host.shutdown()
 
 
-async def test_a_burst_ends_with_its_last_gate_result(robot, cell) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("seed", range(20))
+async def test_a_burst_ends_with_its_last_gate_result(robot, cell, seed: int) -> None:  # type: ignore[no-untyped-def]
     """The emulator against DIGITIZER.md, in real time: a GateConfig sent the moment a
     burst's last GateResult arrives is answered OK, not BUSY (it slept a pulse period
     after the last pulse, and a check's next gate, set at once, was refused)."""
-    from uscald.sim.clock import SimClock
-
-    ch = f"dig-raw-{next(_ids)}"
-    HANG_S = 30.0
-    world = CellWorld.build(robot, cell, seed=2, noise="realistic")
-    world.clock = SimClock(1.0)  # real time: a pulse period is 1 ms of the wall's
-    at_normal(world)
-    emu = DigitizerEmulator(world, can.Bus(interface="virtual", channel=ch))
-    await emu.start()
-    host = can.Bus(interface="virtual", channel=ch)
-    reader = can.AsyncBufferedReader()
-    notifier = can.Notifier(host, [reader], loop=asyncio.get_running_loop())
+    HANG_S = 30.0  # the waits only catch a hang
     gate_id, ack_id = frame_id("GateResult"), frame_id("GateConfigAck")
-    try:
+    async with raw_frames(robot, cell, seed, real_time=True) as (emu, send, reader):
         for _ in range(3):
-            host.send(can.Message(arbitration_id=frame_id("Control"),
-                                  data=Control(Command.ACQUIRE, 4).encode(),
-                                  is_extended_id=False))
+            send("Control", Control(Command.ACQUIRE, 4).encode())
             got = 0
             while got < 4:
                 msg = await asyncio.wait_for(reader.get_message(), HANG_S)
                 got += msg.arbitration_id == gate_id
-            host.send(can.Message(arbitration_id=frame_id("GateConfig"),
-                                  data=emu.config.encode(), is_extended_id=False))
+            send("GateConfig", emu.config.encode())
             while (msg := await asyncio.wait_for(reader.get_message(), HANG_S)
                    ).arbitration_id != ack_id:
                 pass
             assert GateConfigAck.decode(bytes(msg.data)).status == AckStatus.OK
-    finally:
-        await asyncio.to_thread(notifier.stop)
-        await emu.close()
-        emu.bus.shutdown()
-        host.shutdown()
