@@ -6,10 +6,7 @@ correction written."""
 from __future__ import annotations
 
 import re
-import signal
 import sqlite3
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -20,7 +17,6 @@ from service_daemon import (
     API,
     AUTH,
     SHORT_RUN,
-    TOKEN,
     Daemon,
     apply_run,
     events,
@@ -28,7 +24,7 @@ from service_daemon import (
     write_config,
 )
 from test_service_apply import _daemon_on
-from test_service_cli import HANG_S, _env, _Lines, sigint_ignored
+from test_service_cli import HANG_S, InterruptedCli
 from test_service_metrics import samples, value
 
 from uscald.cli import EXIT_RUN_CANCELLED
@@ -124,30 +120,15 @@ def test_a_check_is_cancelled_by_rest_and_by_the_clis_ctrl_c(
     assert r.status_code == 409 and r.json()["state"] == "cancelled", r.text
     assert c.get("/health").json()["active_run"] is None
 
-    with sigint_ignored():
-        p = subprocess.Popen([sys.executable, "-m", "uscald", "check", "--url", d.base],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             env=_env(USCALD_API_TOKEN=TOKEN))
-    assert p.stderr is not None and p.stdout is not None
-    err = _Lines(p.stderr)
-    try:
-        err.wait_for(("uscald: pose ",), "the check's arm moving")
-        m = re.search(r"zero check (chk-\w+) accepted", err.text())
-        assert m is not None, err.text()
-        p.send_signal(signal.SIGINT)
-        try:
-            code: int | None = p.wait(timeout=HANG_S)
-        except subprocess.TimeoutExpired:
-            code = None
-    finally:
-        if p.poll() is None:
-            p.kill()
-        p.wait()
-    out = p.stdout.read()
-    said = f"exit {code}; standard error: {err.text()!r}; standard output: {out!r}"
-    assert code == EXIT_RUN_CANCELLED and "Traceback" not in err.text(), said
-    assert f"cancelling check {m.group(1)} (the arm stops)" in err.text(), said
-    assert f"zero check {m.group(1)}: cancelled" in out, said
+    with InterruptedCli("check", url=d.base) as cli:
+        cli.err.wait_for(("uscald: pose ",), "the check's arm moving")
+        m = re.search(r"zero check (chk-\w+) accepted", cli.err.text())
+        assert m is not None, cli.err.text()
+        cli.ctrl_c()
+    said = cli.said
+    assert cli.code == EXIT_RUN_CANCELLED and "Traceback" not in cli.err.text(), said
+    assert f"cancelling check {m.group(1)} (the arm stops)" in cli.err.text(), said
+    assert f"zero check {m.group(1)}: cancelled" in cli.out, said
     assert c.get(f"/checks/{m.group(1)}").json()["state"] == "cancelled"
     after = c.get("/offsets").json()
     assert (after["version"], after["values_deg"], after["writes"]) == (

@@ -231,6 +231,47 @@ def sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, before)
 
 
+class InterruptedCli:
+    """`uscald <args> --url URL` started with SIGINT inherited ignored (the worst case: a
+    shell without job control starts `cmd &` so), its standard error read as it comes;
+    `ctrl_c()` interrupts it and waits for its end (None: it hung). Killed on the way out
+    if still running; `out` and `said` (for assertion messages) once it has ended."""
+
+    def __init__(self, *args: str, url: str) -> None:
+        with sigint_ignored():
+            self.p = subprocess.Popen([sys.executable, "-m", "uscald", *args, "--url", url],
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True, env=_env(USCALD_API_TOKEN=TOKEN))
+        assert self.p.stderr is not None and self.p.stdout is not None
+        self.err = _Lines(self.p.stderr)
+        self.code: int | None = None
+        self.out = ""
+
+    def __enter__(self) -> InterruptedCli:
+        return self
+
+    def ctrl_c(self, said_first: tuple[str, ...] = ()) -> None:
+        self.p.send_signal(signal.SIGINT)
+        if said_first:
+            self.err.wait_for(said_first, "the CLI saying it cancels")
+        try:
+            self.code = self.p.wait(timeout=HANG_S)
+        except subprocess.TimeoutExpired:
+            self.code = None  # a hang: said with what the CLI printed
+
+    def __exit__(self, *exc: object) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+        self.p.wait()
+        assert self.p.stdout is not None
+        self.out = self.p.stdout.read()
+
+    @property
+    def said(self) -> str:
+        return (f"exit {self.code}; standard error: {self.err.text()!r}; standard output: "
+                f"{self.out!r}")
+
+
 def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(
         tmp_path: Path, daemons: list[Daemon]) -> None:
     # a daemon of its own with the longest fine round the config allows: the run outlasts
@@ -242,36 +283,19 @@ def test_ctrl_c_cancels_the_run_and_a_second_trigger_is_refused(
     daemon.wait_ready()
     # started with SIGINT ignored, the worst case (issue 21: a suite run in the background
     # started every CLI so, and the Ctrl-C was never seen): Ctrl-C must cancel all the same
-    with sigint_ignored():
-        p = subprocess.Popen([sys.executable, "-m", "uscald", "calibrate", "--url",
-                              daemon.base], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, env=_env(USCALD_API_TOKEN=TOKEN))
-    assert p.stderr is not None and p.stdout is not None
-    err = _Lines(p.stderr)
-    try:
+    with InterruptedCli("calibrate", url=daemon.base) as cli:
         # the arm moving (the daemon replays the current phase to the CLI's stream)
-        err.wait_for(tuple(f"uscald: {ph}: " for ph in MOVING), "the arm moving")
-        run_id = re.search(r"run (\w+) accepted", err.text())
-        assert run_id is not None, err.text()
+        cli.err.wait_for(tuple(f"uscald: {ph}: " for ph in MOVING), "the arm moving")
+        run_id = re.search(r"run (\w+) accepted", cli.err.text())
+        assert run_id is not None, cli.err.text()
         # one run at a time: a second trigger is refused with 409's code, in one line
         r = uscald("calibrate", url=daemon.base)
         assert r.returncode == EXIT_CONFLICT and run_id.group(1) in one_line_error(r)
-
-        p.send_signal(signal.SIGINT)
-        err.wait_for(("uscald: interrupted: cancelling run",), "the CLI saying it cancels")
-        try:
-            code: int | None = p.wait(timeout=HANG_S)
-        except subprocess.TimeoutExpired:
-            code = None  # a hang: said below, with what the CLI printed
-    finally:
-        if p.poll() is None:
-            p.kill()
-        p.wait()
-    out = p.stdout.read()
-    said = f"exit {code}; standard error: {err.text()!r}; standard output: {out!r}"
-    assert code == EXIT_RUN_CANCELLED and "Traceback" not in err.text(), said
-    assert f"cancelling run {run_id.group(1)} (the arm stops)" in err.text(), said
-    assert f"run {run_id.group(1)}: cancelled" in out, said
+        cli.ctrl_c(said_first=("uscald: interrupted: cancelling run",))
+    said = cli.said
+    assert cli.code == EXIT_RUN_CANCELLED and "Traceback" not in cli.err.text(), said
+    assert f"cancelling run {run_id.group(1)} (the arm stops)" in cli.err.text(), said
+    assert f"run {run_id.group(1)}: cancelled" in cli.out, said
     row = httpx.get(f"{daemon.base}{API}/calibrations/{run_id.group(1)}", headers=AUTH).json()
     assert row["state"] == "cancelled" and "token@" in row["failure"]
     assert httpx.get(f"{daemon.base}{API}/health").json()["active_run"] is None
