@@ -174,8 +174,9 @@ def plan_poses(
     prior = np.radians(np.zeros(6) if prior_offsets_deg is None else prior_offsets_deg)
     cands = [PlannedPose(np.asarray(o.joints_deg, dtype=float), o.face, o.water_path_mm)
              for o in candidates]
-    for t in taught if not candidates else ():
-        cands += _candidates_around(robot, mount, block, t, settings, rng, prior)
+    if not candidates:
+        for t in taught:
+            cands += _candidates_around(robot, mount, block, t, settings, rng, prior)
     fixed = [
         PlannedPose(o.joints_deg, o.face, o.water_path_mm, True)
         for o in [*taught, *measured]

@@ -139,11 +139,9 @@ def reference_model(
     x = np.array([p.value / model.layout.report_scale(p.name) for p in result.parameters])
     _, J = model.evaluate(x)
     assert J is not None
-    s2 = float(result.variance_factor)
-    cov: Array = (np.asarray(np.linalg.inv(prior_information(model.layout, J, s2)),
-                             dtype=np.float64)
-                  if model.layout.prior_rows()[0].size
-                  else np.asarray(np.linalg.pinv(J.T @ J), dtype=np.float64) * s2)
+    # (a pseudo-inverse: without priors, J^T J / s^2 may be singular)
+    cov: Array = np.asarray(np.linalg.pinv(prior_information(
+        model.layout, J, float(result.variance_factor))), dtype=np.float64)
     return ReferenceModel(robot, mount, block, opts, tuple(model.layout.faces), names, x,
                           cov, np.asarray(correction_deg, dtype=float),
                           tuple(observations[:taught]), echo_amplitude_pct,
